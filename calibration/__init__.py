@@ -1,0 +1,1 @@
+"""Camera models, hand-eye calibration and the setup files of each cell."""

@@ -1,0 +1,1 @@
+"""Hardware drivers and their stand-ins (simulated and replayed), behind small Protocols."""

@@ -1,0 +1,1 @@
+"""AgileX Piper: CAN codec, python-can driver, simulated firmware and kinematics."""

@@ -1,0 +1,1 @@
+"""GTA-VLA policy: checkpoints, prompt and CoT, reasoner, action head, action spaces."""

@@ -1,0 +1,1 @@
+"""Episode recordings: MCAP topics and schemas, the writer thread, reading and recovery."""

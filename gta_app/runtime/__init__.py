@@ -1,0 +1,1 @@
+"""The live pipeline: workers, control loop, safety, console and the episode session."""
