@@ -14,6 +14,12 @@ import numpy as np
 A_M = np.array([0.0, 0.0, 285.03, -21.98, 0.0, 0.0]) / 1000.0
 ALPHA = np.array([0.0, -math.pi / 2, 0.0, math.pi / 2, -math.pi / 2, math.pi / 2])
 D_M = np.array([123.0, 0.0, 0.0, 250.75, 0.0, 91.0]) / 1000.0
+# Hardware ranges (piper_can.md); the app's configured limits may only be narrower.
+JOINT_LOWER_RAD = np.array([-2.6179939, 0.0, -2.9670597, -1.7453292, -1.2217305, -2.0943951])
+JOINT_UPPER_RAD = np.array([2.6179939, 3.1415926, 0.0, 1.7453292, 1.2217305, 2.0943951])
+GRIPPER_MAX_M = 0.07
+MAX_JOINT_SPEED_RAD_S = 3.0
+
 THETA_OFFSETS = {
     "2deg": np.radians([0.0, -172.22, -102.78, 0.0, 0.0, 0.0]),
     "legacy": np.radians([0.0, -174.22, -100.78, 0.0, 0.0, 0.0]),
