@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import typer
 
 from gta_app import __version__
@@ -26,3 +28,34 @@ def main(
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
 ) -> None:
     """gta-app: guide, think, act."""
+
+
+CONFIG_OPTION = typer.Option(None, "--config", "-c", help="Setup TOML (default: the simulated cell, calibration/setups/sim.toml).")
+
+
+@app.command()
+def doctor(config: Path | None = CONFIG_OPTION) -> None:
+    """Check Python, torch/CUDA, CAN interfaces, RealSense cameras and the setup file. Changes nothing."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from gta_app.doctor import run_checks
+
+    findings = run_checks(config)
+    table = Table("area", "item", "finding", "", title="gta-app doctor")
+    for f in findings:
+        table.add_row(f.area, f.item, f.detail, "[green]ok[/]" if f.ok else "[red]problem[/]")
+    Console().print(table)
+    if not all(f.ok for f in findings):
+        raise typer.Exit(1)
+
+
+def load_setup(path: Path | None, overrides: dict | None = None):
+    """The validated setup, or exit code 2 with the one message that says what is wrong."""
+    from gta_app.config import ConfigError, load_config
+
+    try:
+        return load_config(path, overrides)
+    except ConfigError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None

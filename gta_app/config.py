@@ -1,0 +1,248 @@
+"""Typed configuration of one cell: a TOML setup file plus command-line overrides.
+
+Everything is validated before anything starts. A bad file gets one message that names the
+file, the key and what was expected (`ConfigError`); the CLI turns it into exit code 2.
+Unknown keys are errors too: a typo must never silently fall back to a default.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
+
+SETUPS_DIR = Path(__file__).resolve().parent.parent / "calibration" / "setups"
+SIM_SETUP = SETUPS_DIR / "sim.toml"
+
+Vec2 = Annotated[tuple[float, float], Field()]
+Vec3 = Annotated[tuple[float, float, float], Field()]
+Vec6 = Annotated[tuple[float, float, float, float, float, float], Field()]
+Positive = Annotated[float, Field(gt=0)]
+
+
+class ConfigError(ValueError):
+    """A configuration problem, phrased for the user: file, key, what was expected."""
+
+
+class Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ArmConfig(Section):
+    driver: Literal["sim", "piper", "replay"] = "sim"
+    interface: str = "socketcan"
+    channel: str = "can0"
+    speed_percent: Annotated[int, Field(ge=1, le=100)] = 100
+    gripper_effort_nm: Annotated[float, Field(ge=0.0, le=5.0)] = 1.0
+    connect_timeout_s: Positive = 5.0
+    fk_variant: Literal["2deg", "legacy"] = "2deg"
+
+
+class LimitsConfig(Section):
+    """Software limits, never wider than the hardware's (piper_can.md)."""
+
+    joint_lower_rad: Vec6 = tuple(JOINT_LOWER_RAD)
+    joint_upper_rad: Vec6 = tuple(JOINT_UPPER_RAD)
+    gripper_max_m: Annotated[float, Field(gt=0.0, le=0.1)] = GRIPPER_MAX_M
+    max_velocity_rad_s: Vec6 = (1.5,) * 6
+    max_gripper_velocity_m_s: Positive = 0.1
+
+    @model_validator(mode="after")
+    def _within_hardware(self) -> LimitsConfig:
+        for i, (lo, hi) in enumerate(zip(self.joint_lower_rad, self.joint_upper_rad, strict=True)):
+            if not lo < hi:
+                raise ValueError(f"joint{i + 1}: lower limit {lo} must be below upper limit {hi}")
+            if lo < JOINT_LOWER_RAD[i] - 1e-9 or hi > JOINT_UPPER_RAD[i] + 1e-9:
+                raise ValueError(
+                    f"joint{i + 1}: [{lo}, {hi}] rad is wider than the arm's range "
+                    f"[{JOINT_LOWER_RAD[i]}, {JOINT_UPPER_RAD[i]}] rad"
+                )
+        for i, v in enumerate(self.max_velocity_rad_s):
+            if not 0.0 < v <= MAX_JOINT_SPEED_RAD_S:
+                raise ValueError(f"max_velocity_rad_s[{i}] = {v}: expected 0 < v <= {MAX_JOINT_SPEED_RAD_S}")
+        return self
+
+
+class ControlConfig(Section):
+    rate_hz: Annotated[float, Field(ge=10.0, le=1000.0)] = 200.0
+    blend_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.25
+    ease_in_s: Annotated[float, Field(ge=0.0, le=10.0)] = 2.0
+    on_quit: Literal["hold", "rest"] = "hold"
+    rest_pose_rad: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+class WatchdogConfig(Section):
+    feedback_s: Positive = 0.05
+    frame_s: Positive = 0.2
+    reasoning_s: Positive = 2.0
+    chunk_s: Positive = 1.0
+
+
+class CalibrationConfig(Section):
+    parent: Literal["base", "flange"]
+    fx: Positive
+    fy: Positive
+    cx: float
+    cy: float
+    distortion_model: str = "plumb_bob"
+    distortion: tuple[float, ...] = ()
+    translation_m: Vec3
+    rotation_xyzw: tuple[float, float, float, float]
+    calibrated: str | None = None
+    residual_mm: float | None = None
+    residual_deg: float | None = None
+
+    @model_validator(mode="after")
+    def _unit_quaternion(self) -> CalibrationConfig:
+        norm = sum(c * c for c in self.rotation_xyzw) ** 0.5
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"rotation_xyzw must be a unit quaternion, its norm is {norm:.4f}")
+        return self
+
+
+class CameraConfig(Section):
+    driver: Literal["sim", "realsense", "replay"] = "sim"
+    serial: str = ""
+    width: Annotated[int, Field(gt=0)] = 640
+    height: Annotated[int, Field(gt=0)] = 480
+    fps: Annotated[int, Field(gt=0, le=90)] = 30
+    calibration: CalibrationConfig
+
+
+class PolicyConfig(Section):
+    checkpoint: Path | None = None
+    base_model: Path | None = None
+    reasoner_device: str = "cpu"
+    actor_device: str = "cpu"
+    dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
+    flow_steps: Annotated[int, Field(ge=1, le=100)] = 10
+    seed: int = 0
+    speculative: bool = True
+    torch_threads: Annotated[int, Field(ge=1)] | None = None
+
+
+class RecordingConfig(Section):
+    enabled: bool = True
+    directory: Path = Path("recordings")
+    jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 85
+    flush_interval_s: Annotated[float, Field(gt=0.0, le=10.0)] = 1.0
+    queue_size: Annotated[int, Field(ge=64)] = 8192
+
+
+class ViewerConfig(Section):
+    sink: str = "none"
+
+
+class SceneObjectConfig(Section):
+    name: str
+    shape: Literal["cup", "block"]
+    color_rgb: tuple[Annotated[int, Field(ge=0, le=255)], ...]
+    position_m: Vec2
+    size_m: Vec2
+
+
+class SceneConfig(Section):
+    table_height_m: float = 0.0
+    objects: tuple[SceneObjectConfig, ...] = ()
+
+
+class AppConfig(Section):
+    arm: ArmConfig = ArmConfig()
+    limits: LimitsConfig = LimitsConfig()
+    control: ControlConfig = ControlConfig()
+    watchdog: WatchdogConfig = WatchdogConfig()
+    cameras: dict[str, CameraConfig]
+    policy: PolicyConfig = PolicyConfig()
+    recording: RecordingConfig = RecordingConfig()
+    viewer: ViewerConfig = ViewerConfig()
+    scene: SceneConfig | None = None
+
+    @model_validator(mode="after")
+    def _cameras_present(self) -> AppConfig:
+        missing = [name for name in ("primary", "wrist") if name not in self.cameras]
+        if missing:
+            raise ValueError(f"the setup needs [cameras.primary] and [cameras.wrist]; missing: {', '.join(missing)}")
+        wrist = self.cameras["wrist"].calibration.parent
+        if wrist != "flange":
+            raise ValueError(f"[cameras.wrist.calibration] parent must be 'flange' (eye-in-hand), not {wrist!r}")
+        return self
+
+
+def _key_path(loc: tuple[int | str, ...]) -> str:
+    parts: list[str] = []
+    for item in loc:
+        if isinstance(item, int):
+            parts[-1:] = [f"{parts[-1]}[{item}]" if parts else f"[{item}]"]
+        else:
+            parts.append(item)
+    return ".".join(parts)
+
+
+def _describe(error: ValidationError, source: str) -> str:
+    first = error.errors()[0]
+    key = _key_path(first["loc"]) or "(top level)"
+    got = first.get("input")
+    got_text = "" if first["type"] in ("missing", "value_error") or isinstance(got, dict) else f", got {got!r}"
+    extra = f" (and {error.error_count() - 1} more problem(s))" if error.error_count() > 1 else ""
+    message = first["msg"].removeprefix("Value error, ")
+    if first["type"] == "extra_forbidden":
+        message = "unknown key (check its spelling and section)"
+    return f"{source}: {key}: {message}{got_text}{extra}"
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    node = tree
+    *parents, leaf = dotted.split(".")
+    for part in parents:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"override {dotted}: {part} is not a section")
+        node = child
+    node[leaf] = value
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """The raw TOML document, with unreadable or malformed files reported by name."""
+    try:
+        with path.open("rb") as f:
+            return tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such configuration file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def load_config(path: Path | None = None, overrides: Mapping[str, Any] | None = None) -> AppConfig:
+    """Load and validate a setup file (default: the simulated cell), then apply overrides.
+
+    Overrides use dotted keys (`{"policy.checkpoint": "/ckpt"}`); values of None are skipped
+    so CLI options left unset never mask the file.
+    """
+    source = path or SIM_SETUP
+    tree = read_toml(source)
+    for dotted, value in (overrides or {}).items():
+        if value is not None:
+            _set_dotted(tree, dotted, value)
+    try:
+        return AppConfig.model_validate(tree)
+    except ValidationError as exc:
+        raise ConfigError(_describe(exc, str(source))) from None
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """`key.path=value` from the command line; the value is read as a TOML value when it is one."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set {text!r}: expected KEY=VALUE, e.g. control.rate_hz=100")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value

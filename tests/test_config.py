@@ -1,0 +1,114 @@
+"""The setup file is validated up front, and every problem names the file and the key."""
+
+from pathlib import Path
+
+import pytest
+
+from gta_app.config import SIM_SETUP, ConfigError, load_config, parse_override
+
+CAMERAS = """
+[cameras.primary]
+driver = "sim"
+[cameras.primary.calibration]
+parent = "base"
+fx = 600.0
+fy = 600.0
+cx = 320.0
+cy = 240.0
+translation_m = [0.8, 0.0, 0.6]
+rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
+
+[cameras.wrist]
+driver = "sim"
+[cameras.wrist.calibration]
+parent = "flange"
+fx = 400.0
+fy = 400.0
+cx = 320.0
+cy = 240.0
+translation_m = [0.0, 0.0, 0.05]
+rotation_xyzw = [0.0, 0.0, 0.0, 1.0]
+"""
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "setup.toml"
+    path.write_text(text)
+    return path
+
+
+def test_minimal_setup_gets_safe_defaults(tmp_path):
+    config = load_config(write(tmp_path, CAMERAS))
+    assert config.control.rate_hz == 200.0
+    assert config.watchdog.feedback_s == 0.05
+    assert all(0 < v <= 3.0 for v in config.limits.max_velocity_rad_s)
+    assert config.cameras["wrist"].calibration.parent == "flange"
+
+
+def test_shipped_sim_setup_validates():
+    config = load_config(SIM_SETUP)
+    assert config.arm.driver == "sim"
+    assert {"primary", "wrist"} <= set(config.cameras)
+    names = [obj.name for obj in config.scene.objects]
+    assert names.count("red cup") >= 2 and "blue cup" in names and "green block" in names
+
+
+@pytest.mark.parametrize(
+    ("extra", "expected"),
+    [
+        ("[control]\nrate_hz = 'fast'\n", "control.rate_hz"),
+        ("[control]\nrate_hz = 5000\n", "less than or equal to 1000"),
+        ("[contrl]\nrate_hz = 100\n", "contrl: unknown key"),
+        ("[limits]\njoint_upper_rad = [9.0, 3.0, 0.0, 1.0, 1.0, 1.0]\n", "wider than the arm's range"),
+        ("[limits]\nmax_velocity_rad_s = [4.0, 1.0, 1.0, 1.0, 1.0, 1.0]\n", "max_velocity_rad_s[0] = 4.0"),
+        ("[arm]\ndriver = 'ur5'\n", "arm.driver"),
+    ],
+)
+def test_bad_values_name_file_and_key(tmp_path, extra, expected):
+    path = write(tmp_path, CAMERAS + extra)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(path) in str(err.value)
+    assert expected in str(err.value)
+
+
+def test_missing_wrist_camera_is_named(tmp_path):
+    text = CAMERAS.split("[cameras.wrist]")[0]
+    with pytest.raises(ConfigError, match="missing: wrist"):
+        load_config(write(tmp_path, text))
+
+
+def test_wrist_camera_must_ride_on_the_flange(tmp_path):
+    text = CAMERAS.replace('parent = "flange"', 'parent = "base"')
+    with pytest.raises(ConfigError, match="eye-in-hand"):
+        load_config(write(tmp_path, text))
+
+
+def test_non_unit_quaternion_rejected(tmp_path):
+    text = CAMERAS.replace("rotation_xyzw = [0.0, 0.0, 0.0, 1.0]", "rotation_xyzw = [0.0, 0.0, 0.0, 2.0]", 1)
+    with pytest.raises(ConfigError, match="cameras.primary.calibration: rotation_xyzw must be a unit quaternion"):
+        load_config(write(tmp_path, text))
+
+
+def test_malformed_toml_and_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(write(tmp_path, "[control\n"))
+    with pytest.raises(ConfigError, match="no such configuration file"):
+        load_config(tmp_path / "absent.toml")
+
+
+def test_overrides_apply_and_are_validated(tmp_path):
+    path = write(tmp_path, CAMERAS)
+    config = load_config(path, {"control.rate_hz": 100.0, "policy.checkpoint": None})
+    assert config.control.rate_hz == 100.0
+    assert config.policy.checkpoint is None
+    with pytest.raises(ConfigError, match="control.rate_hz"):
+        load_config(path, dict([parse_override("control.rate_hz=-3")]))
+
+
+def test_parse_override_reads_toml_values():
+    assert parse_override("control.rate_hz=100") == ("control.rate_hz", 100)
+    assert parse_override("policy.speculative=false") == ("policy.speculative", False)
+    assert parse_override("policy.checkpoint=/ckpt/a") == ("policy.checkpoint", "/ckpt/a")
+    with pytest.raises(ConfigError, match="expected KEY=VALUE"):
+        parse_override("rate_hz")
