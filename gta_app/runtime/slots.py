@@ -7,7 +7,11 @@ consumer sleep until something newer than what it already has arrives.
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 from typing import Generic, TypeVar
+
+from gta_app.clock import wall_ns
+from gta_app.messages import Guidance, ReasoningState
 
 T = TypeVar("T")
 
@@ -41,3 +45,107 @@ class LatestSlot(Generic[T]):
                 return None
             assert self._value is not None
             return self._seq, self._value
+
+
+class ReasoningCache:
+    """The newest ReasoningState, shared by the reasoner (writer) and the actor (reader).
+
+    Versions grow strictly: a state that is not newer than the cached one is refused, so a
+    slow decode can never overwrite a fresher conclusion. `latest()` reads one reference and
+    never waits on a lock held across a decode.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._state: ReasoningState | None = None
+        self._published_ns = 0
+        self._next_version = 1
+
+    def next_version(self) -> int:
+        """Reserve the version number the next decode should carry."""
+        with self._cond:
+            version = self._next_version
+            self._next_version += 1
+            return version
+
+    def publish(self, state: ReasoningState) -> None:
+        with self._cond:
+            current = self._state
+            if current is not None and state.version <= current.version:
+                raise ValueError(
+                    f"reasoning version {state.version} is not newer than the cached version {current.version}"
+                )
+            self._state = state
+            self._published_ns = wall_ns()
+            self._next_version = max(self._next_version, state.version + 1)
+            self._cond.notify_all()
+
+    def latest(self) -> ReasoningState | None:
+        return self._state
+
+    @property
+    def published_ns(self) -> int:
+        """Wall time of the newest publish (0 before the first)."""
+        return self._published_ns
+
+    def wait_newer(self, version: int, timeout: float | None) -> ReasoningState | None:
+        """Block until a state with a version above `version` is cached; None on timeout."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._state is not None and self._state.version > version, timeout):
+                return None
+            return self._state
+
+    def wait_epoch(self, epoch: int, timeout: float | None) -> ReasoningState | None:
+        """Block until the cached state belongs to `epoch` or a later one; None on timeout."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._state is not None and self._state.epoch >= epoch, timeout):
+                return None
+            return self._state
+
+
+@dataclass(frozen=True, slots=True)
+class Directive:
+    """What the policy is asked to do now: the task text, the guidance and their epoch."""
+
+    task: str
+    guidance: Guidance
+    epoch: int
+
+
+class DirectiveHolder:
+    """The versioned (task, guidance, epoch) the console writes and the workers read.
+
+    Every accepted change bumps the epoch, which is how stale reasoning and stale chunks
+    (computed for an older task or guidance) are recognised downstream.
+    """
+
+    def __init__(self, task: str, guidance: Guidance | None = None) -> None:
+        self._slot: LatestSlot[Directive] = LatestSlot()
+        self._write = threading.Lock()
+        self._slot.publish(Directive(task=task, guidance=guidance or Guidance(), epoch=0))
+
+    def current(self) -> Directive:
+        directive = self._slot.latest()
+        assert directive is not None
+        return directive
+
+    @property
+    def epoch(self) -> int:
+        return self.current().epoch
+
+    def update(self, *, task: str | None = None, guidance: Guidance | None = None) -> Directive:
+        """Replace the task and/or guidance and bump the epoch; returns the new directive."""
+        with self._write:
+            old = self.current()
+            new = Directive(
+                task=old.task if task is None else task,
+                guidance=old.guidance if guidance is None else guidance,
+                epoch=old.epoch + 1,
+            )
+            self._slot.publish(new)
+            return new
+
+    def wait_newer(self, epoch: int, timeout: float | None) -> Directive | None:
+        """Block until the epoch exceeds `epoch`; None on timeout."""
+        got = self._slot.wait_newer(epoch + 1, timeout)
+        return None if got is None else got[1]

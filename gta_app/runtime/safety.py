@@ -1,0 +1,183 @@
+"""The last word before the wire: limits, step/velocity clamps and watchdogs.
+
+`SafetyFilter.limit` is a pure function of (target, previous command, period): it rejects
+non-finite targets (the previous command is repeated, i.e. the arm holds), clips the target
+into the joint and gripper limits, then moves from the previous command by at most
+min(max_step, max_velocity * period) per axis. With the previous command inside the limits
+the output is inside the limits too (the box is convex); a previous command outside them
+(e.g. a measured start pose past a limit) is walked back in at the step limit, never jumped.
+
+`SafetyFilter.check` evaluates the watchdogs from stamps the caller already holds, so the
+control loop can run it every tick without touching a camera or a model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
+from gta_app.messages import STATE_NAMES, ArmState
+
+JOINT_FEEDBACK_IDS: tuple[int, ...] = (0x2A5, 0x2A6, 0x2A7)
+
+
+def _vector7(name: str, value: object) -> np.ndarray:
+    array = np.array(value, dtype=np.float64).reshape(-1)
+    if array.shape != (7,):
+        raise ValueError(f"{name} needs 7 values (6 joints then the gripper), got {array.shape[0]}")
+    if not np.all(np.isfinite(array)):
+        raise ValueError(f"{name} must be finite, got {array.tolist()}")
+    array.flags.writeable = False
+    return array
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Per-axis limits for 6 joints (rad) and the gripper (m), from the setup file."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+    max_step: np.ndarray  # per control tick
+    max_velocity: np.ndarray  # rad/s, m/s
+
+    def __post_init__(self) -> None:
+        for name in ("lower", "upper", "max_step", "max_velocity"):
+            object.__setattr__(self, name, _vector7(name, getattr(self, name)))
+        bad = [STATE_NAMES[i] for i in np.flatnonzero(self.lower > self.upper)]
+        if bad:
+            raise ValueError(f"lower limit above upper limit for {', '.join(bad)}")
+        for name in ("max_step", "max_velocity"):
+            if np.any(getattr(self, name) <= 0):
+                raise ValueError(f"{name} must be positive on every axis, got {getattr(self, name).tolist()}")
+
+
+def piper_limits(
+    max_velocity_rad_s: Sequence[float],
+    max_gripper_velocity_m_s: float,
+    *,
+    lower_rad: Sequence[float] = tuple(JOINT_LOWER_RAD),
+    upper_rad: Sequence[float] = tuple(JOINT_UPPER_RAD),
+    gripper_max_m: float = GRIPPER_MAX_M,
+    max_step_rad: float = 0.02,
+    max_gripper_step_m: float = 0.002,
+) -> SafetyLimits:
+    """Limits for a Piper from the setup's velocity caps (defaults: the arm's own range)."""
+    return SafetyLimits(
+        lower=[*lower_rad, 0.0],
+        upper=[*upper_rad, gripper_max_m],
+        max_step=[max_step_rad] * 6 + [max_gripper_step_m],
+        max_velocity=[*max_velocity_rad_s, max_gripper_velocity_m_s],
+    )
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    """Staleness limits in seconds; a limit of 0 disables that watchdog."""
+
+    arm_feedback_s: float = 0.05
+    frame_s: float = 0.2
+    reasoning_s: float = 2.0
+    chunk_s: float = 1.0
+    feedback_ids: tuple[int, ...] = JOINT_FEEDBACK_IDS  # ids whose age counts; ArmState.stamp_ns if none seen
+
+
+@dataclass(frozen=True, slots=True)
+class Cause:
+    """One reason the arm must hold: which watchdog (key), the event kind and what is wrong."""
+
+    key: str  # arm_feedback, frame:<camera>, reasoning, chunk, fault
+    kind: str  # watchdog or fault
+    message: str
+
+
+NO_CAUSES: tuple[Cause, ...] = ()
+
+
+def _ms(ns: int) -> str:
+    return f"{ns / 1e6:.1f} ms"
+
+
+class SafetyFilter:
+    """Limits and watchdogs for one arm; stateless apart from cached per-period bounds."""
+
+    def __init__(self, limits: SafetyLimits, watchdogs: WatchdogConfig | None = None) -> None:
+        self.limits = limits
+        self.watchdogs = watchdogs or WatchdogConfig()
+        self._period_s = -1.0
+        self._bound = np.empty(7)
+        self._neg_bound = np.empty(7)
+        w = self.watchdogs
+        self._feedback_ns = round(w.arm_feedback_s * 1e9)
+        self._frame_ns = round(w.frame_s * 1e9)
+        self._reasoning_ns = round(w.reasoning_s * 1e9)
+        self._chunk_ns = round(w.chunk_s * 1e9)
+
+    def step_bound(self, period_s: float) -> np.ndarray:
+        """Largest per-axis move in one period: min(max_step, max_velocity * period)."""
+        if period_s != self._period_s:
+            np.minimum(self.limits.max_step, self.limits.max_velocity * period_s, out=self._bound)
+            np.negative(self._bound, out=self._neg_bound)
+            self._period_s = period_s
+        return self._bound
+
+    def limit(
+        self, target: np.ndarray, previous: np.ndarray, period_s: float, out: np.ndarray | None = None
+    ) -> tuple[np.ndarray, str | None]:
+        """The command to send; (command, reason) where reason is set when `target` was rejected."""
+        if out is None:
+            out = np.empty(7)
+        if not np.isfinite(target).all():
+            np.copyto(out, previous)
+            bad = [STATE_NAMES[i] for i in np.flatnonzero(~np.isfinite(target))]
+            return out, f"non-finite target for {', '.join(bad)}; holding the previous command"
+        self.step_bound(period_s)
+        np.clip(target, self.limits.lower, self.limits.upper, out=out)
+        np.subtract(out, previous, out=out)
+        np.clip(out, self._neg_bound, self._bound, out=out)
+        np.add(out, previous, out=out)
+        return out, None
+
+    def check(
+        self,
+        now_ns: int,
+        arm: ArmState | None,
+        frame_stamps: Iterable[tuple[str, int]],
+        reasoning_stamp_ns: int | None,
+        chunk_stamp_ns: int | None,
+    ) -> tuple[Cause, ...]:
+        """Every hold-worthy condition at `now_ns`; a source never seen yet is not watched."""
+        causes: list[Cause] | None = None
+        if arm is not None:
+            if arm.faults:
+                causes = [Cause("fault", "fault", f"arm fault: {'; '.join(arm.faults)}")]
+            if self._feedback_ns:
+                stamp_ns, what = arm.stamp_ns, "arm feedback"
+                seen = arm.last_seen_ns
+                for can_id in self.watchdogs.feedback_ids:
+                    id_ns = seen.get(can_id)
+                    if id_ns is not None and id_ns < stamp_ns:
+                        stamp_ns, what = id_ns, f"arm feedback 0x{can_id:03X}"
+                age = now_ns - stamp_ns
+                if age > self._feedback_ns:
+                    message = f"arm feedback watchdog: {what} is {_ms(age)} old (limit {_ms(self._feedback_ns)})"
+                    causes = (causes or []) + [Cause("arm_feedback", "watchdog", message)]
+        if self._frame_ns:
+            for camera, stamp_ns in frame_stamps:
+                age = now_ns - stamp_ns
+                if age > self._frame_ns:
+                    message = f"frame watchdog: camera {camera} frame is {_ms(age)} old (limit {_ms(self._frame_ns)})"
+                    causes = (causes or []) + [Cause(f"frame:{camera}", "watchdog", message)]
+        if self._reasoning_ns and reasoning_stamp_ns is not None:
+            age = now_ns - reasoning_stamp_ns
+            if age > self._reasoning_ns:
+                message = f"reasoning watchdog: newest reasoning is {_ms(age)} old (limit {_ms(self._reasoning_ns)})"
+                causes = (causes or []) + [Cause("reasoning", "watchdog", message)]
+        if self._chunk_ns and chunk_stamp_ns is not None:
+            age = now_ns - chunk_stamp_ns
+            if age > self._chunk_ns:
+                message = f"chunk watchdog: newest action chunk is {_ms(age)} old (limit {_ms(self._chunk_ns)})"
+                causes = (causes or []) + [Cause("chunk", "watchdog", message)]
+        return NO_CAUSES if causes is None else tuple(causes)

@@ -1,0 +1,84 @@
+"""Fakes of the arm, cameras and policy for the runtime tests (they follow drivers/base.py)."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from gta_app.clock import wall_ns
+from gta_app.messages import ArmState, Frame, frozen_array
+from gta_app.runtime.slots import LatestSlot
+
+
+class FakeArm:
+    """Reports a settable pose and records every command it is sent."""
+
+    def __init__(self, q=(0.0, 1.0, -1.0, 0.0, 0.0, 0.0), gripper_m: float = 0.03) -> None:
+        self.q = np.array(q, dtype=float)
+        self.gripper_m = gripper_m
+        self.faults: tuple[str, ...] = ()
+        self.stamp_ns: int | None = None  # None: always fresh
+        self.commands: list[tuple[np.ndarray, float]] = []
+        self.follow = False  # when True the measured pose follows the commands
+        self.lock = threading.Lock()
+
+    def connect(self, timeout: float = 5.0) -> None:
+        pass
+
+    def state(self) -> ArmState:
+        return ArmState(
+            stamp_ns=wall_ns() if self.stamp_ns is None else self.stamp_ns,
+            q=frozen_array(self.q),
+            gripper_m=self.gripper_m,
+            enabled=(True,) * 7,
+            ctrl_mode=1,
+            arm_status=0,
+            faults=self.faults,
+        )
+
+    def command(self, q: np.ndarray, gripper_m: float) -> None:
+        with self.lock:
+            self.commands.append((np.array(q, dtype=float), float(gripper_m)))
+        if self.follow:
+            self.q = np.array(q, dtype=float)
+            self.gripper_m = float(gripper_m)
+
+    def hold(self) -> None:
+        self.command(self.q, self.gripper_m)
+
+    def close(self) -> None:
+        pass
+
+    def command_array(self) -> np.ndarray:
+        with self.lock:
+            return np.array([np.append(q, g) for q, g in self.commands])
+
+
+class FakeCamera:
+    """Publishes frames on demand, stamped now or at a given time."""
+
+    def __init__(self, name: str, size: tuple[int, int] = (64, 48)) -> None:
+        self.name = name
+        self._size = size
+        self._slot: LatestSlot[Frame] = LatestSlot()
+
+    def push(self, stamp_ns: int | None = None) -> Frame:
+        seq, _ = self._slot.latest_with_seq()
+        w, h = self._size
+        frame = Frame(self.name, wall_ns() if stamp_ns is None else stamp_ns, seq + 1, np.zeros((h, w, 3), np.uint8))
+        self._slot.publish(frame)
+        return frame
+
+    def start(self) -> None:
+        pass
+
+    def latest(self) -> Frame | None:
+        return self._slot.latest()
+
+    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
+        got = self._slot.wait_newer(seq, timeout)
+        return None if got is None else got[1]
+
+    def stop(self) -> None:
+        pass

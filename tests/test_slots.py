@@ -1,0 +1,59 @@
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from gta_app.messages import Guidance, Point, ReasoningState
+from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+
+
+def state(version: int, epoch: int = 0, stamp_ns: int = 1) -> ReasoningState:
+    return ReasoningState(version, epoch, stamp_ns, "pick the cube", "", None, np.zeros((2, 4)))
+
+
+def test_cache_publish_latest_and_refuses_older_versions():
+    cache = ReasoningCache()
+    assert cache.latest() is None and cache.published_ns == 0
+    cache.publish(state(cache.next_version(), stamp_ns=10))
+    cache.publish(state(cache.next_version(), epoch=1, stamp_ns=20))
+    latest = cache.latest()
+    assert (latest.version, latest.epoch, latest.source_stamp_ns) == (2, 1, 20)
+    with pytest.raises(ValueError, match="version 2 is not newer than the cached version 2"):
+        cache.publish(state(2))
+    assert cache.latest() is latest
+    assert cache.next_version() == 3
+
+
+def test_cache_latest_does_not_wait_for_a_blocked_writer():
+    cache = ReasoningCache()
+    cache.publish(state(1))
+    with cache._cond:  # a writer or waiter holding the lock
+        started = time.perf_counter()
+        assert cache.latest().version == 1
+        assert time.perf_counter() - started < 0.05
+
+
+def test_cache_wait_newer_and_wait_epoch():
+    cache = ReasoningCache()
+    assert cache.wait_newer(0, timeout=0.01) is None
+    threading.Timer(0.05, lambda: cache.publish(state(1, epoch=0))).start()
+    threading.Timer(0.10, lambda: cache.publish(state(2, epoch=3))).start()
+    assert cache.wait_newer(0, timeout=2.0).version == 1
+    got = cache.wait_epoch(3, timeout=2.0)
+    assert (got.version, got.epoch) == (2, 3)
+    assert cache.wait_newer(2, timeout=0.01) is None
+
+
+def test_directive_holder_bumps_epoch_on_every_change():
+    holder = DirectiveHolder("pick the cube")
+    first = holder.current()
+    assert (first.task, first.guidance, first.epoch) == ("pick the cube", Guidance(), 0)
+    guided = Guidance(point=Point(10, 20))
+    second = holder.update(guidance=guided)
+    assert (second.task, second.guidance, second.epoch) == ("pick the cube", guided, 1)
+    third = holder.update(task="open the drawer")
+    assert (third.task, third.guidance, third.epoch) == ("open the drawer", guided, 2)
+    assert holder.wait_newer(2, timeout=0.01) is None
+    threading.Timer(0.05, lambda: holder.update(task="stack")).start()
+    assert holder.wait_newer(2, timeout=2.0).epoch == 3
