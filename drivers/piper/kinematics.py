@@ -54,3 +54,114 @@ def link_frames(q: np.ndarray, variant: str = "2deg") -> list[np.ndarray]:
 def flange_pose(q: np.ndarray, variant: str = "2deg") -> np.ndarray:
     """Pose of the flange (link 6) in the base frame, 4x4 homogeneous, metres."""
     return link_frames(q, variant)[-1]
+
+
+# Limits from the vendor's protocol facts; the rest of the application imports these.
+JOINT_LOWER_RAD = np.array([-2.6179939, 0.0, -2.9670597, -1.7453292, -1.2217305, -2.0943951])
+JOINT_UPPER_RAD = np.array([2.6179939, 3.1415926, 0.0, 1.7453292, 1.2217305, 2.0943951])
+GRIPPER_MAX_M = 0.07
+MAX_JOINT_SPEED_RAD_S = 3.0
+
+
+def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll), the convention of the arm's end-pose feedback."""
+    cr, sr = math.cos(roll), math.sin(roll)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def rpy_from_rotation(rotation: np.ndarray) -> tuple[float, float, float]:
+    """Inverse of `rotation_from_rpy`, pitch in [-pi/2, pi/2] (roll carries yaw at gimbal lock)."""
+    r = rotation
+    pitch = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
+    if abs(r[2, 0]) > 1.0 - 1e-9:
+        return math.atan2(-r[0, 1] * math.copysign(1.0, -r[2, 0]), r[1, 1]), pitch, 0.0
+    return math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])
+
+
+def pose_from_xyz_rpy(xyz_m: np.ndarray, rpy_rad: np.ndarray) -> np.ndarray:
+    """4x4 pose from a position (m) and roll/pitch/yaw (rad)."""
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_from_rpy(*(float(v) for v in rpy_rad))
+    pose[:3, 3] = xyz_m
+    return pose
+
+
+def within_limits(q: np.ndarray, margin_rad: float = 0.0) -> bool:
+    """True when every joint angle lies inside the limits (shrunk by `margin_rad`)."""
+    q = np.asarray(q, dtype=float)
+    return bool(np.all(q >= JOINT_LOWER_RAD + margin_rad) and np.all(q <= JOINT_UPPER_RAD - margin_rad))
+
+
+def jacobian(q: np.ndarray, variant: str = "2deg") -> np.ndarray:
+    """Geometric 6x6 Jacobian of the flange (linear rows first) in the base frame."""
+    frames = link_frames(q, variant)
+    p_end = frames[-1][:3, 3]
+    jac = np.empty((6, 6))
+    for i, frame in enumerate(frames):
+        axis = frame[:3, 2]  # modified DH: joint i turns about z of frame i
+        jac[:3, i] = np.cross(axis, p_end - frame[:3, 3])
+        jac[3:, i] = axis
+    return jac
+
+
+def _rotation_error(target: np.ndarray, current: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (base frame) that rotates `current` onto `target`."""
+    r = target @ current.T
+    cos_angle = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
+    angle = math.acos(cos_angle)
+    axis = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    sin_angle = math.sin(angle)
+    if sin_angle < 1e-6:
+        if angle < 1e-3:
+            return 0.5 * axis
+        # Near pi: the axis is the dominant column of (R + I) / 2.
+        b = (r + np.eye(3)) / 2.0
+        k = int(np.argmax(np.diag(b)))
+        axis = b[:, k] / math.sqrt(max(b[k, k], 1e-12))
+        return angle * axis
+    return angle / (2.0 * sin_angle) * axis
+
+
+def inverse_kinematics(
+    target_pose: np.ndarray,
+    q_seed: np.ndarray,
+    *,
+    max_iters: int = 200,
+    tol_m: float = 1e-4,
+    tol_rad: float = 1e-3,
+    damping: float = 0.05,
+    variant: str = "2deg",
+) -> np.ndarray | None:
+    """Damped-least-squares IK from `q_seed`, kept inside the joint limits.
+
+    Returns joint angles (rad) whose flange pose is within `tol_m` and `tol_rad` of
+    `target_pose`, or None when the iteration does not get there (unreachable, or only
+    reachable outside the limits). Rotation error is scaled by the wrist length so metres
+    and radians weigh alike in the damped step.
+    """
+    target_pose = np.asarray(target_pose, dtype=float)
+    if target_pose.shape != (4, 4):
+        raise ValueError(f"target pose must be 4x4, got shape {target_pose.shape}")
+    q = np.clip(np.asarray(q_seed, dtype=float).reshape(6), JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+    rot_scale = 0.1  # m per rad
+    lam2 = damping * damping
+    for _ in range(max_iters):
+        pose = flange_pose(q, variant)
+        err_p = target_pose[:3, 3] - pose[:3, 3]
+        err_r = _rotation_error(target_pose[:3, :3], pose[:3, :3])
+        if np.linalg.norm(err_p) <= tol_m and np.linalg.norm(err_r) <= tol_rad:
+            return q
+        jac = jacobian(q, variant)
+        jac[3:] *= rot_scale
+        err = np.concatenate([err_p, err_r * rot_scale])
+        step = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), err)
+        q = np.clip(q + step, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+    return None

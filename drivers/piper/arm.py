@@ -1,0 +1,345 @@
+"""AgileX Piper driver over python-can: the Arm Protocol on a SocketCAN (or virtual) bus.
+
+A python-can Notifier thread decodes every feedback frame into running accumulators;
+`state()` turns them into an immutable ArmState, judging staleness at the time it is
+asked (a silent bus sends no frames to react to). `command()` sends one control cycle:
+0x151 (CAN, joint mode, speed %), 0x155-0x157, 0x159. `close()` only stops commanding and
+releases the bus: it never disables motors, resets (0x150=2) or sets zero.
+
+Fault vocabulary (ArmState.faults; the runtime holds or stops on any of them):
+- "bus_silent": no feedback frame of any kind for longer than `feedback_timeout_s`
+  (bus-off, cable out, arm off; SocketCAN reports nothing itself).
+- "feedback_stale:0x2A5": one expected feedback id is overdue while others arrive.
+- "tx_failed": the latest send() raised (TX queue full, nobody ACKs); cleared by a good send.
+- "joint_comm_error:J<n>", "angle_limit:J<n>": 0x2A1 per-joint flags.
+- "arm_status:<name>": 0x2A1 arm status other than normal, e.g. "arm_status:emergency_stop",
+  "arm_status:collision", "arm_status:joint_comm_error" (names in ARM_STATUS_NAMES).
+- "motor_<condition>:J<n>": 0x261-0x266 driver status bits, condition one of
+  undervoltage, motor_overheat, overcurrent, driver_overheat, collision, driver_error, stall.
+- "gripper_fault:0x<bits>": 0x2A8 status bits 0-5.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import can
+import numpy as np
+
+from drivers.piper import codec
+from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, pose_from_xyz_rpy
+from gta_app.messages import ArmState, CanFrame, frozen_array
+
+ARM_STATUS_NAMES = {
+    1: "emergency_stop", 2: "no_solution", 3: "singularity", 4: "target_over_limit",
+    5: "joint_comm_error", 6: "brake_not_released", 7: "collision", 8: "teach_overspeed",
+    9: "joint_status_error", 10: "other_error", 11: "teach_record", 12: "teach_execute",
+    13: "teach_pause", 14: "controller_overheat", 15: "brake_resistor_overheat",
+}
+MOTOR_STATUS_BITS = {
+    0: "undervoltage", 1: "motor_overheat", 2: "overcurrent", 3: "driver_overheat",
+    4: "collision", 5: "driver_error", 7: "stall",
+}
+HIGH_RATE_IDS = (
+    (codec.ARM_STATUS, *codec.END_POSE_IDS, *codec.JOINT_FEEDBACK_IDS, codec.GRIPPER_FEEDBACK)
+    + codec.MOTOR_HIGH_SPEED_IDS
+)
+LOW_RATE_IDS = codec.MOTOR_LOW_SPEED_IDS
+LOW_RATE_MIN_TIMEOUT_S = 0.1  # 0x261-0x266 arrive at ~40 Hz
+ENABLE_RETRY_S = 0.01
+TX_TIMEOUT_S = 0.002
+_RATE_ALPHA = 0.05
+
+HINTS = (
+    "check: is the interface up (`ip -details link show {channel}`, bring it up with "
+    "`sudo ip link set {channel} type can bitrate 1000000 && sudo ip link set {channel} up`)? "
+    "is the bitrate 1 Mbit/s? is the arm powered? is the arm a follower (a leader arm, 0x470 0xFA, "
+    "streams no feedback)?"
+)
+
+
+class PiperConnectionError(ConnectionError):
+    """The arm could not be brought up; the message says what to check."""
+
+
+class PiperArm:
+    """An AgileX Piper on a python-can bus, commanded with absolute joint targets."""
+
+    def __init__(
+        self,
+        interface: str = "socketcan",
+        channel: str = "can0",
+        *,
+        speed_percent: int = 50,
+        gripper_effort_nm: float = 1.0,
+        tap: Callable[[CanFrame], None] | None = None,
+        bitrate: int | None = None,
+        feedback_timeout_s: float = 0.05,
+    ) -> None:
+        codec.encode_motion_ctrl_2(speed_percent)  # validates the speed percent
+        codec.encode_gripper_command(0.0, gripper_effort_nm)  # validates the effort
+        if feedback_timeout_s <= 0:
+            raise ValueError(f"feedback_timeout_s must be positive, got {feedback_timeout_s}")
+        self.interface = interface
+        self.channel = channel
+        self.speed_percent = speed_percent
+        self.gripper_effort_nm = gripper_effort_nm
+        self.tap = tap
+        self.bitrate = bitrate
+        self.feedback_timeout_s = feedback_timeout_s
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+        self._lock = threading.Lock()
+        self._reset_feedback()
+        self.rx_frames = 0
+        self.malformed_frames = 0
+        self.unknown_frames = 0
+        self.tx_errors = 0
+        self._tx_failed = False
+        self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
+
+    def _reset_feedback(self) -> None:
+        self._q = np.zeros(6)
+        self._qd = np.zeros(6)
+        self._pose = np.zeros(6)  # x, y, z, rx, ry, rz
+        self._gripper = codec.GripperFeedback(0.0, 0.0, 0)
+        self._status: codec.ArmStatus | None = None
+        self._motor_status = [0] * 6
+        self._last_seen: dict[int, int] = {}
+        self._period_s: dict[int, float] = {}
+        self._q_stamp_ns = 0
+        self._firmware = bytearray()
+
+    # ------------------------------------------------------------ lifecycle
+
+    def connect(self, timeout: float = 5.0) -> None:
+        """Open the bus, enable all motors and the gripper, and hold where the arm is."""
+        if self._bus is not None:
+            raise RuntimeError("PiperArm already connected")
+        kwargs = {"bitrate": self.bitrate} if self.bitrate is not None else {}
+        where = f"{self.interface}:{self.channel}"
+        try:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise PiperConnectionError(
+                f"cannot open CAN bus {where}: {exc}; " + HINTS.format(channel=self.channel)
+            ) from exc
+        with self._lock:
+            self._reset_feedback()
+        self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.05)
+        try:
+            self._bring_up(timeout, where)
+        except BaseException:
+            self.close()
+            raise
+
+    def _bring_up(self, timeout: float, where: str) -> None:
+        deadline = time.monotonic() + timeout
+        enable_all = codec.encode_motor_enable(codec.ALL_MOTORS, True)
+        while not self._all_motors_enabled():
+            if time.monotonic() > deadline:
+                with self._lock:
+                    heard = bool(self._last_seen)
+                    missing = [j + 1 for j in range(6) if not self._motor_status[j] & 0x40]
+                if not heard:
+                    raise PiperConnectionError(
+                        f"no feedback from the Piper on {where} within {timeout:.1f} s; "
+                        + HINTS.format(channel=self.channel)
+                    )
+                raise PiperConnectionError(
+                    f"the Piper on {where} answers but joints {missing} did not report enabled "
+                    f"within {timeout:.1f} s; check the emergency stop, the arm's power supply "
+                    "and its error state (a quick-stopped arm needs a reset first)"
+                )
+            self._send(codec.MOTOR_ENABLE, enable_all)
+            time.sleep(ENABLE_RETRY_S)
+        with self._lock:
+            stroke = self._gripper.stroke_m
+        effort = self.gripper_effort_nm
+        self._send(codec.GRIPPER_COMMAND, codec.encode_gripper_command(stroke, effort, codec.GRIPPER_DISABLE_CLEAR))
+        self._send(codec.GRIPPER_COMMAND, codec.encode_gripper_command(stroke, effort, codec.GRIPPER_ENABLE))
+        self.hold()
+
+    def _all_motors_enabled(self) -> bool:
+        with self._lock:
+            return all(
+                s & 0x40 and codec.MOTOR_LOW_SPEED_IDS[j] in self._last_seen
+                for j, s in enumerate(self._motor_status)
+            )
+
+    def close(self) -> None:
+        """Stop commanding and release the bus; sends nothing (never disable or reset)."""
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+            self._notifier = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def __enter__(self) -> PiperArm:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ commanding
+
+    def command(self, q: np.ndarray, gripper_m: float) -> None:
+        """One control cycle to joint targets (rad, clipped to the limits) and gripper (m)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (6,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"joint targets must be 6 finite angles in rad, got {q!r}")
+        if not np.isfinite(gripper_m):
+            raise ValueError(f"gripper target must be finite, got {gripper_m!r}")
+        q = np.clip(q, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        gripper = min(max(float(gripper_m), 0.0), GRIPPER_MAX_M)
+        j12, j34, j56 = codec.encode_joints(q)
+        grip = codec.encode_gripper_command(gripper, self.gripper_effort_nm, codec.GRIPPER_ENABLE)
+        for can_id, data in (
+            (codec.MOTION_CTRL_2, self._motion_ctrl),
+            (codec.JOINT_TARGET_IDS[0], j12),
+            (codec.JOINT_TARGET_IDS[1], j34),
+            (codec.JOINT_TARGET_IDS[2], j56),
+            (codec.GRIPPER_COMMAND, grip),
+        ):
+            if not self._send(can_id, data):
+                return
+
+    def hold(self) -> None:
+        """Command the last measured joints and gripper so the arm stays, powered."""
+        with self._lock:
+            if not self._q_stamp_ns:
+                raise RuntimeError("cannot hold: no joint feedback received yet")
+            q, gripper = self._q.copy(), self._gripper.stroke_m
+        self.command(q, gripper)
+
+    def query_firmware(self, timeout: float = 1.0) -> str:
+        """Ask the arm for its firmware version string (0x4AF)."""
+        with self._lock:
+            self._firmware.clear()
+        self._send(codec.FIRMWARE, codec.FIRMWARE_QUERY)
+        deadline = time.monotonic() + timeout
+        text = b""
+        while time.monotonic() < deadline:
+            time.sleep(0.02)
+            with self._lock:
+                if self._firmware and bytes(self._firmware) == text:
+                    break  # nothing new for one poll: the reply is complete
+                text = bytes(self._firmware)
+        if not text:
+            raise TimeoutError(f"no firmware reply (0x4AF) from the Piper on {self.interface}:{self.channel}")
+        return text.replace(b"\x00", b"").decode("ascii", errors="replace").strip()
+
+    def _send(self, can_id: int, data: bytes) -> bool:
+        bus = self._bus
+        if bus is None:
+            raise RuntimeError("PiperArm is not connected")
+        try:
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=TX_TIMEOUT_S)
+        except (can.CanError, OSError) as exc:
+            self.tx_errors += 1
+            self._tx_failed = True
+            return False
+        self._tx_failed = False
+        if self.tap is not None:
+            self.tap(CanFrame(time.time_ns(), can_id, bytes(data), "tx"))
+        return True
+
+    # ------------------------------------------------------------ feedback
+
+    def _on_frame(self, msg: can.Message) -> None:
+        """Notifier callback: never raises, whatever arrives."""
+        stamp_ns = int(msg.timestamp * 1e9)
+        data = bytes(msg.data)
+        can_id = msg.arbitration_id
+        self.rx_frames += 1
+        if self.tap is not None:
+            try:
+                self.tap(CanFrame(stamp_ns, can_id, data, "rx"))
+            except Exception:  # a faulty consumer must not stop feedback
+                pass
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        try:
+            value = codec.decode_frame(can_id, data)
+        except codec.MalformedFrame:
+            self.malformed_frames += 1
+            return
+        if value is None:
+            self.unknown_frames += 1
+            return
+        with self._lock:
+            previous = self._last_seen.get(can_id)
+            self._last_seen[can_id] = stamp_ns
+            if previous is not None and stamp_ns > previous:
+                dt = (stamp_ns - previous) * 1e-9
+                period = self._period_s.get(can_id)
+                self._period_s[can_id] = dt if period is None else period + _RATE_ALPHA * (dt - period)
+            match value:
+                case codec.JointPair(pair=k):
+                    self._q[2 * k] = value.first_rad
+                    self._q[2 * k + 1] = value.second_rad
+                    self._q_stamp_ns = max(self._q_stamp_ns, stamp_ns)
+                case codec.MotorHighSpeed(joint=j):
+                    self._qd[j - 1] = value.speed_rad_s
+                case codec.MotorLowSpeed(joint=j):
+                    self._motor_status[j - 1] = value.status
+                case codec.ArmStatus():
+                    self._status = value
+                case codec.GripperFeedback():
+                    self._gripper = value
+                case codec.PosePair(part=k):
+                    self._pose[2 * k] = value.first
+                    self._pose[2 * k + 1] = value.second
+                case codec.FirmwareChunk():
+                    self._firmware += value.data
+
+    def state(self) -> ArmState | None:
+        """The latest feedback with faults judged now; None before joint feedback arrived."""
+        now_ns = time.time_ns()
+        with self._lock:
+            if not self._q_stamp_ns:
+                return None
+            status = self._status
+            faults = self._faults(now_ns, status)
+            return ArmState(
+                stamp_ns=self._q_stamp_ns,
+                q=frozen_array(self._q),
+                gripper_m=self._gripper.stroke_m,
+                enabled=(*(bool(s & 0x40) for s in self._motor_status), self._gripper.enabled),
+                ctrl_mode=status.ctrl_mode if status else -1,
+                arm_status=status.arm_status if status else -1,
+                motion_status=status.motion_status if status else 0,
+                faults=faults,
+                last_seen_ns=dict(self._last_seen),
+                rates_hz={i: 1.0 / p for i, p in self._period_s.items() if p > 0},
+                joint_velocity=frozen_array(self._qd),
+                flange_pose=frozen_array(pose_from_xyz_rpy(self._pose[:3], self._pose[3:])),
+            )
+
+    def _faults(self, now_ns: int, status: codec.ArmStatus | None) -> tuple[str, ...]:
+        faults: list[str] = []
+        timeout_ns = int(self.feedback_timeout_s * 1e9)
+        newest = max(self._last_seen.values())
+        if now_ns - newest > timeout_ns:
+            faults.append("bus_silent")
+        else:
+            low_timeout_ns = max(timeout_ns, int(LOW_RATE_MIN_TIMEOUT_S * 1e9))
+            for ids, limit in ((HIGH_RATE_IDS, timeout_ns), (LOW_RATE_IDS, low_timeout_ns)):
+                for can_id in ids:
+                    if now_ns - self._last_seen.get(can_id, 0) > limit:
+                        faults.append(f"feedback_stale:0x{can_id:03X}")
+        if self._tx_failed:
+            faults.append("tx_failed")
+        if status is not None:
+            faults += [f"joint_comm_error:J{j + 1}" for j in range(6) if status.comm_error_flags >> j & 1]
+            faults += [f"angle_limit:J{j + 1}" for j in range(6) if status.angle_limit_flags >> j & 1]
+            if status.arm_status:
+                faults.append(f"arm_status:{ARM_STATUS_NAMES.get(status.arm_status, status.arm_status)}")
+        for j, motor_status in enumerate(self._motor_status):
+            faults += [f"motor_{name}:J{j + 1}" for bit, name in MOTOR_STATUS_BITS.items() if motor_status >> bit & 1]
+        if self._gripper.fault_bits:
+            faults.append(f"gripper_fault:0x{self._gripper.fault_bits:02X}")
+        return tuple(faults)
