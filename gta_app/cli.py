@@ -59,3 +59,40 @@ def load_setup(path: Path | None, overrides: dict | None = None):
     except ConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(2) from None
+
+
+@app.command()
+def inspect(
+    file: Path = typer.Argument(..., help="Recording (.mcap), finished or truncated."),
+    gap_ms: float = typer.Option(500.0, "--gap-ms", help="Report every gap between messages of a topic above this."),
+) -> None:
+    """Duration, per-topic counts, rates and gaps, and the episode metadata of a recording."""
+    from gta_app.recording.inspect import inspect_recording, print_report
+    from gta_app.recording.reader import RecordingError
+
+    try:
+        report = inspect_recording(file, gap_threshold_s=gap_ms / 1000.0)
+    except (OSError, RecordingError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    print_report(report)
+
+
+@app.command()
+def recover(
+    source: Path = typer.Argument(..., help="Truncated recording (.mcap) whose writer died."),
+    output: Path = typer.Option(..., "--output", "-o", help="New file to write; never overwritten."),
+) -> None:
+    """Rebuild a valid, indexed recording from every complete chunk of a truncated one."""
+    from gta_app.recording.reader import RecordingError
+    from gta_app.recording.reader import recover as recover_file
+
+    try:
+        report = recover_file(source, output)
+    except (OSError, RecordingError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    cut = report.truncation
+    where = "the source was complete" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
+    typer.echo(f"wrote {output}: {report.messages} messages on {len(report.per_topic)} topics, "
+               f"{report.metadata} metadata, {report.attachments} attachments; {where}")

@@ -326,7 +326,7 @@ def recover(in_path: str | Path, out_path: str | Path) -> RecoveryReport:
 
 
 def _copy(source: io.BufferedReader, size: int, in_path: Path, out: IO[bytes], out_path: Path) -> RecoveryReport:
-    writer = Writer(out, compression=CompressionType.ZSTD)
+    writer = Writer(out, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
     writer.start(library="gta-app recover")
     schema_ids: dict[int, int] = {}
     channel_ids: dict[int, int] = {}

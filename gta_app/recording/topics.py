@@ -14,7 +14,7 @@ import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -67,6 +67,19 @@ ANNOTATIONS = "/policy/reasoning/annotations"
 CHUNK = "/policy/chunk"
 GUIDANCE = "/operator/guidance"
 EVENTS = "/events"
+
+
+BASE_FRAME = "base"
+FLANGE_FRAME = "flange"
+
+
+class CameraLike(Protocol):
+    """What the recorder needs of a camera model (calibration.camera_model.CameraModel)."""
+
+    name: str
+    intrinsics: Intrinsics
+    parent: str  # BASE_FRAME or FLANGE_FRAME
+    T_parent_camera: np.ndarray  # 4x4, metres
 
 
 def image_topic(camera: str) -> str:

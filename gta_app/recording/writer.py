@@ -28,7 +28,7 @@ from mcap.writer import CompressionType, Writer
 
 from gta_app import __version__
 from gta_app.clock import monotonic, wall_ns
-from gta_app.messages import ActionChunk, ArmState, Box, CanFrame, Event, Frame, GuidanceEvent, Intrinsics, JointCommand, ReasoningState
+from gta_app.messages import ActionChunk, ArmState, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 from gta_app.recording import topics
 
 FSYNC_EVENT_KINDS = frozenset({"episode_start", "episode_end", "fault", "success"})
@@ -225,15 +225,20 @@ class Recorder:
     def record_event(self, event: Event) -> bool:
         return self._message(topics.EVENTS, event.stamp_ns, lambda: topics.event_json(event))
 
-    def record_calibration(self, camera: str, intrinsics: Intrinsics, stamp_ns: int) -> bool:
-        """At start and whenever a camera's intrinsics change."""
-        return self._message(
-            topics.calibration_topic(camera), stamp_ns,
-            lambda: topics.calibration_message(camera, intrinsics, stamp_ns).SerializeToString(),
+    def record_calibration(self, camera: topics.CameraLike, stamp_ns: int | None = None) -> bool:
+        """A camera's intrinsics (calibration topic) and extrinsics (/tf, parent -> camera
+        optical frame); at start and whenever either changes."""
+        stamp = wall_ns() if stamp_ns is None else stamp_ns
+        intrinsics_queued = self._message(
+            topics.calibration_topic(camera.name), stamp,
+            lambda: topics.calibration_message(camera.name, camera.intrinsics, stamp).SerializeToString(),
         )
+        pose_queued = self.record_transform(camera.parent, topics.camera_frame_id(camera.name), camera.T_parent_camera, stamp)
+        return intrinsics_queued and pose_queued
 
     def record_transform(self, parent: str, child: str, pose: Any, stamp_ns: int) -> bool:
-        """Pose of `child` in `parent` (4x4, metres): camera extrinsics, the flange pose."""
+        """Pose of `child` in `parent` (4x4, metres): camera extrinsics, the flange pose
+        (`topics.BASE_FRAME` -> `topics.FLANGE_FRAME`)."""
         return self._message(
             topics.TF, stamp_ns, lambda: topics.transform_message(parent, child, pose, stamp_ns).SerializeToString()
         )

@@ -1,0 +1,167 @@
+"""What is in a recording: duration, per-topic counts, rates and gaps, and its metadata.
+
+Works on truncated files too (it reports what is readable and says where the file stops),
+so the first question after a crash, "what did we keep?", has an answer before recovery.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from rich.console import Console, Group
+from rich.table import Table
+from rich.text import Text
+
+from gta_app.recording.reader import Truncation, open_recording
+
+
+@dataclass(frozen=True, slots=True)
+class Gap:
+    topic: str
+    start_ns: int  # log time of the message before the gap
+    length_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class TopicReport:
+    topic: str
+    count: int
+    first_ns: int
+    last_ns: int
+    largest_gap_ns: int
+
+    @property
+    def rate_hz(self) -> float:
+        span = self.last_ns - self.first_ns
+        return (self.count - 1) / (span / 1e9) if self.count > 1 and span > 0 else 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class InspectionReport:
+    path: Path
+    size_bytes: int
+    schema_version: int
+    metadata: dict[str, str]
+    summary_metadata: dict[str, str]
+    topics: tuple[TopicReport, ...]
+    gaps: tuple[Gap, ...]  # every gap above the threshold, longest first
+    gap_threshold_ns: int
+    truncation: Truncation | None
+    empty_topics: tuple[str, ...]
+
+    @property
+    def start_ns(self) -> int | None:
+        return min((t.first_ns for t in self.topics), default=None)
+
+    @property
+    def end_ns(self) -> int | None:
+        return max((t.last_ns for t in self.topics), default=None)
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) / 1e9
+
+    @property
+    def message_count(self) -> int:
+        return sum(t.count for t in self.topics)
+
+
+def inspect_recording(path: str | Path, gap_threshold_s: float = 0.5, max_gaps: int = 20) -> InspectionReport:
+    """Read every message (undecoded) once and summarise it per topic."""
+    threshold_ns = round(gap_threshold_s * 1e9)
+    with open_recording(path) as recording:
+        counts: dict[str, int] = {}
+        first: dict[str, int] = {}
+        last: dict[str, int] = {}
+        largest: dict[str, int] = {}
+        gaps: list[Gap] = []
+        for message in recording.messages(decode=False):
+            topic, stamp = message.topic, message.log_time_ns
+            if topic in last:
+                gap = stamp - last[topic]
+                largest[topic] = max(largest[topic], gap)
+                if gap > threshold_ns:
+                    gaps.append(Gap(topic, last[topic], gap))
+            else:
+                first[topic] = stamp
+                largest[topic] = 0
+            last[topic] = stamp
+            counts[topic] = counts.get(topic, 0) + 1
+        reports = tuple(
+            TopicReport(topic, counts[topic], first[topic], last[topic], largest[topic]) for topic in sorted(counts)
+        )
+        gaps.sort(key=lambda g: g.length_ns, reverse=True)
+        return InspectionReport(
+            path=Path(path),
+            size_bytes=Path(path).stat().st_size,
+            schema_version=recording.schema_version,
+            metadata=recording.metadata,
+            summary_metadata=recording.summary_metadata,
+            topics=reports,
+            gaps=tuple(gaps[:max_gaps]),
+            gap_threshold_ns=threshold_ns,
+            truncation=recording.truncation,
+            empty_topics=tuple(t for t in recording.topics if t not in counts),
+        )
+
+
+def render(report: InspectionReport) -> Group:
+    """The report as rich renderables: a header, the topic table, gaps and metadata."""
+    parts: list = []
+    head = Text()
+    head.append(f"{report.path}", style="bold")
+    head.append(
+        f"  {report.size_bytes / 1e6:.1f} MB, {report.duration_s:.2f} s, {report.message_count} messages, "
+        f"schema v{report.schema_version}\n"
+    )
+    if report.truncation is not None:
+        t = report.truncation
+        head.append(
+            f"TRUNCATED: no footer; readable up to byte {t.offset} of {t.file_size} "
+            f"({t.lost_bytes} bytes unreadable, {t.reason}).\n",
+            style="bold red",
+        )
+        head.append(f"Run `gta-app recover {report.path} -o FIXED.mcap` to rebuild an indexed file.\n", style="red")
+    parts.append(head)
+
+    table = Table(title="Topics")
+    table.add_column("topic", no_wrap=True)
+    for column in ("msgs", "Hz", "max gap ms", "first s", "last s"):
+        table.add_column(column, justify="right")
+    origin = report.start_ns or 0
+    for t in report.topics:
+        table.add_row(
+            t.topic, str(t.count), f"{t.rate_hz:.1f}", f"{t.largest_gap_ns / 1e6:.1f}",
+            f"{(t.first_ns - origin) / 1e9:.3f}", f"{(t.last_ns - origin) / 1e9:.3f}",
+        )
+    for topic in report.empty_topics:
+        table.add_row(topic, "0", "-", "-", "-", "-", style="dim")
+    parts.append(table)
+
+    if report.gaps:
+        gaps = Table(title=f"Gaps over {report.gap_threshold_ns / 1e6:.0f} ms (longest first)")
+        gaps.add_column("topic", no_wrap=True)
+        gaps.add_column("at s", justify="right")
+        gaps.add_column("length ms", justify="right")
+        for gap in report.gaps:
+            gaps.add_row(gap.topic, f"{(gap.start_ns - origin) / 1e9:.3f}", f"{gap.length_ns / 1e6:.1f}")
+        parts.append(gaps)
+    else:
+        parts.append(Text(f"No gaps over {report.gap_threshold_ns / 1e6:.0f} ms."))
+
+    meta = Table(title="Episode metadata")
+    meta.add_column("key")
+    meta.add_column("value", overflow="fold")
+    for key, value in sorted(report.metadata.items()):
+        meta.add_row(key, value)
+    for key, value in sorted(report.summary_metadata.items()):
+        meta.add_row(f"recorder.{key}", value)
+    parts.append(meta)
+    return Group(*parts)
+
+
+def print_report(report: InspectionReport, console: Console | None = None) -> None:
+    (console or Console()).print(render(report))
