@@ -1,0 +1,300 @@
+import time
+
+import numpy as np
+import pytest
+from runtime_fakes import FakeArm, FakeCamera
+
+from gta_app.clock import wall_ns
+from gta_app.messages import ActionChunk, ReasoningState, frozen_array
+from gta_app.runtime.control import ControlLoop
+from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig, piper_limits
+from gta_app.runtime.slots import ReasoningCache
+
+TICK_NS = 5_000_000
+DT = 1 / 30
+HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 0.03])
+WIDE = SafetyLimits(lower=[-10] * 7, upper=[10] * 7, max_step=[10] * 7, max_velocity=[1e4] * 7)
+NO_WATCHDOGS = WatchdogConfig(arm_feedback_s=0, frame_s=0, reasoning_s=0, chunk_s=0)
+
+
+def ramp(source_ns, start=HOME, velocity=(0.3, 0.2, -0.2, 0.1, 0.1, 0.1, 0.01), n=30, epoch=0, version=1):
+    t = np.arange(n)[:, None] * DT
+    actions = np.asarray(start) + t * np.asarray(velocity)
+    return ActionChunk(source_ns, version, epoch, DT, frozen_array(actions))
+
+
+def make_loop(arm, limits=WIDE, watchdogs=NO_WATCHDOGS, events=None, **kwargs):
+    kwargs.setdefault("blend_s", 0.2)
+    kwargs.setdefault("ease_in_s", 0.0)
+    on_event = events.append if events is not None else None
+    return ControlLoop(arm, SafetyFilter(limits, watchdogs), rate_hz=200, on_event=on_event, **kwargs)
+
+
+def run_ticks(loop, start_ns, n):
+    for i in range(n):
+        loop.step(start_ns + i * TICK_NS)
+    return start_ns + n * TICK_NS
+
+
+def expected(chunk, t_ns):
+    x = (t_ns - chunk.source_stamp_ns) / (chunk.dt * 1e9)
+    k = min(int(x), len(chunk.actions) - 2)
+    return chunk.actions[k] + (x - k) * (chunk.actions[k + 1] - chunk.actions[k])
+
+
+def test_executes_the_chunk_by_time_with_linear_interpolation():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    loop = make_loop(arm)
+    t0 = 1_000_000_000_000
+    chunk = ramp(t0 - 50_000_000)  # observed 50 ms ago
+    loop.step(t0)
+    loop.submit(chunk)
+    run_ticks(loop, t0 + TICK_NS, 100)
+    cmds = arm.command_array()
+    assert np.allclose(cmds[0], HOME)
+    for i in range(2, 100):  # after the one-tick start the target is exactly the interpolated chunk
+        assert np.allclose(cmds[i], expected(chunk, t0 + i * TICK_NS), atol=1e-12), i
+    stats = loop.stats()
+    assert stats.chunks_started == 1 and stats.active_chunk.reasoning_version == 1
+
+
+def test_hand_over_blends_without_a_jump_and_ends_on_the_new_chunk():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    loop = make_loop(arm, blend_s=0.2)
+    t0 = 1_000_000_000_000
+    old = ramp(t0, n=60)
+    loop.step(t0)
+    loop.submit(old)
+    t = run_ticks(loop, t0 + TICK_NS, 60)
+    offset = np.array([0.15, -0.1, 0.1, 0.05, -0.05, 0.1, 0.005])
+    new = ramp(t - 40_000_000, start=HOME + offset, velocity=(-0.2, 0.1, 0.1, 0.0, 0.2, 0.0, 0.0), n=60, version=2)
+    loop.submit(new)
+    run_ticks(loop, t, 80)
+    cmds = arm.command_array()
+    steps = np.abs(np.diff(cmds, axis=0))
+    chunk_speed = 0.3 * TICK_NS / 1e9  # fastest axis of either chunk per tick
+    window = [t + i * TICK_NS for i in range(41)]
+    gap = max(np.abs(expected(new, u) - expected(old, u)).max() for u in window)
+    blend_speed = 1.5 * gap / 0.2 * TICK_NS / 1e9  # peak slope of a smoothstep crossfade
+    assert steps.max() <= chunk_speed + blend_speed + 1e-9
+    hand_over = 61
+    assert np.abs(cmds[hand_over] - cmds[hand_over - 1]).max() <= chunk_speed + 1e-9  # no jump at the switch
+    end = t + 79 * TICK_NS
+    assert np.allclose(cmds[-1], expected(new, end), atol=1e-12)
+    assert loop.stats().active_chunk.reasoning_version == 2 and not loop.stats().blending
+
+
+def test_chunks_of_an_older_epoch_or_entirely_past_are_not_started():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    epoch = [2]
+    loop = make_loop(arm, epoch=lambda: epoch[0])
+    t0 = 1_000_000_000_000
+    loop.step(t0)
+    loop.submit(ramp(t0, epoch=1))
+    run_ticks(loop, t0 + TICK_NS, 10)
+    assert loop.stats().chunks_skipped_epoch == 1 and loop.stats().chunks_started == 0
+    loop.submit(ramp(t0 - 2_000_000_000, epoch=2))  # its last action was due 1 s ago
+    run_ticks(loop, t0 + 11 * TICK_NS, 10)
+    assert loop.stats().chunks_skipped_past == 1 and loop.stats().chunks_started == 0
+    assert np.allclose(arm.command_array(), HOME)  # held all along
+    epoch[0] = 3
+    loop.submit(ramp(t0 + 21 * TICK_NS, epoch=3))
+    loop.step(t0 + 22 * TICK_NS)
+    epoch[0] = 2  # an epoch source that lags cannot let an older chunk back in
+    loop.submit(ramp(t0 + 22 * TICK_NS, epoch=2))
+    loop.step(t0 + 23 * TICK_NS)
+    assert loop.stats().chunks_started == 1 and loop.stats().chunks_skipped_epoch == 2
+
+
+def test_holds_when_starved_and_when_the_chunk_is_exhausted():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    loop = make_loop(arm)
+    t0 = 1_000_000_000_000
+    t = run_ticks(loop, t0, 20)
+    assert np.allclose(arm.command_array(), HOME) and len(arm.commands) == 20
+    chunk = ramp(t, n=10)  # lasts 0.3 s
+    loop.submit(chunk)
+    run_ticks(loop, t, 200)
+    cmds = arm.command_array()
+    assert np.allclose(cmds[-120:], chunk.actions[-1], atol=1e-12)  # holds the final target, still sending
+    assert loop.stats().active_chunk is None and len(arm.commands) == 220
+
+
+def test_start_eases_in_from_the_measured_pose():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    loop = make_loop(arm, ease_in_s=1.0)
+    t0 = 1_000_000_000_000
+    away = HOME + np.array([0.4, 0.3, -0.3, 0.2, 0.2, 0.2, 0.02])
+    loop.step(t0)
+    loop.submit(ramp(t0, start=away, velocity=np.zeros(7), n=100))
+    run_ticks(loop, t0 + TICK_NS, 300)
+    cmds = arm.command_array()
+    assert np.allclose(cmds[0], HOME) and np.allclose(cmds[1], HOME)
+    steps = np.abs(np.diff(cmds, axis=0))
+    assert steps.max() <= 1.5 * 0.4 / 1.0 * TICK_NS / 1e9 + 1e-9
+    assert np.allclose(cmds[202:], away)  # arrived after ease_in_s
+
+
+def test_velocity_limit_is_applied_to_every_command():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    limits = piper_limits([0.5] * 6, 0.05)
+    loop = make_loop(arm, limits=limits, blend_s=0.0)
+    t0 = 1_000_000_000_000
+    loop.step(t0)
+    loop.submit(ramp(t0, velocity=(3, -3, 3, 3, 3, 3, 0.5), n=30))
+    run_ticks(loop, t0 + TICK_NS, 100)
+    steps = np.abs(np.diff(arm.command_array(), axis=0))
+    assert steps[:, :6].max() <= 0.5 * 0.005 + 1e-12 and steps[:, 6].max() <= 0.05 * 0.005 + 1e-12
+    assert loop.stats().clamped_ticks > 50
+
+
+def test_non_finite_chunk_is_rejected_with_an_event_and_the_arm_holds():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    events = []
+    loop = make_loop(arm, events=events)
+    t0 = 1_000_000_000_000
+    actions = np.array(ramp(t0).actions)
+    actions[5, 2] = np.nan
+    loop.step(t0)
+    loop.submit(ActionChunk(t0, 4, 0, DT, frozen_array(actions)))
+    run_ticks(loop, t0 + TICK_NS, 10)
+    assert np.allclose(arm.command_array(), HOME)
+    assert [(e.kind, e.message) for e in events] == [("fault", "chunk from reasoning v4 rejected: non-finite actions")]
+
+
+class Cell:
+    """A loop with every watchdog armed and fresh sources, stepped at synthetic times."""
+
+    def __init__(self):
+        self.t0 = 1_000_000_000_000
+        self.arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+        self.arm.stamp_ns = self.t0
+        self.camera = FakeCamera("primary")
+        self.cache = ReasoningCache()
+        self.events = []
+        self.config = WatchdogConfig()
+        self.loop = make_loop(self.arm, watchdogs=self.config, events=self.events, cameras=[self.camera],
+                              reasoning=self.cache, ease_in_s=0.5)
+        self.t = self.t0
+        self.version = 0
+
+    def refresh(self, arm=True, frame=True, reasoning=True, chunk=True):
+        if arm:
+            self.arm.stamp_ns = self.t
+        if frame:
+            self.camera.push(self.t)
+        if reasoning:
+            self.version += 1
+            self.cache.publish(ReasoningState(self.version, 0, self.t, "", "", None, None))
+        if chunk:
+            self.loop.submit(ramp(self.t, n=60, velocity=np.full(7, 0.01), version=self.version))
+
+    def tick(self, **fresh):
+        self.refresh(**fresh)
+        self.loop.step(self.t)
+        self.t += TICK_NS
+
+
+@pytest.mark.parametrize(
+    ("source", "limit_s", "kind", "message"),
+    [
+        ("arm", 0.05, "watchdog", "arm feedback watchdog: arm feedback is {age} old (limit 50.0 ms)"),
+        ("frame", 0.2, "watchdog", "frame watchdog: camera primary frame is {age} old (limit 200.0 ms)"),
+        ("reasoning", 2.0, "watchdog", "reasoning watchdog: newest reasoning is {age} old (limit 2000.0 ms)"),
+        ("chunk", 1.0, "watchdog", "chunk watchdog: newest action chunk is {age} old (limit 1000.0 ms)"),
+    ],
+)
+def test_each_watchdog_trips_within_its_period_plus_a_tick_and_clears_only_with_go(source, limit_s, kind, message):
+    cell = Cell()
+    for _ in range(20):
+        cell.tick()
+    last_fresh = cell.t - TICK_NS
+    tripped_at = None
+    while tripped_at is None and cell.t < last_fresh + 3e9:
+        cell.tick(**{source: False})
+        if cell.events:
+            tripped_at = cell.t - TICK_NS
+    assert tripped_at is not None
+    assert tripped_at - last_fresh <= limit_s * 1e9 + TICK_NS
+    age = f"{(tripped_at - last_fresh) / 1e6:.1f} ms"
+    assert [(e.kind, e.message) for e in cell.events] == [(kind, message.format(age=age))]
+    held = arm_last(cell)
+    for _ in range(5):
+        cell.tick(**{source: False})
+    assert np.allclose(cell.arm.command_array()[-5:], held)
+    assert cell.loop.stats().holding
+    assert cell.loop.resume() is False and "resume refused" in cell.events[-1].message
+    for _ in range(5):
+        cell.tick()  # cause gone, but the trip stays latched until go
+    assert np.allclose(cell.arm.command_array()[-5:], held)
+    assert cell.loop.resume() is True
+    for _ in range(5):
+        cell.tick()
+    assert cell.events[-1].kind == "resume" and not cell.loop.stats().holding
+    assert not np.allclose(cell.arm.command_array()[-1], held)  # moving again
+
+
+def arm_last(cell):
+    return cell.arm.command_array()[-1]
+
+
+def test_arm_fault_trips_names_the_fault_and_blocks_resume_until_cleared():
+    cell = Cell()
+    for _ in range(10):
+        cell.tick()
+    cell.arm.faults = ("arm status 7: collision",)
+    cell.tick()
+    assert [(e.kind, e.message) for e in cell.events] == [("fault", "arm fault: arm status 7: collision")]
+    assert cell.loop.resume() is False
+    cell.arm.faults = ()
+    cell.tick()
+    assert cell.loop.resume() is True
+
+
+def test_operator_hold_and_resume_ease_in_from_the_measured_pose():
+    cell = Cell()
+    for _ in range(40):
+        cell.tick()
+    cell.loop.hold("operator typed stop")
+    for _ in range(10):
+        cell.tick()
+    held = arm_last(cell)
+    assert np.allclose(cell.arm.command_array()[-9:], held)
+    sagged = held[:6] - 0.01
+    cell.arm.q = sagged  # the arm moved under the hold
+    assert cell.loop.resume() is True
+    cell.tick()
+    assert np.allclose(arm_last(cell)[:6], sagged)  # first command after go is the measured pose
+    assert [e.kind for e in cell.events] == ["hold", "resume"]
+    assert cell.events[0].message == "holding: operator typed stop"
+
+
+def test_thread_runs_at_rate_survives_a_failing_send_and_stop_leaves_the_arm_holding():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    events = []
+    loop = make_loop(arm, events=events)
+    failing = [True]
+    original = arm.command
+
+    def flaky(q, g):
+        original(q, g)
+        if failing[0]:
+            failing[0] = False
+            raise OSError("Transmit buffer full")
+
+    arm.command = flaky
+    loop.start()
+    loop.submit(ramp(wall_ns(), n=30))
+    time.sleep(0.5)
+    loop.stop()
+    n = len(arm.commands)
+    stats = loop.stats()
+    assert 60 <= n <= 110 and stats.ticks == n - 1
+    assert events[0].message == "control tick failed: OSError: Transmit buffer full"
+    assert stats.period_error_us["p50"] <= stats.period_error_us["p99"] <= max(stats.period_error_us["max"], 10)
+    time.sleep(0.05)
+    assert len(arm.commands) == n  # thread ended
+    loop.start()
+    with pytest.raises(RuntimeError, match="control loop already started"):
+        loop.start()
+    loop.stop()
