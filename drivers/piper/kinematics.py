@@ -151,17 +151,36 @@ def inverse_kinematics(
     if target_pose.shape != (4, 4):
         raise ValueError(f"target pose must be 4x4, got shape {target_pose.shape}")
     q = np.clip(np.asarray(q_seed, dtype=float).reshape(6), JOINT_LOWER_RAD, JOINT_UPPER_RAD)
-    rot_scale = 0.1  # m per rad
-    lam2 = damping * damping
-    for _ in range(max_iters):
+    rot_scale = 0.1  # m per rad: weighs rotation like a 10 cm lever
+    lam = damping
+
+    def weighted_error(q: np.ndarray) -> tuple[np.ndarray, float, float]:
         pose = flange_pose(q, variant)
         err_p = target_pose[:3, 3] - pose[:3, 3]
         err_r = _rotation_error(target_pose[:3, :3], pose[:3, :3])
-        if np.linalg.norm(err_p) <= tol_m and np.linalg.norm(err_r) <= tol_rad:
+        return np.concatenate([err_p, err_r * rot_scale]), float(np.linalg.norm(err_p)), float(np.linalg.norm(err_r))
+
+    err, dist_m, angle_rad = weighted_error(q)
+    for _ in range(max_iters):
+        if dist_m <= tol_m and angle_rad <= tol_rad:
             return q
         jac = jacobian(q, variant)
         jac[3:] *= rot_scale
-        err = np.concatenate([err_p, err_r * rot_scale])
-        step = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), err)
-        q = np.clip(q + step, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        step = _dls_step(jac, err, lam)
+        # Joints pressed against a limit leave the problem, so the others can still move.
+        blocked = ((q <= JOINT_LOWER_RAD) & (step < 0)) | ((q >= JOINT_UPPER_RAD) & (step > 0))
+        if blocked.any():
+            jac[:, blocked] = 0.0
+            step = _dls_step(jac, err, lam)
+        q_new = np.clip(q + step, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
+        err_new, dist_new, angle_new = weighted_error(q_new)
+        if np.linalg.norm(err_new) < np.linalg.norm(err):  # Levenberg-Marquardt damping schedule
+            q, err, dist_m, angle_rad = q_new, err_new, dist_new, angle_new
+            lam = max(lam * 0.5, 1e-4)
+        else:
+            lam = min(lam * 4.0, 10.0)
     return None
+
+
+def _dls_step(jac: np.ndarray, err: np.ndarray, lam: float) -> np.ndarray:
+    return jac.T @ np.linalg.solve(jac @ jac.T + lam * lam * np.eye(6), err)
