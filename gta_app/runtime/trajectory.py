@@ -10,11 +10,9 @@ no arrays.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
-from gta_app.messages import ActionChunk, frozen_array
+from gta_app.messages import ActionChunk
 
 NEVER_NS = 2**63 - 1
 
@@ -120,70 +118,11 @@ class Blend(Trajectory):
         return self
 
 
-def rot6d_to_matrix(rot6d: np.ndarray) -> np.ndarray:
-    """Rotation from the first two columns of R laid out [R00, R01, R10, R11, R20, R21]."""
-    r = np.asarray(rot6d, dtype=np.float64).reshape(3, 2)
-    a, b = r[:, 0], r[:, 1]
-    x = a / np.linalg.norm(a)
-    b = b - x * float(x @ b)
-    y = b / np.linalg.norm(b)
-    return np.column_stack([x, y, np.cross(x, y)])
-
-
-IkSolver = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]
-
-
-def ee6d_chunk_to_joints(chunk: ActionChunk, q_seed: np.ndarray, ik: IkSolver) -> tuple[ActionChunk | None, str | None]:
-    """Turn an ee6d chunk (N x 10: xyz m, rot6d, gripper m) into a joint chunk (N x 7).
-
-    Each pose is solved by `ik(pose_4x4, seed)` seeded from the previous solution (the first
-    from the measured joints), so consecutive targets stay on one IK branch. The chunk is cut
-    at the first unreachable pose; the loop then holds at the last reachable target when the
-    cut chunk runs out. Returns (chunk or None when nothing is reachable, reason or None).
-    """
-    actions = np.asarray(chunk.actions, dtype=np.float64)
-    if actions.ndim != 2 or actions.shape[1] != 10:
-        raise ValueError(f"ee6d chunk actions must be N x 10 (xyz, rot6d, gripper), got shape {actions.shape}")
-    joints = np.empty((len(actions), 7))
-    seed = np.asarray(q_seed, dtype=np.float64)
-    reason = None
-    solved = 0
-    for k, action in enumerate(actions):
-        if not np.all(np.isfinite(action)):
-            reason = f"ee6d action {k} is not finite"
-            break
-        pose = np.eye(4)
-        pose[:3, :3] = rot6d_to_matrix(action[3:9])
-        pose[:3, 3] = action[:3]
-        q = ik(pose, seed)
-        if q is None:
-            xyz = ", ".join(f"{v:.3f}" for v in action[:3])
-            reason = f"ee6d pose {k} of {len(actions)} (xyz {xyz} m) is unreachable; holding at the last reachable target"
-            break
-        joints[k, :6] = q
-        joints[k, 6] = action[9]
-        seed = joints[k, :6]
-        solved += 1
-    if solved == 0:
-        return None, reason
-    converted = ActionChunk(
-        source_stamp_ns=chunk.source_stamp_ns,
-        reasoning_version=chunk.reasoning_version,
-        epoch=chunk.epoch,
-        dt=chunk.dt,
-        actions=frozen_array(joints[:solved]),
-        timings=chunk.timings,
-    )
-    return converted, reason
-
-
 __all__ = [
     "NEVER_NS",
     "Blend",
     "ChunkTrajectory",
     "HoldTrajectory",
     "Trajectory",
-    "ee6d_chunk_to_joints",
-    "rot6d_to_matrix",
     "smoothstep",
 ]

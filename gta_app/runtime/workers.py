@@ -1,0 +1,295 @@
+"""The two model threads: the reasoner (slow, primary camera) and the actor (fast, wrist camera).
+
+Neither touches a driver's write path: the reasoner publishes ReasoningStates into the cache,
+the actor turns the newest one of the current epoch into action chunks and submits them to
+the control loop. A model exception ends that worker with a fault event and nothing else;
+the control loop's reasoning and chunk watchdogs then hold the arm.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from drivers.base import Arm, Camera
+from gta_app.clock import wall_ns
+from gta_app.messages import ActionChunk, ArmState, Event, Frame, Guidance, ReasoningState, frozen_array
+from gta_app.policy.action_space import ee6d_to_poses
+from gta_app.runtime.control import ControlLoop
+from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+
+WAIT_S = 0.1  # how long a worker waits for input before re-checking its stop event
+RATE_SMOOTHING = 0.2  # weight of the newest cycle in the moving averages
+
+IkSolver = Callable[[np.ndarray, np.ndarray], "np.ndarray | None"]
+
+
+def ee6d_chunk_to_joints(
+    chunk: ActionChunk, q_seed: np.ndarray, ik: IkSolver, gripper_open_m: float
+) -> tuple[ActionChunk | None, str | None]:
+    """Turn an ee6d chunk (N x 10: xyz m, rot6d, P(gripper closed)) into a joint chunk (N x 7).
+
+    Each pose is solved by `ik(pose_4x4, seed)` seeded from the previous solution (the first
+    from the measured joints), so consecutive targets stay on one IK branch. The gripper is
+    closed (0 m) where the head says closed with probability above 0.5, else `gripper_open_m`.
+    The chunk is cut at the first unreachable pose, so the loop holds at the last reachable
+    target once the cut chunk runs out. Returns (chunk, or None when nothing is reachable;
+    the reason it was cut, or None).
+    """
+    actions = np.asarray(chunk.actions, dtype=np.float64)
+    if actions.ndim != 2 or actions.shape[1] != 10:
+        raise ValueError(f"ee6d chunk actions must be N x 10 (xyz, rot6d, gripper), got shape {actions.shape}")
+    joints = np.empty((len(actions), 7))
+    seed = np.asarray(q_seed, dtype=np.float64)
+    reason = None
+    solved = 0
+    finite = np.isfinite(actions).all(axis=1)
+    poses, closed = ee6d_to_poses(np.where(finite[:, None], actions, 0.0))
+    for k in range(len(actions)):
+        if not finite[k]:
+            reason = f"ee6d action {k} of {len(actions)} is not finite; holding at the last reachable target"
+            break
+        q = ik(poses[k], seed)
+        if q is None:
+            xyz = ", ".join(f"{v:.3f}" for v in actions[k, :3])
+            reason = f"ee6d pose {k} of {len(actions)} (xyz {xyz} m) is unreachable; holding at the last reachable target"
+            break
+        joints[k, :6] = q
+        joints[k, 6] = 0.0 if closed[k] > 0.5 else gripper_open_m
+        seed = joints[k, :6]
+        solved += 1
+    if solved == 0:
+        return None, reason
+    converted = ActionChunk(
+        source_stamp_ns=chunk.source_stamp_ns,
+        reasoning_version=chunk.reasoning_version,
+        epoch=chunk.epoch,
+        dt=chunk.dt,
+        actions=frozen_array(joints[:solved]),
+        timings=chunk.timings,
+    )
+    return converted, reason
+
+
+class Reasons(Protocol):
+    def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState: ...
+
+
+class Acts(Protocol):
+    def act(self, wrist_frame: Frame, arm_state: ArmState, reasoning: ReasoningState, *, steps: int) -> ActionChunk: ...
+
+
+class InjectedFault(RuntimeError):
+    """Raised inside a worker's loop by `crash_at_s` to exercise the real failure path."""
+
+
+@dataclass(frozen=True)
+class WorkerStats:
+    name: str
+    alive: bool
+    cycles: int
+    rate_hz: float  # moving average of completed cycles per second
+    latency_ms: float  # moving average of the model call
+    last_latency_ms: float
+    error: str | None
+
+
+class Worker:
+    """A stoppable thread that repeats `_cycle`, timing it, and turns a crash into an event."""
+
+    name = "worker"
+
+    def __init__(
+        self,
+        *,
+        on_event: Callable[[Event], None] | None,
+        num_threads: int | None,
+        crash_at_s: float | None,
+        stop_event: threading.Event | None,
+    ) -> None:
+        self._on_event = on_event
+        self._num_threads = num_threads
+        self._crash_at_s = crash_at_s
+        self._stop = stop_event or threading.Event()
+        self._thread: threading.Thread | None = None
+        self._cycles = 0
+        self._rate_hz = 0.0
+        self._latency_ms = 0.0
+        self._last_latency_ms = 0.0
+        self._last_done: float | None = None
+        self.error: str | None = None
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError(f"{self.name} already started")
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Ask the loop to end and wait for the model call in flight to return."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def stats(self) -> WorkerStats:
+        return WorkerStats(
+            self.name, self.alive, self._cycles, self._rate_hz, self._latency_ms, self._last_latency_ms, self.error
+        )
+
+    def _run(self) -> None:
+        if self._num_threads is not None:
+            import torch
+
+            torch.set_num_threads(self._num_threads)
+        started = time.monotonic()
+        try:
+            while not self._stop.is_set():
+                if self._crash_at_s is not None and time.monotonic() - started >= self._crash_at_s:
+                    raise InjectedFault(f"injected {self.name} crash at {self._crash_at_s:g} s")
+                self._cycle()
+        except Exception as error:
+            self.error = f"{type(error).__name__}: {error}"
+            self._emit("fault", f"{self.name} stopped: {self.error}")
+
+    def _timed(self, call: Callable[[], Any]) -> Any:
+        begin = time.perf_counter()
+        result = call()
+        done = time.perf_counter()
+        self._last_latency_ms = (done - begin) * 1e3
+        a = RATE_SMOOTHING if self._cycles else 1.0
+        self._latency_ms += a * (self._last_latency_ms - self._latency_ms)
+        if self._last_done is not None:
+            b = RATE_SMOOTHING if self._rate_hz else 1.0
+            self._rate_hz += b * (1.0 / max(done - self._last_done, 1e-9) - self._rate_hz)
+        self._last_done = done
+        self._cycles += 1
+        return result
+
+    def _emit(self, kind: str, message: str) -> None:
+        if self._on_event is not None:
+            self._on_event(Event(stamp_ns=wall_ns(), kind=kind, message=message))
+
+    def _cycle(self) -> None:
+        raise NotImplementedError
+
+
+class ReasonerWorker(Worker):
+    """Newest primary frame + current task/guidance/epoch -> policy.reason -> cache."""
+
+    name = "reasoner"
+
+    def __init__(
+        self,
+        policy: Reasons,
+        camera: Camera,
+        directives: DirectiveHolder,
+        cache: ReasoningCache,
+        *,
+        on_reasoning: Callable[[ReasoningState], None] | None = None,
+        on_event: Callable[[Event], None] | None = None,
+        num_threads: int | None = None,
+        crash_at_s: float | None = None,
+        stop_event: threading.Event | None = None,
+    ) -> None:
+        super().__init__(on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event)
+        self._policy = policy
+        self._camera = camera
+        self._directives = directives
+        self._cache = cache
+        self._on_reasoning = on_reasoning
+        self._seq = 0
+
+    def _cycle(self) -> None:
+        frame = self._camera.wait_newer(self._seq, WAIT_S)
+        if frame is None:
+            return
+        self._seq = frame.seq
+        directive = self._directives.current()
+        version = self._cache.next_version()
+        state = self._timed(
+            lambda: self._policy.reason(
+                frame, directive.task, directive.guidance, version=version, epoch=directive.epoch
+            )
+        )
+        self._cache.publish(state)
+        if self._on_reasoning is not None:
+            self._on_reasoning(state)
+
+
+class ActorWorker(Worker):
+    """Newest wrist frame + arm state + reasoning of the current epoch -> policy.act -> control loop.
+
+    With `ik` set the policy emits ee6d chunks (N x 10), converted here to joint targets
+    seeded from the measured joints (IK is too slow for the control tick); the control
+    loop's safety filter then treats them like any joint chunk.
+    """
+
+    name = "actor"
+
+    def __init__(
+        self,
+        policy: Acts,
+        wrist_camera: Camera,
+        arm: Arm,
+        cache: ReasoningCache,
+        control_loop: ControlLoop,
+        *,
+        epoch: Callable[[], int] | None = None,
+        steps: int = 10,
+        ik: IkSolver | None = None,
+        gripper_open_m: float = 0.07,
+        on_chunk: Callable[[ActionChunk], None] | None = None,
+        on_event: Callable[[Event], None] | None = None,
+        num_threads: int | None = None,
+        crash_at_s: float | None = None,
+        stop_event: threading.Event | None = None,
+    ) -> None:
+        super().__init__(on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event)
+        self._policy = policy
+        self._camera = wrist_camera
+        self._arm = arm
+        self._cache = cache
+        self._control = control_loop
+        self._epoch = epoch
+        self._steps = steps
+        self._ik = ik
+        self._gripper_open_m = gripper_open_m
+        self._on_chunk = on_chunk
+        self._seq = 0
+        self._unreachable: str | None = None
+
+    def _cycle(self) -> None:
+        epoch = self._epoch() if self._epoch is not None else 0
+        reasoning = self._cache.wait_epoch(epoch, WAIT_S)
+        if reasoning is None:
+            return
+        frame = self._camera.wait_newer(self._seq, WAIT_S)
+        arm_state = self._arm.state()
+        if frame is None or arm_state is None:
+            return
+        self._seq = frame.seq
+        chunk = self._timed(lambda: self._policy.act(frame, arm_state, reasoning, steps=self._steps))
+        if self._ik is not None:
+            chunk = self._to_joints(chunk, arm_state)
+            if chunk is None:
+                return
+        self._control.submit(chunk)
+        if self._on_chunk is not None:
+            self._on_chunk(chunk)
+
+    def _to_joints(self, chunk: ActionChunk, arm_state: ArmState) -> ActionChunk | None:
+        assert self._ik is not None
+        converted, reason = ee6d_chunk_to_joints(chunk, arm_state.q, self._ik, self._gripper_open_m)
+        if reason is not None and self._unreachable is None:
+            self._emit("hold", f"actor: {reason}")
+        self._unreachable = reason
+        return converted

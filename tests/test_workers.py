@@ -1,0 +1,206 @@
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+from runtime_fakes import FakeArm, FakeCamera
+
+from drivers.piper.kinematics import flange_pose, inverse_kinematics
+from gta_app.clock import wall_ns
+from gta_app.messages import ActionChunk, Guidance, Point, ReasoningState, frozen_array
+from gta_app.policy.action_space import rot6d_from_matrix
+from gta_app.runtime.control import ControlLoop
+from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
+from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+from gta_app.runtime.workers import ActorWorker, ReasonerWorker, ee6d_chunk_to_joints
+
+
+class FakePolicy:
+    """Answers reason/act like the real Policy, optionally failing on a given call."""
+
+    def __init__(self, fail_reason_at=None, fail_act_at=None):
+        self.reason_calls = []
+        self.act_calls = []
+        self.fail_reason_at = fail_reason_at
+        self.fail_act_at = fail_act_at
+        self.threads_seen = []
+
+    def reason(self, frame, task, guidance, *, version, epoch):
+        self.reason_calls.append((frame.seq, task, guidance, version, epoch))
+        self.threads_seen.append(torch.get_num_threads())
+        if self.fail_reason_at is not None and len(self.reason_calls) >= self.fail_reason_at:
+            raise RuntimeError("CUDA error: an illegal memory access was encountered")
+        time.sleep(0.01)
+        return ReasoningState(version, epoch, frame.stamp_ns, task, "", None, None)
+
+    def act(self, wrist_frame, arm_state, reasoning, *, steps):
+        self.act_calls.append((wrist_frame.seq, reasoning.version, reasoning.epoch, steps))
+        if self.fail_act_at is not None and len(self.act_calls) >= self.fail_act_at:
+            raise ValueError("head produced 6 actions, expected 100")
+        start = np.append(arm_state.q, arm_state.gripper_m)
+        actions = start + np.arange(30)[:, None] * 0.001
+        return ActionChunk(wrist_frame.stamp_ns, reasoning.version, reasoning.epoch, 1 / 30, frozen_array(actions))
+
+
+class Submissions:
+    def __init__(self):
+        self.chunks = []
+
+    def submit(self, chunk):
+        self.chunks.append(chunk)
+
+
+def feed(camera, stop, period=0.01):
+    def run():
+        while not stop.is_set():
+            camera.push()
+            time.sleep(period)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return thread
+
+
+def wait_until(predicate, timeout=3.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_reasoner_publishes_versions_with_the_current_epoch_and_respects_its_thread_budget():
+    camera, cache = FakeCamera("primary"), ReasoningCache()
+    holder = DirectiveHolder("pick up the cube")
+    policy = FakePolicy()
+    published = []
+    stop = threading.Event()
+    feeder = feed(camera, stop)
+    worker = ReasonerWorker(policy, camera, holder, cache, on_reasoning=published.append, num_threads=1)
+    worker.start()
+    assert wait_until(lambda: len(published) >= 3)
+    guided = Guidance(point=Point(12, 34))
+    holder.update(guidance=guided)
+    assert wait_until(lambda: published[-1].epoch == 1)
+    worker.stop()
+    stop.set()
+    feeder.join()
+    versions = [s.version for s in published]
+    assert versions == sorted(set(versions)) and cache.latest().version == versions[-1]
+    assert any(call[2] == guided and call[4] == 1 for call in policy.reason_calls)
+    assert set(policy.threads_seen) == {1}
+    stats = worker.stats()
+    assert stats.cycles == len(published) and stats.rate_hz > 0 and stats.latency_ms >= 10 and not stats.alive
+
+
+def test_actor_only_acts_on_reasoning_of_the_current_epoch():
+    wrist, cache, arm = FakeCamera("wrist"), ReasoningCache(), FakeArm()
+    holder = DirectiveHolder("pick up the cube")
+    holder.update(task="stack the cubes")  # epoch 1
+    cache.publish(ReasoningState(1, 0, wall_ns(), "old", "", None, None))
+    policy, loop = FakePolicy(), Submissions()
+    stop = threading.Event()
+    feeder = feed(wrist, stop)
+    worker = ActorWorker(policy, wrist, arm, cache, loop, epoch=lambda: holder.epoch, steps=7)
+    worker.start()
+    time.sleep(0.2)
+    assert loop.chunks == []
+    cache.publish(ReasoningState(2, 1, wall_ns(), "new", "", None, None))
+    assert wait_until(lambda: len(loop.chunks) >= 3)
+    worker.stop()
+    stop.set()
+    feeder.join()
+    assert {(c.reasoning_version, c.epoch) for c in loop.chunks} == {(2, 1)}
+    assert all(call[3] == 7 for call in policy.act_calls)
+    seqs = [call[0] for call in policy.act_calls]
+    assert seqs == sorted(set(seqs))  # never twice on the same wrist frame
+
+
+@pytest.mark.parametrize("which", ["reasoner", "actor"])
+def test_a_model_crash_becomes_a_fault_event_and_the_worker_stops(which):
+    camera, wrist, cache, arm = FakeCamera("primary"), FakeCamera("wrist"), ReasoningCache(), FakeArm()
+    holder = DirectiveHolder("pick")
+    events = []
+    stop = threading.Event()
+    feeders = [feed(camera, stop), feed(wrist, stop)]
+    policy = FakePolicy(fail_reason_at=3 if which == "reasoner" else None, fail_act_at=2 if which == "actor" else None)
+    reasoner = ReasonerWorker(policy, camera, holder, cache, on_event=events.append)
+    actor = ActorWorker(policy, wrist, arm, cache, Submissions(), on_event=events.append)
+    reasoner.start()
+    actor.start()
+    crashed = reasoner if which == "reasoner" else actor
+    assert wait_until(lambda: not crashed.alive)
+    expected = {
+        "reasoner": "reasoner stopped: RuntimeError: CUDA error: an illegal memory access was encountered",
+        "actor": "actor stopped: ValueError: head produced 6 actions, expected 100",
+    }[which]
+    assert [(e.kind, e.message) for e in events] == [("fault", expected)]
+    survivor = actor if which == "reasoner" else reasoner
+    assert survivor.alive
+    for worker in (reasoner, actor):
+        worker.stop()
+    stop.set()
+    for f in feeders:
+        f.join()
+    assert crashed.stats().error == expected.split("stopped: ")[1]
+
+
+def test_injected_reasoner_crash_makes_the_control_loop_hold_on_stale_reasoning():
+    camera, wrist, cache = FakeCamera("primary"), FakeCamera("wrist"), ReasoningCache()
+    arm = FakeArm()
+    arm.follow = True
+    holder = DirectiveHolder("pick")
+    events = []
+    safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), WatchdogConfig(reasoning_s=0.3, frame_s=0, chunk_s=0))
+    loop = ControlLoop(arm, safety, blend_s=0.05, ease_in_s=0.05, reasoning=cache, on_event=events.append)
+    stop = threading.Event()
+    feeders = [feed(camera, stop), feed(wrist, stop)]
+    policy = FakePolicy()
+    reasoner = ReasonerWorker(policy, camera, holder, cache, on_event=events.append, crash_at_s=0.2)
+    actor = ActorWorker(policy, wrist, arm, cache, loop, on_event=events.append)
+    loop.start()
+    reasoner.start()
+    actor.start()
+    assert wait_until(lambda: any(e.kind == "watchdog" for e in events))
+    held_at = len(arm.commands)
+    time.sleep(0.1)
+    for worker in (reasoner, actor):
+        worker.stop()
+    loop.stop()
+    stop.set()
+    for f in feeders:
+        f.join()
+    kinds = [(e.kind, e.message.split(":")[0]) for e in events]
+    assert kinds[:2] == [("fault", "reasoner stopped"), ("watchdog", "reasoning watchdog")]
+    assert events[0].message == "reasoner stopped: InjectedFault: injected reasoner crash at 0.2 s"
+    tail = arm.command_array()[held_at:]
+    assert len(tail) > 5 and np.allclose(tail, tail[0])  # holding, still commanding
+    assert loop.stats().chunks_started > 0
+
+
+def ee6d_actions(joint_path, closed):
+    rows = []
+    for q, c in zip(joint_path, closed, strict=True):
+        pose = flange_pose(q)
+        rows.append(np.concatenate([pose[:3, 3], rot6d_from_matrix(pose[:3, :3]), [c]]))
+    return np.array(rows)
+
+
+def test_ee6d_chunk_becomes_joint_targets_and_is_cut_at_an_unreachable_pose():
+    q0 = np.array([0.1, 1.2, -1.1, 0.1, 0.3, 0.2])
+    path = [q0 + k * np.array([0.01, 0.005, -0.005, 0.0, 0.01, 0.0]) for k in range(8)]
+    actions = ee6d_actions(path, [0.1, 0.2, 0.9, 0.9, 0.1, 0.1, 0.1, 0.1])
+    actions[5, :3] = [2.0, 0.0, 0.5]  # two metres out: beyond the arm's reach
+    chunk = ActionChunk(123, 4, 2, 1 / 30, frozen_array(actions))
+    joints, reason = ee6d_chunk_to_joints(chunk, q0, inverse_kinematics, gripper_open_m=0.07)
+    assert reason == "ee6d pose 5 of 8 (xyz 2.000, 0.000, 0.500 m) is unreachable; holding at the last reachable target"
+    assert joints.actions.shape == (5, 7)
+    assert (joints.source_stamp_ns, joints.reasoning_version, joints.epoch) == (123, 4, 2)
+    for k in range(5):
+        assert np.allclose(flange_pose(joints.actions[k, :6])[:3, 3], flange_pose(path[k])[:3, 3], atol=2e-4)
+    assert joints.actions[:, 6].tolist() == [0.07, 0.07, 0.0, 0.0, 0.07]
+    nothing, why = ee6d_chunk_to_joints(ActionChunk(1, 1, 0, 1 / 30, frozen_array(actions[5:])), q0,
+                                        inverse_kinematics, 0.07)
+    assert nothing is None and why.startswith("ee6d pose 0 of 3")
