@@ -1,0 +1,232 @@
+"""The recorder writes every topic exactly, drops instead of blocking, and never loses a failure."""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import math
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from gta_app.messages import ActionChunk, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
+from gta_app.policy.cot import CoT
+from gta_app.recording import topics
+from gta_app.recording.reader import open_recording
+from gta_app.recording.writer import Recorder, RecorderError, default_recording_path
+from recording_samples import INTRINSICS, SampleCamera, arm_state, textured_image
+
+T0 = 1_765_000_000_123_456_789
+
+
+def rotation_z(angle: float) -> np.ndarray:
+    pose = np.eye(4)
+    pose[:2, :2] = [[math.cos(angle), -math.sin(angle)], [math.sin(angle), math.cos(angle)]]
+    return pose
+
+
+def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
+    path = tmp_path / "episode.mcap"
+    image = textured_image(480, 640)
+    cot = CoT(task="put the cup on the plate", subtasks=("reach cup", "grasp"), current="reach cup",
+              objects=(("cup", (100, 200, 300, 400)),), pick=("cup", (100, 200, 300, 400)), place=(500, 500, 600, 650),
+              affordance=(210, 305), gripper_path=((10, 20), (30, 40)))
+    reasoning = ReasoningState(version=4, epoch=2, source_stamp_ns=T0 + 5, instruction="put the cup on the plate",
+                               cot_text="<raw cot>", cot=cot, features=object(), timings={"generate": 812.5})
+    chunk_actions = np.arange(70, dtype=np.float64).reshape(10, 7) / 100.0
+    chunk = ActionChunk(source_stamp_ns=T0 + 6, reasoning_version=4, epoch=2, dt=1 / 30, actions=chunk_actions,
+                        timings={"head": 41.0})
+    guidance = GuidanceEvent(stamp_ns=T0 + 7, line="pick 10 20 30 40", parsed={"pick": [10, 20, 30, 40]},
+                             applied=True, error=None, instruction="pick the cup")
+    wrist_pose = rotation_z(0.3)
+    wrist_pose[:3, 3] = (0.01, -0.02, 0.05)
+    camera = SampleCamera("wrist", INTRINSICS, topics.FLANGE_FRAME, wrist_pose)
+    q = np.array([0.1, 1.2, -0.8, 0.05, -0.4, 1.5])
+
+    with Recorder(path, {"task": "put the cup on the plate", "seed": 7, "config": {"rate_hz": 200}}) as recorder:
+        recorder.record_frame(Frame("primary", T0, 42, image, INTRINSICS))
+        recorder.record_calibration(camera, T0 + 1)
+        recorder.record_transform(topics.BASE_FRAME, topics.FLANGE_FRAME, rotation_z(-1.0), T0 + 2)
+        recorder.record_state(arm_state(T0 + 3, q, 0.035))
+        recorder.record_command(JointCommand(T0 + 4, q + 0.01, 0.04))
+        recorder.record_can(CanFrame(T0 + 8, 0x2A5, bytes.fromhex("0011223344556677"), "rx"))
+        recorder.record_can(CanFrame(T0 + 9, 0x155, bytes.fromhex("ff00"), "tx"))
+        recorder.record_reasoning(reasoning, T0 + 10)
+        recorder.record_annotations(T0, boxes=[(Box(1.5, 2.5, 30.0, 40.0, "cup"), topics.COLORS["cot"])],
+                                    points=[((210.0, 305.0), topics.COLORS["affordance"], "grasp")],
+                                    paths=[([(10.0, 20.0), (30.0, 40.0), (50.0, 45.0)], topics.COLORS["path"])])
+        recorder.record_chunk(chunk, T0 + 11)
+        recorder.record_guidance(guidance)
+        recorder.record_event(Event(T0 + 12, "episode_end", "operator stop"))
+
+    with open_recording(path) as recording:
+        assert not recording.truncated
+        assert recording.metadata["task"] == "put the cup on the plate"
+        assert json.loads(recording.metadata["seed"]) == 7
+        assert json.loads(recording.metadata["config"]) == {"rate_hz": 200}
+        assert recording.schema_version == topics.SCHEMA_VERSION
+        by_topic = {m.topic: m for m in recording.messages()}
+        assert len(by_topic) == 12
+
+        image_msg = by_topic[topics.image_topic("primary")]
+        assert (image_msg.log_time_ns, image_msg.sequence) == (T0, 42)
+        assert topics.timestamp_ns(image_msg.data.timestamp) == T0 and image_msg.data.format == "jpeg"
+        (frame,) = recording.frames("primary")
+        assert frame.stamp_ns == T0 and frame.seq == 42 and frame.rgb.shape == (480, 640, 3)
+        # RGB survives the BGR encoder: a channel swap would cost ~60 grey levels on average.
+        assert np.abs(frame.rgb.astype(int) - image.astype(int)).mean() < 4.0
+
+        calibration = by_topic[topics.calibration_topic("wrist")].data
+        assert topics.intrinsics_from_calibration(calibration) == INTRINSICS
+        assert calibration.frame_id == "wrist_camera"
+
+        transforms = [m for m in recording.messages(topics.TF)]
+        assert [(m.data.parent_frame_id, m.data.child_frame_id) for m in transforms] == [
+            ("flange", "wrist_camera"), ("base", "flange")]
+        np.testing.assert_allclose(topics.pose_from_transform(transforms[0].data), wrist_pose, atol=1e-12)
+        np.testing.assert_allclose(topics.pose_from_transform(transforms[1].data), rotation_z(-1.0), atol=1e-12)
+
+        state_msg = by_topic[topics.ROBOT_STATE]
+        assert [j.name for j in state_msg.data.joints] == list(("joint1", "joint2", "joint3", "joint4", "joint5",
+                                                                 "joint6", "gripper"))
+        (state,) = recording.states()
+        assert state.stamp_ns == T0 + 3 and np.array_equal(state.q, q) and state.gripper_m == 0.035
+        (command,) = recording.commands()
+        assert command.stamp_ns == T0 + 4 and np.array_equal(command.q, q + 0.01) and command.gripper_m == 0.04
+
+        rx, tx = by_topic[topics.CAN_RX], by_topic[topics.CAN_TX]
+        assert rx.log_time_ns == T0 + 8 and rx.data == {"id": 0x2A5, "data": "0011223344556677", "dlc": 8}
+        assert topics.can_from_json(json.dumps(tx.data).encode(), tx.log_time_ns, "tx") == CanFrame(
+            T0 + 9, 0x155, b"\xff\x00", "tx")
+
+        r = by_topic[topics.REASONING]
+        assert r.log_time_ns == T0 + 10
+        assert set(r.data) == {"version", "epoch", "source_stamp_ns", "instruction", "cot_text", "cot", "timings"}
+        assert r.data["instruction"] == "put the cup on the plate" and r.data["source_stamp_ns"] == T0 + 5
+        assert r.data["cot"]["objects"] == [["cup", [100, 200, 300, 400]]]
+        assert r.data["cot"]["affordance"] == [210, 305] and r.data["timings"] == {"generate": 812.5}
+
+        annotations = by_topic[topics.ANNOTATIONS].data
+        box, point, path_shape = annotations.points
+        assert [(p.x, p.y) for p in box.points] == [(1.5, 2.5), (30.0, 2.5), (30.0, 40.0), (1.5, 40.0)]
+        assert box.type == box.LINE_LOOP and point.type == point.POINTS and path_shape.type == path_shape.LINE_STRIP
+        assert [(p.x, p.y) for p in path_shape.points] == [(10.0, 20.0), (30.0, 40.0), (50.0, 45.0)]
+        assert [t.text for t in annotations.texts] == ["cup", "grasp"]
+        assert (box.outline_color.r, box.outline_color.g) == pytest.approx(topics.COLORS["cot"][:2])
+
+        c = by_topic[topics.CHUNK]
+        decoded = topics.chunk_from_json(json.dumps(c.data).encode())
+        assert np.array_equal(decoded.actions, chunk_actions) and decoded.dt == 1 / 30 and decoded.epoch == 2
+
+        g = by_topic[topics.GUIDANCE]
+        assert g.log_time_ns == T0 + 7 and g.data == {"line": "pick 10 20 30 40", "parsed": {"pick": [10, 20, 30, 40]},
+                                                     "applied": True, "error": None, "instruction": "pick the cup"}
+        e = by_topic[topics.EVENTS]
+        assert (e.log_time_ns, e.data) == (T0 + 12, {"kind": "episode_end", "message": "operator stop"})
+        assert json.loads(recording.summary_metadata["dropped"]) == {}
+
+
+def test_json_channels_carry_their_json_schema(tmp_path):
+    path = tmp_path / "schemas.mcap"
+    Recorder(path, {"task": "t"}).close()
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    by_topic = {c.topic: (c, summary.schemas[c.schema_id]) for c in summary.channels.values()}
+    channel, schema = by_topic[topics.CAN_RX]
+    assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+    assert json.loads(schema.data)["required"] == ["id", "data", "dlc"]
+    channel, schema = by_topic[topics.image_topic("wrist")]
+    assert channel.message_encoding == "protobuf" and schema.name == "foxglove.CompressedImage"
+
+
+def test_full_queue_drops_and_counts_without_blocking_and_logs_the_drops(tmp_path, monkeypatch):
+    real = topics.can_json
+
+    def slow_can_json(frame):
+        time.sleep(0.002)  # a writer far slower than its producer
+        return real(frame)
+
+    monkeypatch.setattr(topics, "can_json", slow_can_json)
+    path = tmp_path / "drops.mcap"
+    recorder = Recorder(path, {"task": "drops"}, queue_size=20, flush_interval_s=0.1)
+    accepted = 0
+    slowest = 0.0
+    deadline = time.monotonic() + 0.6
+    sent = 0
+    while time.monotonic() < deadline:
+        start = time.perf_counter()
+        accepted += recorder.record_can(CanFrame(T0 + sent, 0x251, b"\x01", "rx"))
+        slowest = max(slowest, time.perf_counter() - start)
+        sent += 1
+    time.sleep(0.25)  # let the writer report the drops of the last interval
+    recorder.close()
+    stats = recorder.stats()
+    assert sent > 1000 and stats.dropped[topics.CAN_RX] == sent - accepted > 0
+    assert stats.written[topics.CAN_RX] == accepted
+    assert slowest < 0.05  # a producer never waits for the writer's 2 ms per message
+
+    with open_recording(path) as recording:
+        assert sum(1 for _ in recording.messages(topics.CAN_RX)) == accepted
+        drops = [m.data for m in recording.messages(topics.EVENTS) if m.data["kind"] == "drop"]
+    reported = sum(int(d["message"].split("/can/rx ")[1]) for d in drops)
+    assert reported == sent - accepted
+    assert 1 <= len(drops) <= 9  # rate-limited to one per flush interval, not one per drop
+
+
+def test_never_overwrites_and_default_path_takes_a_free_name(tmp_path):
+    now = dt.datetime(2026, 12, 13, 9, 5, 7)
+    first = default_recording_path(tmp_path, "Pick the RED cube!", now)
+    assert first == tmp_path / "20261213-090507_pick-the-red-cube.mcap"
+    first.write_bytes(b"precious")
+    second = default_recording_path(tmp_path, "Pick the RED cube!", now)
+    assert second.name == "20261213-090507_pick-the-red-cube_2.mcap"
+    with pytest.raises(FileExistsError, match="never overwritten"):
+        Recorder(first, {"task": "x"})
+    assert first.read_bytes() == b"precious"
+
+
+def test_reserved_metadata_keys_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="schema_version"):
+        Recorder(tmp_path / "x.mcap", {"schema_version": 9})
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_close_is_idempotent_and_late_records_are_counted_as_dropped(tmp_path):
+    recorder = Recorder(tmp_path / "c.mcap", {"task": "t"})
+    recorder.close()
+    recorder.close()
+    assert recorder.record_event(Event(T0, "hold", "late")) is False
+    assert recorder.stats().dropped == {topics.EVENTS: 1}
+
+
+def test_write_failure_is_surfaced_through_error_and_close(tmp_path):
+    # A real write error: the file-size limit stands in for a full disk (EFBIG like ENOSPC).
+    script = textwrap.dedent(
+        f"""
+        import resource, signal, sys, time
+        from gta_app.messages import Frame
+        from gta_app.recording.writer import Recorder, RecorderError
+        sys.path.insert(0, {str(__import__("pathlib").Path(__file__).parent)!r})
+        from recording_samples import textured_image
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))
+        rec = Recorder({str(tmp_path / "full.mcap")!r}, {{"task": "t"}}, flush_interval_s=0.05)
+        for i in range(40):
+            rec.record_frame(Frame("primary", {T0} + i, i + 1, textured_image(480, 640, i / 7)))
+            time.sleep(0.02)
+        assert not rec.healthy and isinstance(rec.error, OSError), rec.error
+        assert rec.record_frame(Frame("primary", 1, 99, textured_image(48, 64))) is False
+        try:
+            rec.close()
+        except RecorderError as exc:
+            print("CLOSE-RAISED", exc)
+        """
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert "CLOSE-RAISED" in result.stdout and "full.mcap" in result.stdout and "File too large" in result.stdout
