@@ -140,7 +140,11 @@ def _image_size(image_size: tuple[int, int]) -> tuple[int, int]:
 
 
 def _phrase(text: str | None) -> str | None:
-    return (text or "").strip() or None
+    """A stripped phrase; surrounding quotes are the operator's, not the instruction's."""
+    phrase = (text or "").strip()
+    if len(phrase) >= 2 and phrase[0] == phrase[-1] and phrase[0] in "'\"":
+        phrase = phrase[1:-1].strip()
+    return phrase or None
 
 
 def _point(values: list[float], phrase: str | None, image_size: tuple[int, int]) -> Point:

@@ -40,6 +40,7 @@ KNOWN = "p, b, place, t, clear, task, stop, go, quit, help"
         ("p 320,240 red cup", SetPoint(Point(320, 240, phrase="red cup"))),
         ("P 0.5, 479.5   the  handle ", SetPoint(Point(0.5, 479.5, phrase="the  handle"))),
         ("b 200 150 300 250 red cup", SetPick(Box(200, 150, 300, 250, phrase="red cup"))),
+        ('b 200 150 300 250 "red cup"', SetPick(Box(200, 150, 300, 250, phrase="red cup"))),
         ("b 300,250, 200,150", SetPick(Box(200, 150, 300, 250))),
         ("b 300 150 200 250", SetPick(Box(200, 150, 300, 250))),
         ("place 0 0 640 480 the bowl", SetPlace(Box(0, 0, 640, 480, phrase="the bowl"))),
