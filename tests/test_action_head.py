@@ -128,7 +128,7 @@ def test_from_config_rejects_mismatched_feature_widths_and_applies_reference_def
         HeadConfig.from_config(OFFICIAL_PIPER_JOINT, vlm_dim=2048, vision_dim=1024)
     defaults = HeadConfig.from_config({}, vlm_dim=2048)
     assert (defaults.use_soft_prompt, defaults.num_actions, defaults.dim_action) == (True, 30, 20)
-    assert official_config().dim_proprio == 14
+    assert (official_config().dim_proprio, official_config().aux_views) == (14, 1)
 
 
 def randomised(config: HeadConfig, seed: int = 0, dtype=torch.float64) -> SoftPromptedTransformer:

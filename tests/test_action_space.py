@@ -197,3 +197,14 @@ def test_ee6d_proprio_zeroes_the_gripper_and_the_second_arm():
     assert proprio[9] == 0 and np.all(proprio[10:] == 0)
     with pytest.raises(ValueError, match="10 finite values"):
         space.normalize_proprio(state[:7])
+
+
+def test_actions_are_due_one_interval_after_the_observation():
+    joint = joint_space()
+    offsets = joint.action_offsets_s(100)
+    assert offsets.shape == (100,)
+    assert offsets[0] == pytest.approx(0.0333) and offsets[-1] == pytest.approx(3.33)
+    np.testing.assert_allclose(np.diff(offsets), 0.0333)
+    assert EE6DSpace().action_offsets_s(30)[0] == pytest.approx(1 / 30)
+    with pytest.raises(ValueError, match="num_actions"):
+        joint.action_offsets_s(0)

@@ -122,6 +122,11 @@ class HeadConfig:
             )
 
     @property
+    def aux_views(self) -> int:
+        """Views after the primary one; their vision tokens are the head's aux (wrist) tokens."""
+        return self.num_views - 1
+
+    @property
     def num_soft_prompts(self) -> int:
         return self.len_soft_prompts if self.use_soft_prompt else 0
 

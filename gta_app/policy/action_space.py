@@ -62,10 +62,22 @@ class ActionSpace(ABC):
     dim_action: int
     zeroed_channels: tuple[int, ...] = ()
     """Channels the reference's `preprocess` zeroes in the noisy action at every step."""
+    chunk_seconds: float
+    """Span of a training chunk in the Piper handler (`qdur`), whatever `num_actions` is."""
 
     @property
     def dim_proprio(self) -> int:
         return self.dim_action
+
+    def action_offsets_s(self, num_actions: int) -> np.ndarray:
+        """Seconds after the observation at which each action of a chunk is due.
+
+        The handler samples `num_actions + 1` points evenly over `chunk_seconds`; the
+        first is the proprio, so action 0 lies one interval after the observation.
+        """
+        if num_actions < 1:
+            raise ValueError(f"num_actions must be >= 1, got {num_actions}")
+        return np.arange(1, num_actions + 1) * (self.chunk_seconds / num_actions)
 
     @abstractmethod
     def normalize_proprio(self, state: np.ndarray) -> np.ndarray:
@@ -89,6 +101,7 @@ class JointSpace(ActionSpace):
 
     name = "joint"
     dim_action = ACTION_DIMS["joint"]
+    chunk_seconds = 3.33
     gripper_channel = 6
 
     def __init__(self, q01: Sequence[float], q99: Sequence[float], joint_indices: Sequence[int]):
@@ -159,6 +172,7 @@ class EE6DSpace(ActionSpace):
 
     name = "ee6d"
     dim_action = ACTION_DIMS["ee6d"]
+    chunk_seconds = 1.0
     zeroed_channels = (9, 19)
     arm_dim = 10
 

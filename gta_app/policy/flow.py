@@ -40,6 +40,15 @@ def draw_noise(
     return noise.to(device=device, dtype=dtype)
 
 
+def zero_mask(zeroed_channels: Sequence[int], dim_action: int, device: torch.device) -> torch.Tensor | None:
+    """A [dim_action] bool mask of the channels to zero, built before any graph capture."""
+    if not zeroed_channels:
+        return None
+    mask = torch.zeros(dim_action, dtype=torch.bool)
+    mask[list(zeroed_channels)] = True
+    return mask.to(device)
+
+
 def denoise_loop(
     head: SoftPromptedTransformer,
     context: torch.Tensor,
@@ -47,24 +56,24 @@ def denoise_loop(
     noise: torch.Tensor,
     *,
     steps: int = DEFAULT_STEPS,
-    zeroed_channels: Sequence[int] = (),
+    mask: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The `steps` head calls of one sample; returns the last clean estimate.
 
-    t is built in the head's dtype as the reference does, and `zeroed_channels`
-    are set to zero in every x_t (the ee6d space's `preprocess`).
+    t is built in the head's dtype as the reference does. Channels set in `mask`
+    (from `zero_mask`) are zero in every x_t (the ee6d space's `preprocess`). Nothing
+    here copies between host and device, so the loop can be captured as a CUDA graph.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     batch = noise.shape[0]
-    channels = list(zeroed_channels)
     estimate = torch.zeros_like(noise)
     for i in range(steps, 0, -1):
         t = torch.full((batch,), i / steps, device=noise.device, dtype=noise.dtype)
         x_t = noise * t.view(-1, 1, 1) + estimate * (1 - t).view(-1, 1, 1)
-        if channels:
-            x_t[..., channels] = 0.0
+        if mask is not None:
+            x_t = x_t.masked_fill(mask, 0.0)
         estimate = head.denoise(x_t, proprio, t, context, domain_id)
     return estimate
 
@@ -101,5 +110,5 @@ def sample_actions(
 
     context = head.encode_context(cast(vlm_features), cast(wrist_features), cast(main_features), domain_id)
     noise = draw_noise(head, proprio.shape[0], generator=generator, device=device, dtype=dtype)
-    return denoise_loop(head, context, cast(proprio), noise, steps=steps,
-                        zeroed_channels=zeroed_channels, domain_id=domain_id)
+    mask = zero_mask(zeroed_channels, head.config.dim_action, device)
+    return denoise_loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id)
