@@ -1,0 +1,167 @@
+"""The policy as the runtime sees it: `reason` on the primary view, `act` on the wrist view.
+
+The two calls run on their own worker threads and devices. `reason` is the slow path
+(prompt with the operator's guidance -> CoT -> features); `act` is the fast path that
+combines the latest reasoning with a fresh wrist frame and the arm state into a chunk of
+absolute targets. Model output never raises: a malformed CoT is parsed as far as it goes
+and its problems are listed in `ReasoningState.cot.problems`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from drivers.piper.kinematics import flange_pose
+from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
+from gta_app.policy.action_space import rot6d_from_matrix
+from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint
+from gta_app.policy.cot import parse_cot
+from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
+from gta_app.policy.prompt import build_instruction, build_prompt
+from gta_app.policy.reasoner import Reasoner
+from gta_app.policy.tiny import cached_tiny_checkpoint
+from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
+
+CONTROL_DT = 1.0 / 30.0  # the Piper data's rate: action k is one 30 Hz step after k - 1
+
+
+class Policy:
+    """A loaded GTA-VLA checkpoint with its reasoner and actor."""
+
+    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0) -> None:
+        self.loaded = loaded
+        self.head = loaded.head
+        self.action_space = loaded.action_space
+        config = loaded.config
+        layers = config.get("vlm_multi_layer_indices", [-1]) if config.get("vlm_use_multi_layer", False) \
+            else [config.get("vlm_hidden_layer", -1)]
+        self.reasoner = Reasoner(
+            loaded.vlm, loaded.tokenizer, loaded.image_preprocessor,
+            use_cot=loaded.use_cot, cot_max_length=loaded.cot_max_length, layers=layers,
+        )
+        self.wrist_encoder = VisionEncoder(loaded.wrist_visual)
+        self.actor_device = next(self.head.parameters()).device
+        blank = np.zeros((MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0], 3), np.uint8)
+        self.image_tokens = loaded.image_preprocessor.num_tokens(loaded.image_preprocessor(blank))
+        self.feature_budget = self.head.vlm_token_budget(aux_tokens=self.image_tokens)
+        self.generator = torch.Generator(device="cpu").manual_seed(seed)
+        self._actor_lock = threading.Lock()
+        self._features: tuple[int, int, torch.Tensor] | None = None  # (version, epoch, on actor device)
+
+    @classmethod
+    def load(
+        cls,
+        checkpoint_dir: str | Path,
+        base_model_dir: str | Path,
+        *,
+        reasoner_device: str = "cpu",
+        actor_device: str = "cpu",
+        dtype: torch.dtype | None = None,
+        seed: int = 0,
+    ) -> Policy:
+        """Load strictly from local files; raises `CheckpointError` saying what is wrong."""
+        loaded = load_checkpoint(checkpoint_dir, base_model_dir, reasoner_device=reasoner_device,
+                                 actor_device=actor_device, dtype=dtype)
+        return cls(loaded, seed=seed)
+
+    @classmethod
+    def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
+             cache_root: str | Path | None = None) -> Policy:
+        """The tiny random checkpoint (written once to the user cache), for sims and tests."""
+        checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
+        return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device,
+                        actor_device=actor_device, seed=seed)
+
+    @property
+    def action_mode(self) -> str:
+        """`joint` (chunks are [N, 7] rad/m) or `ee6d` (chunks are [N, 10] poses, IK is the runtime's)."""
+        return self.action_space.name
+
+    @property
+    def num_actions(self) -> int:
+        return self.head.config.num_actions
+
+    @property
+    def checkpoint_id(self) -> str:
+        return self.loaded.checkpoint_id
+
+    @property
+    def dt(self) -> float:
+        return CONTROL_DT
+
+    def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
+        """Think about one primary frame. Bad task or guidance input raises ValueError."""
+        height, width = frame.rgb.shape[:2]
+        instruction = build_instruction(task, guidance, (width, height))
+        prompt = build_prompt(instruction, self.image_tokens)
+        thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget)
+        cot = parse_cot(thought.text) if self.reasoner.use_cot else parse_cot("")
+        if self.reasoner.use_cot and not thought.finished:
+            cot = dataclasses.replace(cot, problems=cot.problems + (
+                f"stopped at cot_max_length ({self.reasoner.cot_max_length} tokens) without <|cot_end|>",))
+        return ReasoningState(
+            version=version,
+            epoch=epoch,
+            source_stamp_ns=frame.stamp_ns,
+            instruction=instruction,
+            cot_text=thought.text,
+            cot=cot,
+            features=thought.features,
+            timings=thought.timings,
+        )
+
+    def act(self, wrist_frame: Frame, arm_state: ArmState, reasoning: ReasoningState, *,
+            steps: int = DEFAULT_STEPS) -> ActionChunk:
+        """One chunk from the wrist view, the arm state and the latest reasoning."""
+        start = time.perf_counter()
+        proprio = torch.from_numpy(self.action_space.normalize_proprio(self._state(arm_state)))
+        with self._actor_lock:
+            patches = self.loaded.image_preprocessor(wrist_frame.rgb)
+            preprocessed = time.perf_counter()
+            wrist = self.wrist_encoder(patches)
+            features = self._actor_features(reasoning)
+            self._sync()
+            encoded = time.perf_counter()
+            raw = sample_actions(
+                self.head, features[None], wrist[None], proprio[None].to(self.actor_device),
+                steps=steps, generator=self.generator, zeroed_channels=self.action_space.zeroed_channels,
+            )
+            actions = self.action_space.postprocess(raw[0])
+        done = time.perf_counter()
+        return ActionChunk(
+            source_stamp_ns=wrist_frame.stamp_ns,
+            reasoning_version=reasoning.version,
+            epoch=reasoning.epoch,
+            dt=CONTROL_DT,
+            actions=frozen_array(actions),
+            timings={
+                "preprocess": (preprocessed - start) * 1000.0,
+                "vision": (encoded - preprocessed) * 1000.0,
+                "head": (done - encoded) * 1000.0,
+                "total": (done - start) * 1000.0,
+            },
+        )
+
+    def _state(self, arm_state: ArmState) -> np.ndarray:
+        """The arm state in the action space's layout (joint: q + gripper; ee6d: flange pose)."""
+        if self.action_mode == "joint":
+            return np.append(np.asarray(arm_state.q, np.float64), arm_state.gripper_m)
+        pose = arm_state.flange_pose if arm_state.flange_pose is not None else flange_pose(arm_state.q)
+        return np.concatenate([pose[:3, 3], rot6d_from_matrix(pose[:3, :3]), [0.0]])
+
+    def _actor_features(self, reasoning: ReasoningState) -> torch.Tensor:
+        """The reasoning features on the actor's device, copied once per reasoning state."""
+        key = (reasoning.version, reasoning.epoch)
+        if self._features is None or self._features[:2] != key:
+            self._features = (*key, reasoning.features.to(self.actor_device, non_blocking=True))
+        return self._features[2]
+
+    def _sync(self) -> None:
+        if self.actor_device.type == "cuda":
+            torch.cuda.synchronize(self.actor_device)

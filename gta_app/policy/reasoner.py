@@ -1,0 +1,223 @@
+"""The slow path: Qwen3-VL reads the primary view and the instruction, thinks, and leaves features.
+
+As in the reference (`models/modeling_xvla.py`, `_generate_actions_with_cot`): the prompt
+is `<|im_start|>user\\n<|vision_start|>` + image tokens + `<|vision_end|>{instruction}<|im_end|>`,
+decoding starts by feeding `<|cot_start|>` and is greedy until `<|cot_end|>` or
+`cot_max_length` tokens, and the head's features are the mean of the selected decoder
+layers (the last four) over every token fed to the model: prompt, image, CoT. The last
+sampled token is never fed, so it has no features, exactly as in the reference.
+
+Unlike the reference, which re-runs the whole sequence for every token, this keeps a KV
+cache: one prefill, then one single-token pass per token, each contributing its hidden
+states. M-RoPE positions come from the model's own `get_rope_index` for the prompt; a
+token fed later sits at `cache length + rope delta` on all three axes.
+
+`forward_tokens` is one cached pass over any number of new tokens and returns logits and
+features for each of them, so a verification pass over several draft tokens followed by
+`rollback` (a cache crop) fits the same loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from transformers import DynamicCache, PreTrainedTokenizerBase, Qwen3VLForConditionalGeneration
+
+from gta_app.policy.vision import ImagePreprocessor, Patches
+
+COT_START = "<|cot_start|>"
+COT_END = "<|cot_end|>"
+DEFAULT_LAYERS = (-4, -3, -2, -1)
+
+
+@dataclass(frozen=True, slots=True)
+class Prompt:
+    """Token ids of one prompt (ending in `<|cot_start|>` when decoding) and its image."""
+
+    input_ids: torch.Tensor  # [1, L] on the model device
+    patches: Patches
+
+
+@dataclass(slots=True)
+class Step:
+    """What one cached pass produced for the tokens it was fed."""
+
+    logits: torch.Tensor  # [n, vocab]
+    features: torch.Tensor  # [n, hidden]: mean of the selected layers
+
+
+@dataclass(slots=True)
+class Decoding:
+    """The state of one decode: its cache, rope offset and everything collected so far."""
+
+    cache: DynamicCache
+    rope_delta: int
+    token_ids: list[int]  # generated ids, starting with <|cot_start|>
+    features: list[torch.Tensor] = field(default_factory=list)  # per pass, [n, hidden]
+
+
+@dataclass(frozen=True, slots=True)
+class Thought:
+    """The reasoner's answer for one frame."""
+
+    token_ids: tuple[int, ...]
+    text: str
+    features: torch.Tensor  # [tokens, hidden], on the reasoner device
+    finished: bool  # <|cot_end|> was produced
+    timings: dict[str, float]  # milliseconds, plus `tokens`
+
+
+class Reasoner:
+    """Greedy, KV-cached CoT decoding on a Qwen3-VL model."""
+
+    def __init__(
+        self,
+        vlm: Qwen3VLForConditionalGeneration,
+        tokenizer: PreTrainedTokenizerBase,
+        preprocessor: ImagePreprocessor,
+        *,
+        use_cot: bool = True,
+        cot_max_length: int = 768,
+        layers: Sequence[int] = DEFAULT_LAYERS,
+    ) -> None:
+        if cot_max_length < 2:
+            raise ValueError(f"cot_max_length must be at least 2, got {cot_max_length}")
+        self.vlm = vlm
+        self.tokenizer = tokenizer
+        self.preprocessor = preprocessor
+        self.use_cot = use_cot
+        self.cot_max_length = cot_max_length
+        self.layers = list(layers)
+        self.device = vlm.device
+        self.image_token_id = vlm.config.image_token_id
+        if use_cot:
+            self.cot_start_id, self.cot_end_id = (tokenizer.convert_tokens_to_ids(t) for t in (COT_START, COT_END))
+
+    # ------------------------------------------------------------------ building blocks
+
+    def encode(self, rgb: np.ndarray, prompt_text: str) -> Prompt:
+        """Tokenise `prompt_text` (already holding the image pads) and preprocess the image."""
+        patches = self.preprocessor(rgb)
+        ids = self.tokenizer(prompt_text, add_special_tokens=False)["input_ids"]
+        expected = self.preprocessor.num_tokens(patches)
+        found = ids.count(self.image_token_id)
+        if found != expected:
+            raise ValueError(f"prompt holds {found} image tokens but the image needs {expected}")
+        if self.use_cot:
+            ids.append(self.cot_start_id)
+        return Prompt(torch.tensor([ids], device=self.device), patches)
+
+    def _forward(self, input_ids: torch.Tensor, position_ids: torch.Tensor, cache: DynamicCache,
+                 **extra: object) -> Step:
+        out = self.vlm(
+            input_ids=input_ids,
+            position_ids=position_ids,
+            cache=cache,
+            use_cache=True,
+            output_hidden_states=self.layers,
+            logits_to_keep=input_ids.shape[1],
+            **extra,
+        )
+        states = [out.hidden_states[i] for i in self.layers]
+        features = torch.stack(states, dim=0).mean(dim=0)[0]
+        return Step(logits=out.logits[0], features=features)
+
+    @torch.inference_mode()
+    def prefill(self, prompt: Prompt) -> tuple[Decoding, Step]:
+        """Encode the image and run the whole prompt through the model once."""
+        pixel_values = prompt.patches.pixel_values.to(self.device, self.vlm.dtype)
+        grid = prompt.patches.grid_thw.to(self.device)
+        image = self.vlm.model.get_image_features(pixel_values, grid, return_dict=True)
+        token_types = (prompt.input_ids == self.image_token_id).to(torch.int32)
+        positions, delta = self.vlm.model.get_rope_index(prompt.input_ids, token_types, image_grid_thw=grid)
+        cache = DynamicCache(config=self.vlm.config.text_config)
+        step = self._forward(prompt.input_ids, positions, cache, mm_encoder_outputs={"image": image})
+        start = [self.cot_start_id] if self.use_cot else []
+        decoding = Decoding(cache=cache, rope_delta=int(delta[0, 0]), token_ids=start, features=[step.features])
+        return decoding, step
+
+    @torch.inference_mode()
+    def forward_tokens(self, token_ids: torch.Tensor, decoding: Decoding) -> Step:
+        """Feed `token_ids` [1, n] after what the cache holds; logits and features for each."""
+        past = decoding.cache.get_seq_length()
+        n = token_ids.shape[1]
+        text_positions = torch.arange(past, past + n, device=self.device) + decoding.rope_delta
+        positions = text_positions.view(1, 1, n).expand(3, 1, n)
+        return self._forward(token_ids, positions, decoding.cache)
+
+    @staticmethod
+    def rollback(decoding: Decoding, tokens: int) -> None:
+        """Forget the last `tokens` fed tokens (rejected drafts) from the cache."""
+        if tokens:
+            decoding.cache.crop(-tokens)
+
+    # ------------------------------------------------------------------ the whole thought
+
+    @torch.inference_mode()
+    def think(
+        self,
+        rgb: np.ndarray,
+        prompt_text: str,
+        *,
+        feature_budget: int | None = None,
+        decode_tokens: int | None = None,
+    ) -> Thought:
+        """Prefill, decode greedily, and return the CoT and the features.
+
+        `feature_budget` keeps the first tokens the head can take (the reference head
+        truncates the same way). `decode_tokens` forces exactly that many generated
+        tokens, ignoring `<|cot_end|>` (benchmarks on random weights).
+        """
+        clock = _Clock(self.device)
+        prompt = self.encode(rgb, prompt_text)
+        clock.lap("preprocess")
+        decoding, step = self.prefill(prompt)
+        clock.lap("prefill")
+        finished = False
+        if self.use_cot:
+            limit = self.cot_max_length if decode_tokens is None else decode_tokens + 1
+            finished = self._decode(decoding, step, limit, stop=decode_tokens is None)
+        clock.lap("decode")
+        features = torch.cat(decoding.features, dim=0)
+        if feature_budget is not None:
+            features = features[:feature_budget]
+        text = self.tokenizer.decode(decoding.token_ids, skip_special_tokens=False)
+        timings = clock.timings
+        timings["tokens"] = float(len(decoding.token_ids))
+        timings["prompt_tokens"] = float(prompt.input_ids.shape[1])
+        return Thought(tuple(decoding.token_ids), text, features, finished, timings)
+
+    def _decode(self, decoding: Decoding, step: Step, limit: int, *, stop: bool) -> bool:
+        """Greedy until <|cot_end|> (if `stop`) or `limit` generated ids; True if it ended."""
+        next_id = step.logits[-1].argmax().view(1, 1)
+        while True:
+            token = int(next_id)
+            decoding.token_ids.append(token)
+            if stop and token == self.cot_end_id:
+                return True
+            if len(decoding.token_ids) >= limit:
+                return False
+            step = self.forward_tokens(next_id, decoding)
+            decoding.features.append(step.features)
+            next_id = step.logits[-1].argmax().view(1, 1)
+
+
+class _Clock:
+    """Wall-clock laps in milliseconds, synchronising the GPU so a lap is its real work."""
+
+    def __init__(self, device: torch.device) -> None:
+        self.cuda = device.type == "cuda"
+        self.device = device
+        self.timings: dict[str, float] = {}
+        self.last = time.perf_counter()
+
+    def lap(self, name: str) -> None:
+        if self.cuda:
+            torch.cuda.synchronize(self.device)
+        now = time.perf_counter()
+        self.timings[name] = (now - self.last) * 1000.0
+        self.last = now

@@ -1,0 +1,70 @@
+"""Camera image -> Qwen3-VL patches, and the vision tower features the action head reads.
+
+The reference resizes every view to 256x256 with LANCZOS before the Qwen2-VL image
+processor (patch 16, temporal patch 2, merge 2, mean/std 0.5), so a view is a 16x16
+patch grid and 64 tokens after the 2x2 merge. The PIL image processor is used because
+the torchvision-backed one (what `AutoProcessor` builds) is not a dependency.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from PIL import Image
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+
+MODEL_IMAGE_SIZE = (256, 256)  # (width, height) every view is resized to, as in training
+
+
+@dataclass(frozen=True, slots=True)
+class Patches:
+    """One preprocessed view: flattened patches and its (t, h, w) patch grid."""
+
+    pixel_values: torch.Tensor  # [t*h*w, 3 * temporal_patch * patch * patch], float32
+    grid_thw: torch.Tensor  # [1, 3], int64
+
+
+class ImagePreprocessor:
+    """RGB uint8 frame -> `Patches`, matching the reference's resize and processor."""
+
+    def __init__(self, processor: Qwen2VLImageProcessorPil) -> None:
+        self.processor = processor
+        self.merge_length = int(processor.merge_size) ** 2
+
+    @classmethod
+    def from_base_model(cls, base_model_dir: str | Path) -> ImagePreprocessor:
+        return cls(Qwen2VLImageProcessorPil.from_pretrained(str(base_model_dir), local_files_only=True))
+
+    def __call__(self, rgb: np.ndarray) -> Patches:
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"expected an HxWx3 uint8 image, got shape {rgb.shape} dtype {rgb.dtype}")
+        image = Image.fromarray(rgb, mode="RGB").resize(MODEL_IMAGE_SIZE, Image.LANCZOS)
+        out = self.processor(images=[image], return_tensors="pt")
+        grid = out["image_grid_thw"].to(torch.long)
+        return Patches(pixel_values=out["pixel_values"], grid_thw=grid)
+
+    def num_tokens(self, patches: Patches) -> int:
+        """Language-model tokens a view becomes after the spatial merge."""
+        return int(patches.grid_thw.prod()) // self.merge_length
+
+
+class VisionEncoder:
+    """Merged patch embeddings of one view (the tower's `pooler_output`, not DeepStack).
+
+    Holds a Qwen3-VL vision tower, either the reasoner's own (same device) or a copy on
+    the actor's device, so the wrist path never waits on the language model.
+    """
+
+    def __init__(self, visual: torch.nn.Module) -> None:
+        self.visual = visual
+        self.device = next(visual.parameters()).device
+        self.dtype = next(visual.parameters()).dtype
+
+    @torch.inference_mode()
+    def __call__(self, patches: Patches) -> torch.Tensor:
+        pixel_values = patches.pixel_values.to(self.device, self.dtype, non_blocking=True)
+        grid = patches.grid_thw.to(self.device)
+        return self.visual(pixel_values, grid_thw=grid).pooler_output  # [tokens, out_hidden]
