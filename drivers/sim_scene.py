@@ -1,0 +1,547 @@
+"""The simulated cell: a table with cups and blocks, grasping, and the two rendered views.
+
+The scene reads the arm's true joint angles and gripper opening through a callable (the
+simulated firmware's ground truth), so what the cameras show is where the arm really is,
+not what the driver believes. Grasping is kinematic: an object between the fingers is
+attached when the fingers close onto it and follows the flange until they open again.
+
+Rendering is a small painter's-algorithm rasteriser on top of OpenCV: meshes are moved into
+the camera's optical frame, back faces are culled, polygons are clipped at a near plane,
+projected with `CameraModel.project_camera` (the same maths the rest of the app uses, lens
+distortion included) and filled far to near. The table of a base-mounted camera never moves,
+so its image is drawn once and copied into every frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from calibration.camera_model import CameraModel
+from drivers.piper.kinematics import link_frames
+from gta_app.clock import monotonic, wall_ns
+from gta_app.messages import Event, Frame
+from gta_app.runtime.slots import LatestSlot
+
+log = logging.getLogger(__name__)
+
+ArmStateSource = Callable[[], tuple[np.ndarray, float]]
+EventSink = Callable[[Event], None]
+
+# Gripper geometry in the flange frame (m): fingers close along flange y, approach along z.
+PALM_CENTER_M = (0.0, 0.0, 0.07)
+PALM_SIZE_M = (0.045, 0.09, 0.03)
+FINGER_SIZE_M = (0.018, 0.008, 0.05)
+FINGER_CENTER_Z_M = 0.11
+FINGER_PAD_Z_M = (0.085, 0.14)  # along z, where an object can sit between the fingers
+GRASP_CENTER_TOL_M = 0.015  # how far off the closing axis an object may be and still be held
+GRASP_SLACK_M = 0.004  # an opening this close to the object's width touches it
+RELEASE_MARGIN_M = 0.008  # opening past width + margin lets go (hysteresis against chatter)
+LIFT_SUCCESS_M = 0.05
+
+TABLE_EXTENT_M = ((-0.35, 0.95), (-0.65, 0.65))  # x and y range of the table top
+TABLE_TILE_M = 0.1
+NEAR_M = 0.02
+LIGHT_DIR = np.array([0.3, -0.4, 1.0]) / np.linalg.norm([0.3, -0.4, 1.0])
+AMBIENT = 0.45
+WALL_RGB = (172, 182, 192)
+TABLE_RGB = (158, 128, 96)
+TABLE_LINE_RGB = (140, 112, 84)
+LINK_RGB = (226, 226, 230)
+BASE_RGB = (70, 70, 76)
+GRIPPER_RGB = (55, 55, 60)
+# Arm links as capsules: (from link index, to link index or flange offset along z, radius m).
+LINK_RADII_M = (0.045, 0.035, 0.03, 0.028, 0.025)
+SHIFT = 4  # fixed-point bits for sub-pixel polygon vertices
+SCALE = 1 << SHIFT
+
+
+@dataclass(frozen=True)
+class SceneObject:
+    """An object standing on the table: `size_m` is (diameter or width, height)."""
+
+    name: str
+    shape: Literal["cup", "block"]
+    color_rgb: tuple[int, int, int]
+    position_m: tuple[float, float]
+    size_m: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        if self.shape not in ("cup", "block"):
+            raise ValueError(f"scene object {self.name!r}: shape must be 'cup' or 'block', not {self.shape!r}")
+        if len(self.color_rgb) != 3 or not all(0 <= int(c) <= 255 for c in self.color_rgb):
+            raise ValueError(f"scene object {self.name!r}: color_rgb needs three values in 0..255, got {self.color_rgb}")
+        if len(self.position_m) != 2:
+            raise ValueError(f"scene object {self.name!r}: position_m is [x, y] on the table, got {self.position_m}")
+        if len(self.size_m) != 2 or min(self.size_m) <= 0:
+            raise ValueError(f"scene object {self.name!r}: size_m is [width, height], both > 0, got {self.size_m}")
+
+    @property
+    def width_m(self) -> float:
+        return float(self.size_m[0])
+
+    @property
+    def height_m(self) -> float:
+        return float(self.size_m[1])
+
+
+def load_scene(path: str | Path) -> tuple[list[SceneObject], float]:
+    """The `[scene]` section of a setup file: its objects and the table height (m)."""
+    path = Path(path)
+    with path.open("rb") as f:
+        scene = tomllib.load(f).get("scene")
+    if scene is None:
+        raise ValueError(f"{path}: no [scene] section (table_height_m and [[scene.objects]])")
+    names: set[str] = set()
+    objects = []
+    for i, entry in enumerate(scene.get("objects", [])):
+        try:
+            obj = SceneObject(
+                name=str(entry["name"]),
+                shape=entry["shape"],
+                color_rgb=tuple(int(c) for c in entry["color_rgb"]),  # type: ignore[arg-type]
+                position_m=tuple(float(c) for c in entry["position_m"]),  # type: ignore[arg-type]
+                size_m=tuple(float(c) for c in entry["size_m"]),  # type: ignore[arg-type]
+            )
+        except KeyError as exc:
+            raise ValueError(f"{path}: [[scene.objects]] entry {i} is missing {exc.args[0]!r}") from None
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: [[scene.objects]] entry {i}: {exc}") from None
+        if obj.name in names:
+            raise ValueError(f"{path}: two scene objects are named {obj.name!r}; names must be unique")
+        names.add(obj.name)
+        objects.append(obj)
+    return objects, float(scene.get("table_height_m", 0.0))
+
+
+# --- meshes ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A convex polyhedron: vertices (V x 3), faces (outward-wound index arrays) and the
+    outward normal and brightness factor of each face."""
+
+    vertices: np.ndarray
+    faces: tuple[np.ndarray, ...]
+    normals: np.ndarray
+    face_shade: np.ndarray
+
+    @cached_property
+    def centroids(self) -> np.ndarray:
+        return np.array([self.vertices[f].mean(axis=0) for f in self.faces])
+
+
+def box_mesh(size: Sequence[float], center: Sequence[float] = (0.0, 0.0, 0.0)) -> Mesh:
+    sx, sy, sz = (s / 2 for s in size)
+    corners = np.array([[x, y, z] for x in (-sx, sx) for y in (-sy, sy) for z in (-sz, sz)]) + np.asarray(center)
+    faces = (
+        np.array([0, 1, 3, 2]),  # -x
+        np.array([4, 6, 7, 5]),  # +x
+        np.array([0, 4, 5, 1]),  # -y
+        np.array([2, 3, 7, 6]),  # +y
+        np.array([0, 2, 6, 4]),  # -z
+        np.array([1, 5, 7, 3]),  # +z
+    )
+    normals = np.array([[-1, 0, 0], [1, 0, 0], [0, -1, 0], [0, 1, 0], [0, 0, -1], [0, 0, 1]], dtype=np.float64)
+    return Mesh(corners, faces, normals, np.ones(6))
+
+
+def cup_mesh(diameter: float, height: float, segments: int = 20) -> Mesh:
+    """An upright cylinder standing on z = 0; its open top shows the darker inside."""
+    r = diameter / 2
+    angles = np.linspace(0.0, 2 * math.pi, segments, endpoint=False)
+    ring = np.column_stack([r * np.cos(angles), r * np.sin(angles)])
+    vertices = np.vstack([np.column_stack([ring, np.zeros(segments)]), np.column_stack([ring, np.full(segments, height)])])
+    sides = tuple(np.array([i, (i + 1) % segments, segments + (i + 1) % segments, segments + i]) for i in range(segments))
+    mid = angles + math.pi / segments
+    side_normals = np.column_stack([np.cos(mid), np.sin(mid), np.zeros(segments)])
+    faces = sides + (np.arange(segments)[::-1], np.arange(segments, 2 * segments))
+    normals = np.vstack([side_normals, [[0, 0, -1], [0, 0, 1]]])
+    return Mesh(vertices, faces, normals, np.concatenate([np.ones(segments), [1.0, 0.55]]))
+
+
+def object_mesh(obj: SceneObject) -> Mesh:
+    if obj.shape == "cup":
+        return cup_mesh(obj.width_m, obj.height_m)
+    return box_mesh((obj.width_m, obj.width_m, obj.height_m), (0.0, 0.0, obj.height_m / 2))
+
+
+def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def clip_near(polygon: np.ndarray, near: float = NEAR_M) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-frame polygon against the plane z = near."""
+    out = []
+    n = len(polygon)
+    for i in range(n):
+        a, b = polygon[i], polygon[(i + 1) % n]
+        a_in, b_in = a[2] >= near, b[2] >= near
+        if a_in:
+            out.append(a)
+        if a_in != b_in:
+            t = (near - a[2]) / (b[2] - a[2])
+            out.append(a + t * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+# --- state -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SceneState:
+    """One consistent snapshot: arm, link frames and every object's pose."""
+
+    q: np.ndarray
+    gripper_m: float
+    links: tuple[np.ndarray, ...]  # base-frame poses of links 1..6
+    poses: dict[str, np.ndarray]  # object name -> 4x4 pose of its bottom centre
+    held: str | None
+
+    @property
+    def flange(self) -> np.ndarray:
+        return self.links[-1]
+
+
+class SimScene:
+    """Objects on a table, kinematic grasping, and rendering of any camera's view."""
+
+    def __init__(
+        self,
+        objects: Sequence[SceneObject],
+        table_height_m: float,
+        *,
+        arm_state: ArmStateSource,
+        on_event: EventSink | None = None,
+        fk_variant: str = "2deg",
+    ) -> None:
+        names = [o.name for o in objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"scene object names must be unique, got {names}")
+        self.objects = {o.name: o for o in objects}
+        self.table_height_m = float(table_height_m)
+        self._arm_state = arm_state
+        self._on_event = on_event
+        self._fk_variant = fk_variant
+        self._meshes = {o.name: object_mesh(o) for o in objects}
+        self._palm = box_mesh(PALM_SIZE_M, PALM_CENTER_M)
+        self._finger = box_mesh(FINGER_SIZE_M)
+        self._lock = threading.Lock()
+        self._backgrounds: dict[str, tuple[CameraModel, np.ndarray]] = {}
+        self.reset()
+
+    # state
+
+    def reset(self) -> None:
+        """Put every object back where the setup places it and re-arm the success event."""
+        with self._lock:
+            self._poses = {}
+            for o in self.objects.values():
+                pose = np.eye(4)
+                pose[:3, 3] = (o.position_m[0], o.position_m[1], self.table_height_m)
+                self._poses[o.name] = pose
+            self._held: str | None = None
+            self._held_offset = np.eye(4)
+            self._succeeded: set[str] = set()
+            self._last_opening: float | None = None
+
+    def update(self) -> SceneState:
+        """Read the arm, advance grasping and return a consistent snapshot of the scene."""
+        q, gripper_m = self._arm_state()
+        q = np.asarray(q, dtype=np.float64)
+        gripper_m = float(gripper_m)
+        links = tuple(link_frames(q, self._fk_variant))
+        flange = links[-1]
+        events: list[Event] = []
+        with self._lock:
+            previous = self._last_opening if self._last_opening is not None else gripper_m
+            self._last_opening = gripper_m
+            if self._held is None:
+                name = self._grasp_candidate(flange, previous, gripper_m)
+                if name is not None:
+                    self._held = name
+                    self._held_offset = np.linalg.inv(flange) @ self._poses[name]
+                    events.append(Event(wall_ns(), "grasp", f"grasped {name}"))
+            elif gripper_m > self.objects[self._held].width_m + RELEASE_MARGIN_M:
+                name = self._held
+                self._held = None
+                self._poses[name] = self._dropped(self._poses[name])
+                events.append(Event(wall_ns(), "drop", f"released {name}; it dropped to the table"))
+            if self._held is not None:
+                name = self._held
+                self._poses[name] = self._above_table(name, flange @ self._held_offset)
+                lift = self._poses[name][2, 3] - self.table_height_m
+                if lift > LIFT_SUCCESS_M and name not in self._succeeded:
+                    self._succeeded.add(name)
+                    events.append(Event(wall_ns(), "success", f"lifted {name} {lift * 100:.0f} cm off the table"))
+            state = SceneState(
+                q=q,
+                gripper_m=gripper_m,
+                links=links,
+                poses={k: v.copy() for k, v in self._poses.items()},
+                held=self._held,
+            )
+        if self._on_event is not None:
+            for event in events:
+                self._on_event(event)
+        return state
+
+    def _grasp_candidate(self, flange: np.ndarray, previous: float, opening: float) -> str | None:
+        """The object the fingers just closed onto: between the pads, roughly centred on the
+        closing axis, wider than the opening was and no narrower than the opening is now."""
+        inv = np.linalg.inv(flange)
+        tcp = transform(flange, np.array([[0.0, 0.0, FINGER_CENTER_Z_M]]))[0]
+        for name, obj in self.objects.items():
+            pose = self._poses[name]
+            if not (previous >= obj.width_m and opening <= obj.width_m + GRASP_SLACK_M):
+                continue
+            axis = pose[:3, 2]
+            s = np.clip(np.dot(tcp - pose[:3, 3], axis), 0.0, obj.height_m)
+            local = transform(inv, (pose[:3, 3] + s * axis)[None])[0]
+            if (
+                abs(local[0]) <= FINGER_SIZE_M[0] / 2 + GRASP_CENTER_TOL_M
+                and abs(local[1]) <= GRASP_CENTER_TOL_M
+                and FINGER_PAD_Z_M[0] - GRASP_CENTER_TOL_M <= local[2] <= FINGER_PAD_Z_M[1]
+            ):
+                return name
+        return None
+
+    def _above_table(self, name: str, pose: np.ndarray) -> np.ndarray:
+        """`pose` raised just enough that no part of the object is below the table top."""
+        lowest = transform(pose, self._meshes[name].vertices)[:, 2].min()
+        if lowest < self.table_height_m:
+            pose = pose.copy()
+            pose[2, 3] += self.table_height_m - lowest
+        return pose
+
+    def _dropped(self, pose: np.ndarray) -> np.ndarray:
+        """Where a released object comes to rest: upright on the table, keeping x, y and yaw."""
+        yaw = math.atan2(pose[1, 0], pose[0, 0])
+        rest = np.eye(4)
+        rest[:2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+        rest[:3, 3] = (pose[0, 3], pose[1, 3], self.table_height_m)
+        return rest
+
+    # rendering
+
+    def render(self, model: CameraModel, state: SceneState | None = None) -> np.ndarray:
+        """An RGB image (height x width x 3, uint8) of the scene seen by `model`."""
+        state = self.update() if state is None else state
+        T_camera_base = np.linalg.inv(model.T_base_camera(state.flange))
+        image = self._background(model, T_camera_base)
+        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]] = []
+        lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]] = []
+        for name, obj in self.objects.items():
+            self._add_mesh(polygons, self._meshes[name], state.poses[name], T_camera_base, obj.color_rgb)
+        self._add_arm(polygons, lines, state, T_camera_base, links=model.parent == "base")
+        self._draw(image, model, polygons, lines)
+        return image
+
+    def _background(self, model: CameraModel, T_camera_base: np.ndarray) -> np.ndarray:
+        if model.parent == "base":
+            cached = self._backgrounds.get(model.name)
+            if cached is None or cached[0] is not model:
+                cached = (model, self._draw_table(model, T_camera_base))
+                self._backgrounds[model.name] = cached
+            return cached[1].copy()
+        return self._draw_table(model, T_camera_base)
+
+    def _draw_table(self, model: CameraModel, T_camera_base: np.ndarray) -> np.ndarray:
+        k = model.intrinsics
+        image = cv2.merge([np.full((k.height, k.width), c, dtype=np.uint8) for c in WALL_RGB])
+        (x0, x1), (y0, y1) = TABLE_EXTENT_M
+        z = self.table_height_m
+        top = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
+        polygons = [(0.0, transform(T_camera_base, top), TABLE_RGB)]
+        lines = []
+        for x in np.arange(x0 + TABLE_TILE_M, x1 - 1e-9, TABLE_TILE_M):
+            lines.append((0.0, transform(T_camera_base, np.array([[x, y0, z], [x, y1, z]])), 0.0, TABLE_LINE_RGB))
+        for y in np.arange(y0 + TABLE_TILE_M, y1 - 1e-9, TABLE_TILE_M):
+            lines.append((0.0, transform(T_camera_base, np.array([[x0, y, z], [x1, y, z]])), 0.0, TABLE_LINE_RGB))
+        self._draw(image, model, polygons, lines, segments_per_line=8)
+        return image
+
+    def _add_mesh(
+        self,
+        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
+        mesh: Mesh,
+        pose: np.ndarray,
+        T_camera_base: np.ndarray,
+        color: Sequence[int],
+    ) -> None:
+        """Queue the camera-facing faces of a convex mesh, shaded, at the mesh's depth."""
+        T = T_camera_base @ pose
+        vertices = transform(T, mesh.vertices)
+        normals_cam = mesh.normals @ T[:3, :3].T
+        centroids = transform(T, mesh.centroids)
+        facing = np.einsum("ij,ij->i", normals_cam, centroids) < 0.0
+        if not facing.any():
+            return
+        depth = float(vertices[:, 2].mean())
+        light = AMBIENT + (1.0 - AMBIENT) * np.clip((mesh.normals @ pose[:3, :3].T) @ LIGHT_DIR, 0.0, 1.0)
+        base = np.asarray(color, dtype=np.float64)
+        for i in np.flatnonzero(facing):
+            polygon = vertices[mesh.faces[i]]
+            if polygon[:, 2].min() < NEAR_M:
+                polygon = clip_near(polygon)
+                if len(polygon) < 3:
+                    continue
+            shade = light[i] * mesh.face_shade[i]
+            polygons.append((depth, polygon, tuple(int(c) for c in np.clip(base * shade, 0, 255))))
+
+    def _add_arm(
+        self,
+        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
+        lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]],
+        state: SceneState,
+        T_camera_base: np.ndarray,
+        *,
+        links: bool,
+    ) -> None:
+        """Queue the gripper and, for views from outside the arm, the links as capsules (a
+        camera on the flange has the links behind it and sees only the gripper)."""
+        flange = state.flange
+        wrist_end = transform(flange, np.array([[0.0, 0.0, PALM_CENTER_M[2] - PALM_SIZE_M[2] / 2]]))[0]
+        chain = [np.zeros(3)] + [state.links[i][:3, 3] for i in (0, 2, 3, 5)] + [wrist_end]
+        segments = zip(zip(chain[:-1], chain[1:], strict=True), LINK_RADII_M, strict=True) if links else ()
+        for (a, b), radius in segments:
+            segment = transform(T_camera_base, np.array([a, b]))
+            color = BASE_RGB if radius == LINK_RADII_M[0] else LINK_RGB
+            lines.append((float(segment[:, 2].mean()), segment, radius, color))
+        self._add_mesh(polygons, self._palm, flange, T_camera_base, GRIPPER_RGB)
+        half = max(state.gripper_m, self.objects[state.held].width_m if state.held else 0.0) / 2
+        for side in (-1.0, 1.0):
+            offset = np.eye(4)
+            offset[:3, 3] = (0.0, side * (half + FINGER_SIZE_M[1] / 2), FINGER_CENTER_Z_M)
+            self._add_mesh(polygons, self._finger, flange @ offset, T_camera_base, GRIPPER_RGB)
+
+    def _draw(
+        self,
+        image: np.ndarray,
+        model: CameraModel,
+        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
+        lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]],
+        segments_per_line: int = 1,
+    ) -> None:
+        """Project everything in one call, then paint far to near."""
+        items: list[tuple[float, str, np.ndarray, float, tuple[int, int, int]]] = []
+        for depth, polygon, color in polygons:
+            items.append((depth, "polygon", polygon, 0.0, color))
+        for depth, segment, radius, color in lines:
+            a, b = segment
+            if a[2] < NEAR_M and b[2] < NEAR_M:
+                continue
+            if min(a[2], b[2]) < NEAR_M:
+                t = (NEAR_M - a[2]) / (b[2] - a[2])
+                cut = a + t * (b - a)
+                a, b = (cut, b) if a[2] < NEAR_M else (a, cut)
+            # Long lines are split so lens distortion bends them as it bends the world.
+            points = a + np.linspace(0.0, 1.0, segments_per_line + 1)[:, None] * (b - a)
+            items.append((depth, "line", points, radius, color))
+        if not items:
+            return
+        counts = [len(item[2]) for item in items]
+        pixels = model.project_camera(np.concatenate([item[2] for item in items]))
+        fixed = np.round(np.clip(pixels, -1e6, 1e6) * SCALE).astype(np.int32)
+        starts = np.cumsum([0] + counts)
+        order = sorted(range(len(items)), key=lambda i: -items[i][0])
+        focal = model.intrinsics.fx
+        for i in order:
+            depth, kind, points, radius, color = items[i]
+            pts = fixed[starts[i] : starts[i + 1]]
+            if kind == "polygon":
+                cv2.fillPoly(image, [pts], color, cv2.LINE_AA, SHIFT)
+            else:
+                thickness = 1 if radius == 0.0 else max(1, int(round(2 * radius * focal / max(depth, NEAR_M))))
+                cv2.polylines(image, [pts], False, color, thickness, cv2.LINE_AA, SHIFT)
+
+
+# --- cameras -----------------------------------------------------------------------------
+
+
+class SimCamera:
+    """A camera of the simulated cell: renders `scene` from `model` at `fps` on its own thread.
+
+    `freeze()` makes it behave like a stalled USB camera: the thread keeps running but no
+    new frame appears, so `latest()` keeps returning the last one and `wait_newer` times out.
+    """
+
+    def __init__(self, name: str, scene: SimScene, model: CameraModel, fps: float = 30.0) -> None:
+        if fps <= 0:
+            raise ValueError(f"camera {name!r}: fps must be positive, got {fps}")
+        self.name = name
+        self.scene = scene
+        self.model = model
+        self.fps = float(fps)
+        self.render_errors = 0
+        self._slot: LatestSlot[Frame] = LatestSlot()
+        self._running = threading.Event()
+        self._frozen = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError(f"camera {self.name!r} already started")
+        self._running.set()
+        self._thread = threading.Thread(target=self._run, name=f"sim-camera-{self.name}", daemon=True)
+        self._thread.start()
+
+    def latest(self) -> Frame | None:
+        return self._slot.latest()
+
+    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
+        result = self._slot.wait_newer(seq, timeout)
+        return None if result is None else result[1]
+
+    def stop(self) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def freeze(self) -> None:
+        """Stop delivering new frames (a stalled camera) until `unfreeze()`."""
+        self._frozen.set()
+
+    def unfreeze(self) -> None:
+        self._frozen.clear()
+
+    @property
+    def frozen(self) -> bool:
+        return self._frozen.is_set()
+
+    def _run(self) -> None:
+        period = 1.0 / self.fps
+        next_due = monotonic()
+        seq = 0
+        while self._running.is_set():
+            delay = next_due - monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            # A late frame moves the schedule on instead of bursting to catch up.
+            next_due = max(next_due + period, monotonic())
+            if self._frozen.is_set():
+                continue
+            stamp_ns = wall_ns()
+            try:
+                rgb = self.scene.render(self.model)
+            except Exception:
+                self.render_errors += 1
+                if self.render_errors == 1:
+                    log.exception("camera %r: rendering failed; frames stop until it recovers", self.name)
+                continue
+            rgb.flags.writeable = False
+            seq += 1
+            self._slot.publish(Frame(self.name, stamp_ns, seq, rgb, self.model.intrinsics))

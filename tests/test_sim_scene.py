@@ -1,0 +1,331 @@
+"""The simulated cell's scene: rendering agrees with the camera model, grasping, cameras."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calibration.camera_model import CameraModel, load_camera_models
+from drivers.base import Camera
+from drivers.piper.kinematics import flange_pose, inverse_kinematics
+from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimCamera, SimScene, load_scene
+from gta_app.messages import Event
+
+SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+MODELS = load_camera_models(SIM_SETUP)
+REST = np.zeros(6)
+MAGENTA = (255, 0, 255)
+
+
+class ArmStub:
+    """Ground truth the scene reads: joint angles and gripper opening, set by the test."""
+
+    def __init__(self, q: np.ndarray = REST, gripper_m: float = 0.07) -> None:
+        self.q = np.asarray(q, dtype=float)
+        self.gripper_m = gripper_m
+
+    def __call__(self) -> tuple[np.ndarray, float]:
+        return self.q.copy(), self.gripper_m
+
+
+def grasp_q(x: float, y: float, tcp_z: float, seed: np.ndarray | None = None) -> np.ndarray:
+    """Joint angles that put the grasp centre at (x, y, tcp_z), fingers closing along base y
+    and pointing down, leaning 30 degrees away from the base (the Piper's wrist cannot point
+    straight down much above the table)."""
+    tilt = np.radians(30.0)
+    pose = np.eye(4)
+    pose[:3, :3] = np.column_stack(
+        [(-np.cos(tilt), 0.0, -np.sin(tilt)), (0.0, 1.0, 0.0), (np.sin(tilt), 0.0, -np.cos(tilt))]
+    )
+    pose[:3, 3] = np.array([x, y, tcp_z]) - FINGER_CENTER_Z_M * pose[:3, 2]
+    q = inverse_kinematics(pose, np.array([0.0, 1.77, -0.84, 0.0, 0.78, 0.0]) if seed is None else seed)
+    assert q is not None, f"no IK solution for a grasp at {(x, y, tcp_z)}"
+    return q
+
+
+def blob_centroid(image: np.ndarray) -> np.ndarray:
+    r, g, b = (image[..., i].astype(int) for i in range(3))
+    mask = (r > 150) & (b > 150) & (g < 80)
+    assert mask.sum() > 20, "the marker is not visible"
+    ys, xs = np.nonzero(mask)
+    return np.array([xs.mean(), ys.mean()])
+
+
+def marker(x: float, y: float) -> SceneObject:
+    """A thin square tile: its blob centroid is the projection of its top centre."""
+    return SceneObject("marker", "block", MAGENTA, (x, y), (0.03, 0.002))
+
+
+def test_projected_point_lands_on_the_rendered_marker() -> None:
+    for distortion in ((0.0,) * 5, (-0.18, 0.05, 0.0, 0.0, 0.0)):
+        primary = MODELS["primary"]
+        primary = dataclasses.replace(
+            primary, intrinsics=dataclasses.replace(primary.intrinsics, distortion=distortion)
+        )
+        shifts = []
+        # Table points that the undistorted camera sees in the middle and near three corners.
+        pixels = ((320.0, 240.0), (100.0, 400.0), (540.0, 400.0), (540.0, 140.0))
+        for x, y, _ in (MODELS["primary"].pixel_on_plane(u, v, 0.002) for u, v in pixels):
+            scene = SimScene([marker(x, y)], 0.0, arm_state=ArmStub())
+            image = scene.render(primary)
+            assert image.shape == (480, 640, 3) and image.dtype == np.uint8
+            top = np.array([[x, y, 0.002]])
+            expected = primary.project(top)[0]
+            assert 20 < expected[0] < 620 and 20 < expected[1] < 460
+            np.testing.assert_allclose(blob_centroid(image), expected, atol=1.5)
+            shifts.append(np.linalg.norm(MODELS["primary"].project(top)[0] - expected))
+        if distortion[0]:
+            assert max(shifts) > 8.0, "the distorted case must move the markers to test anything"
+
+
+def test_wrist_camera_moves_with_the_flange() -> None:
+    wrist = MODELS["wrist"]
+    arm = ArmStub()
+    scene = SimScene([marker(0.34, 0.03)], 0.0, arm_state=arm)
+    seen = []
+    for x, y, z in ((0.30, 0.0, 0.25), (0.36, 0.06, 0.18)):
+        arm.q = grasp_q(x, y, z)
+        expected = wrist.project(np.array([[0.34, 0.03, 0.002]]), flange_pose(arm.q))[0]
+        np.testing.assert_allclose(blob_centroid(scene.render(wrist)), expected, atol=1.5)
+        seen.append(expected)
+    assert np.linalg.norm(seen[0] - seen[1]) > 40.0
+
+
+def test_primary_view_shows_the_arm_move() -> None:
+    arm = ArmStub(grasp_q(0.3, -0.1, 0.25))
+    scene = SimScene([], 0.0, arm_state=arm)
+    before = scene.render(MODELS["primary"])
+    arm.q = grasp_q(0.3, 0.2, 0.15)
+    after = scene.render(MODELS["primary"])
+    changed = np.any(before != after, axis=2)
+    assert changed.sum() > 2000
+    # The change is around where the gripper went, not everywhere.
+    u, v = MODELS["primary"].project(np.array([[0.3, 0.2, 0.15]]))[0]
+    assert changed[int(v) - 10 : int(v) + 10, int(u) - 10 : int(u) + 10].any()
+
+
+class Cell:
+    """A scene with one cup, an arm stub and the events it emits."""
+
+    def __init__(self, width: float = 0.055) -> None:
+        self.cup = SceneObject("red cup", "cup", (200, 30, 30), (0.32, -0.12), (width, 0.08))
+        self.events: list[Event] = []
+        self.arm = ArmStub(grasp_q(0.32, -0.12, 0.2), 0.07)
+        self.scene = SimScene([self.cup], 0.0, arm_state=self.arm, on_event=self.events.append)
+        self.scene.update()
+
+    def move(self, x: float, y: float, z: float, gripper_m: float | None = None, steps: int = 5) -> None:
+        """Go there in small steps (as the firmware would), updating the scene each step."""
+        flange = flange_pose(self.arm.q)
+        start = flange[:3, 3] + FINGER_CENTER_Z_M * flange[:3, 2]
+        g0 = self.arm.gripper_m
+        for s in np.linspace(0.0, 1.0, steps + 1)[1:]:
+            p = start + s * (np.array([x, y, z]) - start)
+            self.arm.q = grasp_q(*p, seed=self.arm.q)
+            if gripper_m is not None:
+                self.arm.gripper_m = g0 + s * (gripper_m - g0)
+            self.scene.update()
+
+    def kinds(self) -> list[str]:
+        return [e.kind for e in self.events]
+
+    def cup_pose(self) -> np.ndarray:
+        return self.scene.update().poses["red cup"]
+
+
+def test_grasp_lift_succeeds_once_and_release_drops() -> None:
+    cell = Cell()
+    cell.move(0.32, -0.12, 0.045)
+    assert cell.scene.update().held is None
+    cell.move(0.32, -0.12, 0.045, gripper_m=0.0)
+    assert cell.scene.update().held == "red cup"
+    assert cell.kinds() == ["grasp"]
+    cell.move(0.32, -0.12, 0.08)  # 3.5 cm: not yet a lift
+    assert "success" not in cell.kinds()
+    cell.move(0.32, -0.12, 0.15)
+    cell.move(0.25, 0.05, 0.2)
+    assert cell.kinds() == ["grasp", "success"]
+    success = cell.events[1]
+    assert "red cup" in success.message and success.stamp_ns > 0
+    pose = cell.cup_pose()
+    # Held where it was grasped: 4.5 cm below the grasp centre.
+    np.testing.assert_allclose(pose[:3, 3], [0.25, 0.05, 0.2 - 0.045], atol=2e-3)
+    cell.move(0.25, 0.05, 0.2, gripper_m=0.07, steps=1)
+    assert cell.kinds() == ["grasp", "success", "drop"]
+    assert cell.scene.update().held is None
+    np.testing.assert_allclose(cell.cup_pose()[:3, 3], [0.25, 0.05, 0.0], atol=2e-3)
+    np.testing.assert_allclose(cell.cup_pose()[:3, :3], np.eye(3), atol=2e-3)  # upright
+    # Grasping it again and lifting does not report success twice.
+    cell.move(0.25, 0.05, 0.045)
+    cell.move(0.25, 0.05, 0.045, gripper_m=0.0)
+    cell.move(0.25, 0.05, 0.2)
+    assert cell.kinds() == ["grasp", "success", "drop", "grasp"]
+    cell.scene.reset()
+    np.testing.assert_allclose(cell.cup_pose()[:3, 3], [0.32, -0.12, 0.0])
+
+
+def test_held_object_never_goes_below_the_table() -> None:
+    cell = Cell()
+    cell.move(0.32, -0.12, 0.045)
+    cell.move(0.32, -0.12, 0.045, gripper_m=0.0)
+    cell.move(0.32, -0.12, 0.01)  # pushing down 3.5 cm into the table
+    assert cell.scene.update().held == "red cup"
+    assert cell.cup_pose()[2, 3] >= 0.0
+    assert cell.cup_pose()[2, 3] == pytest.approx(0.0, abs=1e-4)  # resting on it, not floating
+
+
+@pytest.mark.parametrize(
+    ("approach", "reason"),
+    [
+        ("off_axis", "cup 3 cm off the closing axis is pushed, not held"),
+        ("closed_first", "fingers closed above the cup cannot close around it"),
+        ("not_touching", "an opening that stops short of the cup's width does not hold it"),
+        ("too_high", "fingers above the rim"),
+    ],
+)
+def test_no_grasp_without_the_cup_between_closing_fingers(approach: str, reason: str) -> None:
+    cell = Cell()
+    if approach == "off_axis":
+        cell.move(0.32, -0.09, 0.045)
+        cell.move(0.32, -0.09, 0.045, gripper_m=0.0)
+    elif approach == "closed_first":
+        cell.move(0.32, -0.12, 0.2, gripper_m=0.0)
+        cell.move(0.32, -0.12, 0.045)
+    elif approach == "not_touching":
+        cell.move(0.32, -0.12, 0.045)
+        cell.move(0.32, -0.12, 0.045, gripper_m=0.062)
+    else:
+        cell.move(0.32, -0.12, 0.12)
+        cell.move(0.32, -0.12, 0.12, gripper_m=0.0)
+    assert cell.scene.update().held is None, reason
+    cell.move(0.32, -0.12, 0.25)
+    assert cell.kinds() == [] and cell.cup_pose()[2, 3] == 0.0
+
+
+def test_sim_setup_objects_are_reachable_and_ambiguous() -> None:
+    objects, table = load_scene(SIM_SETUP)
+    by_name = {o.name: o for o in objects}
+    assert {"red cup", "blue cup", "green block", "second red cup"} <= set(by_name)
+    assert by_name["red cup"].color_rgb == by_name["second red cup"].color_rgb
+    assert by_name["green block"].shape == "block" and by_name["blue cup"].shape == "cup"
+    for obj in objects:
+        assert obj.width_m < 0.07, f"{obj.name} does not fit the Piper's 0.07 m gripper"
+        grasp_q(*obj.position_m, table + obj.height_m / 2)
+        grasp_q(*obj.position_m, table + obj.height_m / 2 + 0.1)
+
+
+def test_sim_setup_views_show_every_object() -> None:
+    objects, table = load_scene(SIM_SETUP)
+    primary = MODELS["primary"]
+    for obj in objects:
+        u, v = primary.project(np.array([[*obj.position_m, table + obj.height_m / 2]]))[0]
+        assert 40 < u < 600 and 40 < v < 440, obj.name
+    # From above the cell, the wrist camera sees the table ahead of the fingers.
+    q = grasp_q(0.3, 0.0, 0.25)
+    u, v = MODELS["wrist"].project(np.array([[0.33, 0.0, table]]), flange_pose(q))[0]
+    assert 0 < u < 640 and 0 < v < 480
+
+
+@pytest.mark.parametrize(
+    ("entry", "message"),
+    [
+        ('name = "x"\nshape = "sphere"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "shape must be"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 300]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "0..255"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.0]', "both > 0"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nsize_m = [0.05, 0.05]', "entry 0 is missing 'position_m'"),
+    ],
+)
+def test_bad_scene_entries_are_reported(tmp_path: Path, entry: str, message: str) -> None:
+    path = tmp_path / "scene.toml"
+    path.write_text(f"[scene]\ntable_height_m = 0.0\n[[scene.objects]]\n{entry}\n")
+    with pytest.raises(ValueError, match=message):
+        load_scene(path)
+
+
+def test_duplicate_object_names_are_rejected(tmp_path: Path) -> None:
+    entry = '[[scene.objects]]\nname = "cup"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]\n'
+    path = tmp_path / "scene.toml"
+    path.write_text("[scene]\n" + entry + entry)
+    with pytest.raises(ValueError, match="two scene objects are named 'cup'"):
+        load_scene(path)
+
+
+# --- cameras -------------------------------------------------------------------------------
+
+
+def start_camera(arm: ArmStub, model: CameraModel, name: str = "primary") -> SimCamera:
+    camera = SimCamera(name, SimScene(load_scene(SIM_SETUP)[0], 0.0, arm_state=arm), model, fps=30)
+    camera.start()
+    return camera
+
+
+def test_camera_streams_at_its_rate_with_increasing_seq_and_stamps() -> None:
+    camera = start_camera(ArmStub(), MODELS["primary"])
+    try:
+        assert isinstance(camera, Camera)
+        first = camera.wait_newer(0, timeout=2.0)
+        assert first is not None
+        frames = [first]
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            frame = camera.wait_newer(frames[-1].seq, timeout=0.5)
+            assert frame is not None
+            frames.append(frame)
+    finally:
+        camera.stop()
+    seqs = [f.seq for f in frames]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    intervals = np.diff([f.stamp_ns for f in frames]) / 1e6
+    assert np.all(intervals > 0)
+    assert 30.0 < float(np.median(intervals)) < 37.0
+    assert abs(time.time_ns() - frames[-1].stamp_ns) < 2e9  # wall clock, not monotonic
+    last = frames[-1]
+    assert last.camera == "primary" and last.intrinsics == MODELS["primary"].intrinsics
+    assert last.rgb.shape == (480, 640, 3) and not last.rgb.flags.writeable
+
+
+def test_frozen_camera_delivers_no_new_frames() -> None:
+    camera = start_camera(ArmStub(), MODELS["primary"])
+    try:
+        assert camera.wait_newer(0, timeout=2.0) is not None
+        camera.freeze()
+        time.sleep(0.05)  # a frame being rendered at freeze time may still land
+        stalled = camera.latest()
+        assert stalled is not None
+        assert camera.wait_newer(stalled.seq, timeout=0.3) is None
+        assert camera.latest() is stalled
+        camera.unfreeze()
+        resumed = camera.wait_newer(stalled.seq, timeout=1.0)
+        assert resumed is not None and resumed.seq == stalled.seq + 1
+        assert resumed.stamp_ns - stalled.stamp_ns > 0.3e9
+    finally:
+        camera.stop()
+        camera.stop()  # safe twice
+
+
+def test_camera_survives_a_failing_arm_source() -> None:
+    arm = ArmStub()
+    healthy = arm.__call__
+    failing = {"on": True}
+
+    def source() -> tuple[np.ndarray, float]:
+        if failing["on"]:
+            raise RuntimeError("firmware stopped")
+        return healthy()
+
+    camera = SimCamera("primary", SimScene([], 0.0, arm_state=source), MODELS["primary"])
+    camera.start()
+    try:
+        assert camera.wait_newer(0, timeout=0.3) is None
+        assert camera.render_errors > 0
+        failing["on"] = False
+        frame = camera.wait_newer(0, timeout=1.0)
+        assert frame is not None and frame.seq == 1
+    finally:
+        camera.stop()
+    with pytest.raises(ValueError, match="fps must be positive"):
+        SimCamera("primary", camera.scene, MODELS["primary"], fps=0)
