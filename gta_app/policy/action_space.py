@@ -47,9 +47,12 @@ def _raw_as_numpy(raw: torch.Tensor | np.ndarray, dim_action: int) -> np.ndarray
     """The head's output as float64 numpy, checked to end in `dim_action` channels.
 
     Post-processing runs in float64 on the host: the reference denormalises in the
-    model dtype, where bf16 alone costs ~4 mrad on a 1.5 rad joint.
+    model dtype, where rounding a 1.5 rad result to bf16 alone costs up to 4 mrad.
     """
-    array = raw.detach().to("cpu", torch.float64).numpy() if isinstance(raw, torch.Tensor) else np.asarray(raw, np.float64)
+    if isinstance(raw, torch.Tensor):
+        array = raw.detach().to("cpu", torch.float64).numpy()
+    else:
+        array = np.asarray(raw, np.float64)
     if array.ndim < 1 or array.shape[-1] != dim_action:
         raise ValueError(f"expected raw actions [..., {dim_action}], got shape {tuple(array.shape)}")
     return array
