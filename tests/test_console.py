@@ -1,0 +1,219 @@
+import io
+import os
+import select
+import time
+
+import pytest
+
+from gta_app.guidance import GuidanceError, parse_line
+from gta_app.messages import Box, Event, Guidance, Point, Trace
+from gta_app.policy.prompt import build_instruction
+from gta_app.runtime.console import Console, Status, describe_guidance
+from gta_app.runtime.slots import DirectiveHolder
+from gta_app.runtime.workers import WorkerStats
+
+SIZE = (640, 480)
+TASK = "put the red cube in the bowl"
+
+
+class Terminal:
+    """A real pty: the console reads and writes the slave side, the test types on the master."""
+
+    def __init__(self):
+        self.master, self.slave = os.openpty()
+        self.output = os.fdopen(os.dup(self.slave), "w", encoding="utf-8")
+        self.seen = ""
+
+    def type(self, text):
+        os.write(self.master, text.encode())
+
+    def expect(self, text, timeout=3.0):
+        deadline = time.monotonic() + timeout
+        while text not in self.seen:
+            left = deadline - time.monotonic()
+            assert left > 0, f"{text!r} not seen in {self.seen!r}"
+            ready, _, _ = select.select([self.master], [], [], left)
+            if ready:
+                try:
+                    self.seen += os.read(self.master, 4096).decode().replace("\r\n", "\n")
+                except OSError:
+                    break
+        return self.seen
+
+    def lines(self):
+        return self.seen.split("\n")
+
+    def close(self):
+        for fd in (self.master, self.slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.output.close()
+
+
+@pytest.fixture
+def session():
+    term = Terminal()
+    holder = DirectiveHolder(TASK)
+    calls = {"events": [], "hold": [], "resume": 0, "quit": 0}
+
+    def on_resume():
+        calls["resume"] += 1
+        return calls["resume"] > 1  # the first go is refused (a watchdog still active)
+
+    console = Console(
+        os.fdopen(os.dup(term.slave), "rb", buffering=0), term.output, holder, image_size=SIZE,
+        on_guidance_event=calls["events"].append, on_hold=calls["hold"].append,
+        on_resume=on_resume, on_quit=lambda: calls.__setitem__("quit", calls["quit"] + 1),
+    )
+    console.start()
+    term.expect("console ready")
+    yield term, holder, console, calls
+    console.stop()
+    term.close()
+
+
+def instruction_lines(term):
+    return [line.removeprefix("instruction: ") for line in term.lines() if line.startswith("instruction: ")]
+
+
+def test_typed_point_box_and_trace_lines_produce_the_exact_instruction(session):
+    term, holder, console, calls = session
+    term.type("p 320 240 red cube\n")
+    term.expect("instruction:")
+    term.type("b 300,200 360,260 red cube\n")
+    term.expect("epoch 2")
+    term.type("t 100 400 200 300 320 240\n")
+    term.expect("epoch 3")
+    guidance = Guidance(point=Point(320, 240, "red cube"))
+    expected = [build_instruction(TASK, guidance, SIZE)]
+    guidance = Guidance(point=guidance.point, pick=Box(300, 200, 360, 260, "red cube"))
+    expected.append(build_instruction(TASK, guidance, SIZE))
+    guidance = Guidance(point=guidance.point, pick=guidance.pick, trace=Trace(((100, 400), (200, 300), (320, 240))))
+    expected.append(build_instruction(TASK, guidance, SIZE))
+    term.expect(expected[2])
+    assert instruction_lines(term) == expected
+    assert holder.current().guidance == guidance and holder.epoch == 3
+    events = calls["events"]
+    assert [e.line for e in events] == ["p 320 240 red cube", "b 300,200 360,260 red cube", "t 100 400 200 300 320 240"]
+    assert [e.instruction for e in events] == expected and all(e.applied and e.error is None for e in events)
+    assert events[0].parsed == {"command": "point", "point": [320.0, 240.0], "phrase": "red cube"}
+
+
+def test_bad_lines_get_one_specific_error_and_change_nothing(session):
+    term, holder, console, calls = session
+    bad = ["p 700 10", "b 1 2 3", "t 5 5", "fly away", "task"]
+    for line in bad:
+        term.type(line + "\n")
+    term.type("task stack the cubes\n")
+    term.expect("instruction: stack the cubes")
+    errors = [line for line in term.lines() if line.startswith("error: ")]
+    expected = []
+    for line in bad:
+        with pytest.raises(GuidanceError) as caught:
+            parse_line(line, SIZE)
+        expected.append(f"error: {caught.value}")
+    assert errors == expected
+    assert holder.epoch == 1 and holder.current().task == "stack the cubes" and holder.current().guidance == Guidance()
+    assert [(e.applied, e.error) for e in calls["events"][:5]] == [(False, m.removeprefix("error: ")) for m in expected]
+    assert console.reading
+
+
+def test_stop_go_quit_and_help(session):
+    term, holder, console, calls = session
+    term.type("stop\n")
+    term.expect("ok: holding")
+    term.type("go\n")
+    term.expect("go refused")
+    term.type("go\n")
+    term.expect("ok: resuming")
+    term.type("help\n")
+    term.expect("status ")
+    term.type("quit\n")
+    term.expect("ok: ending the episode")
+    assert calls["hold"] == ["operator typed stop"] and calls["resume"] == 2 and calls["quit"] == 1
+    assert holder.epoch == 0  # none of these change the task or guidance
+    console.notify(Event(1, "watchdog", "frame watchdog: camera wrist frame is 250.0 ms old (limit 200.0 ms)"))
+    term.expect("[watchdog] frame watchdog: camera wrist frame is 250.0 ms old (limit 200.0 ms)\n")
+
+
+def test_end_of_input_on_the_pty_stops_only_the_console(session):
+    term, holder, console, calls = session
+    term.type("p 10 10\n")
+    term.expect("instruction:")
+    term.type("\x04")  # Ctrl-D at the start of a line: end of input on a tty
+    term.expect("console input closed; the episode continues")
+    deadline = time.monotonic() + 2
+    while console.reading and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not console.reading and calls["quit"] == 0
+    assert holder.epoch == 1
+
+
+@pytest.mark.parametrize("source", ["pipe", "devnull", "stringio"])
+def test_closed_pipe_dev_null_and_plain_streams_end_the_console_cleanly(source):
+    holder = DirectiveHolder(TASK)
+    out = io.StringIO()
+    if source == "pipe":
+        r, w = os.pipe()
+        os.write(w, b"p 1 2\nclear")  # the last line has no newline before EOF
+        os.close(w)
+        stream = os.fdopen(r, "rb", buffering=0)
+    elif source == "devnull":
+        stream = open(os.devnull, "rb")
+    else:
+        stream = io.StringIO("p 1 2\nclear\n")
+    console = Console(stream, out, holder, image_size=SIZE)
+    console.start()
+    deadline = time.monotonic() + 2
+    while console.reading and time.monotonic() < deadline:
+        time.sleep(0.01)
+    console.stop()
+    stream.close()
+    assert not console.reading
+    assert "console input closed; the episode continues" in out.getvalue()
+    assert holder.epoch == (0 if source == "devnull" else 2)
+    assert holder.current().guidance == Guidance()
+
+
+def test_stop_returns_while_a_read_is_pending():
+    r, w = os.pipe()
+    stream = os.fdopen(r, "rb", buffering=0)
+    console = Console(stream, io.StringIO(), DirectiveHolder(TASK), image_size=SIZE)
+    console.start()
+    began = time.monotonic()
+    console.stop()
+    assert time.monotonic() - began < 1.0 and not console.reading
+    os.close(w)
+    stream.close()
+
+
+def test_status_line_on_request_and_when_it_changes():
+    holder = DirectiveHolder(TASK)
+    out = io.StringIO()
+    state = {"holding": False}
+
+    def status():
+        d = holder.current()
+        reasoner = WorkerStats("reasoner", True, 10, 2.0, 410.0, 400.0, None)
+        actor = WorkerStats("actor", False, 5, 9.5, 80.0, 81.0, "ValueError: bad")
+        reasons = ("chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms)",) if state["holding"] else ()
+        return Status(d.epoch, d.task, describe_guidance(d.guidance), "grasp the red cube", reasoner, actor,
+                      state["holding"], reasons, ("actor: ValueError: bad",))
+
+    console = Console(io.StringIO(), out, holder, image_size=SIZE, status=status, status_check_s=0.02)
+    console.handle_line("status")
+    console.start()
+    time.sleep(0.1)
+    state["holding"] = True
+    time.sleep(0.1)
+    console.stop()
+    lines = [line for line in out.getvalue().splitlines() if line.startswith("[status]")]
+    assert lines[0] == (
+        "[status] epoch 0 | reasoner 2.0 Hz 410 ms | actor 9.5 Hz 80 ms (stopped) | subtask grasp the red cube | "
+        "guidance none | moving | faults: actor: ValueError: bad"
+    )
+    assert lines[-1].endswith("| HOLD: chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms) | "
+                              "faults: actor: ValueError: bad")
+    assert 3 <= len(lines) <= 4  # requested, first check, and the change; not every check
