@@ -92,6 +92,11 @@ def _scan(stream: IO[bytes], file_size: int) -> _Scan:
             offset = stream.tell()
             record = next(records, None)
             if record is None or isinstance(record, (DataEnd, Footer)):
+                if not isinstance(record, Footer):
+                    end = stream.tell()
+                    scan.truncation = Truncation(
+                        end, file_size, "no footer: summary and index missing, every data record intact", last_time
+                    )
                 return scan
             if isinstance(record, Chunk):
                 for inner in breakup_chunk(record, validate_crc=True):
@@ -138,10 +143,11 @@ class Recording:
         self._file.seek(0)
         self.truncation: Truncation | None = None
         summary = None
+        footer_read = True
         try:
             summary = SeekingReader(self._file).get_summary()
         except (*_CUT, OSError):
-            summary = None
+            footer_read = False
         if summary is not None and summary.chunk_indexes:
             self._schemas = summary.schemas
             self._channels = summary.channels
@@ -154,7 +160,7 @@ class Recording:
             scan = _scan(self._file, size)
             self._schemas, self._channels, self._chunks = scan.schemas, scan.channels, scan.chunks
             self._metadata_records = scan.metadata
-            self.truncation = scan.truncation
+            self.truncation = None if footer_read else scan.truncation
         self._chunks.sort(key=lambda c: (c.start_ns, c.offset))
         self.metadata: dict[str, str] = {}
         self.summary_metadata: dict[str, str] = {}
