@@ -335,3 +335,12 @@ def test_time_embedding_is_cos_then_sin_with_max_period_100():
     assert embedding[1, k].item() == pytest.approx(math.cos(0.5 * frequency), abs=1e-12)
     assert embedding[1, 16 + k].item() == pytest.approx(math.sin(0.5 * frequency), abs=1e-12)
     assert timestep_embedding(t, 7)[:, -1].abs().max() == 0
+
+
+def test_a_bf16_head_casts_its_inputs_and_stays_close_to_float64():
+    vlm, wrist, proprio = inputs(seed=4)
+    want = plain_reference_sample(randomised(TINY, seed=3), vlm, wrist, proprio, reference_noise(TINY, 2, 11), 10)
+    head = randomised(TINY, seed=3).to(torch.bfloat16)
+    got = sample_actions(head, vlm, wrist, proprio, generator=torch.Generator().manual_seed(11))
+    assert got.dtype == torch.bfloat16
+    assert (got.double() - want).abs().max() < 0.02 * want.abs().max()
