@@ -1,0 +1,279 @@
+"""PiperArm against the simulated firmware on a virtual bus, with a raw listener as witness."""
+
+from __future__ import annotations
+
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import can
+import numpy as np
+import pytest
+
+from drivers.base import Arm
+from drivers.piper import codec
+from drivers.piper.arm import PiperArm, PiperConnectionError
+from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
+from drivers.piper.sim import SimPiper
+from gta_app.messages import ArmState, CanFrame
+
+Q_START = np.array([0.0, 0.6, -0.6, 0.0, 0.2, 0.0])
+
+
+class Witness:
+    """Records every frame on the channel from its own bus, like `candump`."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.frames: list[can.Message] = []
+        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
+
+    def close(self) -> None:
+        self.notifier.stop()
+        self.bus.shutdown()
+
+    def sent_by_host(self, since: float = 0.0) -> list[can.Message]:
+        """Host commands seen, optionally only those stamped at or after `since` (time.time())."""
+        host_ids = {codec.MOTION_CTRL_1, codec.MOTION_CTRL_2, *codec.JOINT_TARGET_IDS, codec.GRIPPER_COMMAND,
+                    codec.MOTOR_ENABLE, codec.LEADER_FOLLOWER, 0x474, 0x475, 0x47A, 0x47D}
+        return [m for m in list(self.frames) if m.arbitration_id in host_ids and m.timestamp >= since]
+
+
+@dataclass
+class Rig:
+    sim: SimPiper
+    arm: PiperArm
+    witness: Witness
+    tapped: list[CanFrame]
+
+
+@pytest.fixture()
+def rig() -> Iterator[Rig]:
+    channel = f"arm-{uuid.uuid4().hex}"
+    sim = SimPiper(channel, q0=Q_START)
+    witness = Witness(channel)
+    tapped: list[CanFrame] = []
+    arm = PiperArm("virtual", channel, speed_percent=100, tap=tapped.append)
+    sim.start()
+    arm.connect(timeout=2.0)
+    yield Rig(sim, arm, witness, tapped)
+    arm.close()
+    sim.stop()
+    witness.close()
+
+
+def wait_for(predicate, timeout: float = 1.0, poll: float = 0.002):  # type: ignore[no-untyped-def]
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll)
+    return predicate()
+
+
+def faults(arm: PiperArm) -> tuple[str, ...]:
+    state = arm.state()
+    assert state is not None
+    return state.faults
+
+
+def test_connect_enables_everything_and_holds_where_it_is(rig: Rig) -> None:
+    assert isinstance(rig.arm, Arm)
+    state = wait_for(lambda: (s := rig.arm.state()) is not None and s.all_enabled and s.ctrl_mode == 1 and s)
+    assert isinstance(state, ArmState)
+    assert state.ctrl_mode == codec.CTRL_MODE_CAN and state.faults == ()
+    np.testing.assert_allclose(state.q, Q_START, atol=0.02)
+    np.testing.assert_allclose(rig.sim.true_state()[0], Q_START, atol=0.02)
+    assert set(state.last_seen_ns) >= {0x2A1, 0x2A5, 0x2A8, 0x251, 0x261}
+    assert state.flange_pose is not None and state.joint_velocity is not None
+    # Bring-up order on the wire: enable all, gripper clear-error, gripper enable, then a hold cycle.
+    sent = [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host()]
+    assert sent[0] == (codec.MOTOR_ENABLE, codec.encode_motor_enable(7, True))
+    codes = [data[6] for can_id, data in sent if can_id == codec.GRIPPER_COMMAND]
+    assert codes[:3] == [codec.GRIPPER_DISABLE_CLEAR, codec.GRIPPER_ENABLE, codec.GRIPPER_ENABLE]
+
+
+def test_follows_a_trajectory_within_limits(rig: Rig) -> None:
+    period = 0.005
+    states: list[ArmState] = []
+    start = time.monotonic()
+    tick = 0
+    while (t := time.monotonic() - start) < 1.2:
+        q = Q_START + np.array([0.4, 0.3, -0.3, 0.5, 0.3, 0.6]) * np.sin(2 * np.pi * 0.5 * t)
+        q[2] = 0.2  # beyond joint 3's upper limit (0): the driver clips it
+        rig.arm.command(q, 0.05)
+        state = rig.arm.state()
+        assert state is not None
+        states.append(state)
+        tick += 1
+        time.sleep(max(0.0, start + tick * period - time.monotonic()))
+    goal = Q_START + np.array([0.2, 0.1, 0.0, -0.2, 0.1, 0.3])
+    for _ in range(100):
+        rig.arm.command(goal, 0.03)
+        time.sleep(period)
+    final = rig.arm.state()
+    assert final is not None
+    np.testing.assert_allclose(final.q, np.clip(goal, JOINT_LOWER_RAD, JOINT_UPPER_RAD), atol=2e-3)
+    assert final.gripper_m == pytest.approx(0.03, abs=1e-3)
+    for state in states:
+        assert np.all(state.q >= JOINT_LOWER_RAD - 1e-6) and np.all(state.q <= JOINT_UPPER_RAD + 1e-6)
+        assert not any(f.startswith("angle_limit") for f in state.faults)
+    sent_j3 = [codec.decode_frame(0x156, m.data).first_rad for m in rig.witness.sent_by_host()  # type: ignore[union-attr]
+               if m.arbitration_id == 0x156]
+    assert max(sent_j3) <= JOINT_UPPER_RAD[2]
+
+
+def test_bus_silence_is_reported_within_60_ms(rig: Rig) -> None:
+    rig.sim.inject("silence")
+    state = wait_for(lambda: "bus_silent" in faults(rig.arm) and rig.arm.state(), timeout=1.0, poll=0.001)
+    assert state
+    noticed_ns = time.time_ns()
+    last_frame_ns = max(state.last_seen_ns.values())
+    assert (noticed_ns - last_frame_ns) / 1e6 <= 60.0
+
+
+def test_joint_comm_error_is_reported(rig: Rig) -> None:
+    rig.sim.inject("comm_error", joint=3)
+    reported = wait_for(lambda: {"joint_comm_error:J3", "arm_status:joint_comm_error", "feedback_stale:0x253"}
+                        <= set(faults(rig.arm)))
+    assert reported, faults(rig.arm)
+
+
+def test_quick_stop_and_collision_are_reported(rig: Rig) -> None:
+    rig.sim.inject("collision", joint=2)
+    assert wait_for(lambda: {"arm_status:collision", "motor_collision:J2"} <= set(faults(rig.arm)))
+    rig.sim.clear_faults()
+    rig.sim.inject("quick_stop")
+    assert wait_for(lambda: "arm_status:emergency_stop" in faults(rig.arm))
+
+
+def test_tap_sees_tx_and_rx_frames_as_on_the_wire(rig: Rig) -> None:
+    rig.tapped.clear()
+    t0 = time.time()
+    rig.arm.command(Q_START, 0.01)
+    time.sleep(0.05)
+    tx = [(f.arbitration_id, f.data) for f in rig.tapped if f.direction == "tx"]
+    assert [i for i, _ in tx] == [0x151, 0x155, 0x156, 0x157, 0x159]
+    wire = [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host(since=t0)]
+    assert wire == tx
+    rx = [f for f in rig.tapped if f.direction == "rx"]
+    assert {0x2A1, 0x2A5, 0x2A6, 0x2A7, 0x2A8, 0x251} <= {f.arbitration_id for f in rx}
+    by_stamp = {(m.arbitration_id, int(m.timestamp * 1e9)): bytes(m.data) for m in rig.witness.frames}
+    matched = [f for f in rx if by_stamp.get((f.arbitration_id, f.stamp_ns)) == f.data]
+    assert len(matched) >= 0.9 * len(rx)
+
+
+def test_close_sends_no_disable_reset_or_zeroing(rig: Rig) -> None:
+    for _ in range(20):
+        rig.arm.command(Q_START, 0.02)
+        time.sleep(0.005)
+    rig.arm.close()
+    count = len(rig.witness.sent_by_host())
+    time.sleep(0.1)
+    host = rig.witness.sent_by_host()
+    assert len(host) == count  # nothing after close
+    for m in host:
+        data = bytes(m.data)
+        assert not (m.arbitration_id == codec.MOTOR_ENABLE and data[1] == 1), "disable sent"
+        assert not (m.arbitration_id == codec.MOTION_CTRL_1 and data[0] == codec.STOP_RESUME), "reset sent"
+        assert not (m.arbitration_id == codec.GRIPPER_COMMAND and data[7] == codec.GRIPPER_SET_ZERO), "set-zero sent"
+        assert m.arbitration_id not in (0x474, 0x475, 0x470)
+    assert all(rig.sim.enabled())
+    rig.arm.close()  # twice is fine
+
+
+def test_hold_commands_the_measured_position(rig: Rig) -> None:
+    t0 = time.time()
+    rig.arm.hold()
+    time.sleep(0.02)
+    state = rig.arm.state()
+    assert state is not None
+    sent = {m.arbitration_id: bytes(m.data) for m in rig.witness.sent_by_host(since=t0)}
+    for can_id, data in zip(codec.JOINT_TARGET_IDS, codec.encode_joints(state.q)):
+        got = codec.decode_frame(can_id, sent[can_id])
+        want = codec.decode_frame(can_id, data)
+        assert got.first_rad == pytest.approx(want.first_rad, abs=1e-3)  # type: ignore[union-attr]
+
+
+def test_bad_and_unknown_frames_never_stop_feedback(rig: Rig) -> None:
+    intruder = can.Bus(interface="virtual", channel=rig.sim.channel)
+    try:
+        for data, can_id in ((b"\x01\x02", 0x2A5), (bytes(8), 0x123), (b"", 0x261)):
+            intruder.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        assert wait_for(lambda: rig.arm.malformed_frames >= 2 and rig.arm.unknown_frames >= 1)
+        before = rig.arm.state()
+        time.sleep(0.05)
+        after = rig.arm.state()
+        assert before is not None and after is not None and after.stamp_ns > before.stamp_ns
+    finally:
+        intruder.shutdown()
+
+
+def test_tx_failure_is_counted_and_reported(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
+    bus = rig.arm._bus
+    assert bus is not None
+
+    def refuse(msg: can.Message, timeout: float | None = None) -> None:
+        raise can.CanOperationError("Transmit buffer full")
+
+    monkeypatch.setattr(bus, "send", refuse)
+    rig.arm.command(Q_START, 0.0)
+    assert rig.arm.tx_errors == 1 and "tx_failed" in faults(rig.arm)
+    monkeypatch.undo()
+    rig.arm.command(Q_START, 0.0)
+    assert "tx_failed" not in faults(rig.arm)
+
+
+def test_bad_commands_are_rejected_and_send_nothing(rig: Rig) -> None:
+    t0 = time.time()
+    with pytest.raises(ValueError, match="6 finite"):
+        rig.arm.command(np.array([0.0, np.nan, 0, 0, 0, 0]), 0.0)
+    with pytest.raises(ValueError, match="6 finite"):
+        rig.arm.command(np.zeros(5), 0.0)
+    with pytest.raises(ValueError, match="gripper"):
+        rig.arm.command(np.zeros(6), float("inf"))
+    time.sleep(0.02)
+    assert rig.witness.sent_by_host(since=t0) == []
+
+
+def test_firmware_query(rig: Rig) -> None:
+    assert rig.arm.query_firmware().startswith("S-V1.")
+
+
+def test_connect_without_firmware_times_out_with_what_to_check() -> None:
+    channel = f"empty-{uuid.uuid4().hex}"
+    arm = PiperArm("virtual", channel)
+    t0 = time.monotonic()
+    with pytest.raises(PiperConnectionError) as info:
+        arm.connect(timeout=0.3)
+    assert time.monotonic() - t0 < 1.0
+    text = str(info.value)
+    for hint in ("no feedback", "interface up", "1 Mbit/s", "powered", "leader"):
+        assert hint in text
+    assert arm._bus is None  # released, so a retry can open it again
+
+
+def test_connect_reports_joints_that_do_not_enable() -> None:
+    channel = f"stuck-{uuid.uuid4().hex}"
+    with SimPiper(channel) as sim:
+        sim.inject("comm_error", joint=5)
+        with pytest.raises(PiperConnectionError, match=r"joints \[5\] did not report enabled"):
+            PiperArm("virtual", channel).connect(timeout=0.3)
+
+
+def test_unopenable_interface_says_so() -> None:
+    with pytest.raises(PiperConnectionError, match="cannot open CAN bus"):
+        PiperArm("no_such_interface", "can9").connect(timeout=0.1)
+
+
+def test_constructor_validates_settings() -> None:
+    with pytest.raises(ValueError, match="speed percent"):
+        PiperArm("virtual", "x", speed_percent=150)
+    with pytest.raises(ValueError, match="gripper effort"):
+        PiperArm("virtual", "x", gripper_effort_nm=7.0)
+
+
+def test_state_is_none_before_any_feedback() -> None:
+    assert PiperArm("virtual", "unused").state() is None
