@@ -158,7 +158,11 @@ class ReasoningState:
 
 @dataclass(frozen=True, slots=True)
 class ActionChunk:
-    """A chunk of absolute future targets; action k is due at source_stamp_ns + k * dt."""
+    """A chunk of absolute future targets; action k is due at source_stamp_ns + (k + 1) * dt.
+
+    The training data sample the chunk at num_actions + 1 even steps from the observation:
+    step 0 is the proprio the model was given, steps 1.. are the actions.
+    """
 
     source_stamp_ns: int
     reasoning_version: int
@@ -168,7 +172,7 @@ class ActionChunk:
     timings: Mapping[str, float] = field(default_factory=dict)  # milliseconds
 
     def due_ns(self, k: int) -> int:
-        return self.source_stamp_ns + round(k * self.dt * 1e9)
+        return self.source_stamp_ns + round((k + 1) * self.dt * 1e9)
 
 
 @dataclass(frozen=True, slots=True)
