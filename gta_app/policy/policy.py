@@ -28,9 +28,6 @@ from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
 
-CONTROL_DT = 1.0 / 30.0  # the Piper data's rate: action k is one 30 Hz step after k - 1
-
-
 class Policy:
     """A loaded GTA-VLA checkpoint with its reasoner and actor."""
 
@@ -50,6 +47,8 @@ class Policy:
         blank = np.zeros((MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0], 3), np.uint8)
         self.image_tokens = loaded.image_preprocessor.num_tokens(loaded.image_preprocessor(blank))
         self.feature_budget = self.head.vlm_token_budget(aux_tokens=self.image_tokens)
+        offsets = self.action_space.action_offsets_s(self.num_actions)
+        self._dt = float(offsets[0])  # the training chunk's sample interval (1/30 s for Piper data)
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
         self._actor_lock = threading.Lock()
         self._features: tuple[int, int, torch.Tensor] | None = None  # (version, epoch, on actor device)
@@ -93,7 +92,8 @@ class Policy:
 
     @property
     def dt(self) -> float:
-        return CONTROL_DT
+        """Seconds between consecutive actions of a chunk."""
+        return self._dt
 
     def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
         """Think about one primary frame. Bad task or guidance input raises ValueError."""
@@ -138,7 +138,7 @@ class Policy:
             source_stamp_ns=wrist_frame.stamp_ns,
             reasoning_version=reasoning.version,
             epoch=reasoning.epoch,
-            dt=CONTROL_DT,
+            dt=self._dt,
             actions=frozen_array(actions),
             timings={
                 "preprocess": (preprocessed - start) * 1000.0,

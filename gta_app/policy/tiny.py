@@ -98,9 +98,9 @@ def tiny_vlm_config() -> Qwen3VLConfig:
     )
 
 
-def tiny_gtavla_config() -> dict[str, Any]:
+def tiny_gtavla_config(action_mode: str = "joint") -> dict[str, Any]:
     """config.json of the checkpoint: the reference's Piper joint config, scaled down."""
-    return {
+    config = {
         "_name_or_path": "gtavla",
         "model_type": "gtavla",
         "architectures": ["GTAVLA"],
@@ -110,7 +110,7 @@ def tiny_gtavla_config() -> dict[str, Any]:
         "qwen3_use_flash_attn": False,
         "vlm_use_multi_layer": True,
         "vlm_multi_layer_indices": [-4, -3, -2, -1],
-        "action_mode": "joint",
+        "action_mode": action_mode,
         "use_proprio": True,
         "num_actions": 32,
         "num_views": 2,
@@ -133,8 +133,10 @@ def tiny_gtavla_config() -> dict[str, Any]:
         "cot_coord_scale": 1000,
         "cot_gripper_future_steps": 5,
         "use_dual_frequency": False,
-        "joint_norm_stats": TINY_NORM_STATS,
     }
+    if action_mode == "joint":
+        config["joint_norm_stats"] = TINY_NORM_STATS
+    return config
 
 
 PREPROCESSOR_CONFIG: dict[str, Any] = {
@@ -179,8 +181,11 @@ def _write_json(path: Path, value: Any) -> None:
     path.write_text(json.dumps(value, indent=2, sort_keys=True))
 
 
-def write_tiny_checkpoint(out_dir: str | Path, seed: int = 0) -> tuple[Path, Path]:
-    """Write `out_dir/ckpt-0` and `out_dir/base-model`; returns (checkpoint_dir, base_model_dir)."""
+def write_tiny_checkpoint(out_dir: str | Path, seed: int = 0, *, action_mode: str = "joint") -> tuple[Path, Path]:
+    """Write `out_dir/ckpt-0` and `out_dir/base-model`; returns (checkpoint_dir, base_model_dir).
+
+    `action_mode` is `joint` (the released Piper layout, with norm stats) or `ee6d`.
+    """
     out_dir = Path(out_dir)
     checkpoint_dir, base_dir = out_dir / "ckpt-0", out_dir / "base-model"
     checkpoint_dir.mkdir(parents=True, exist_ok=True)
@@ -190,7 +195,7 @@ def write_tiny_checkpoint(out_dir: str | Path, seed: int = 0) -> tuple[Path, Pat
     vlm_config.save_pretrained(str(base_dir))
     _write_json(base_dir / "preprocessor_config.json", PREPROCESSOR_CONFIG)
     _write_tokenizer(base_dir)
-    config = tiny_gtavla_config()
+    config = tiny_gtavla_config(action_mode)
     _write_json(checkpoint_dir / "config.json", config)
     _write_json(checkpoint_dir / "state.json", {"global_step": 0, "micro_step": 0})
 
