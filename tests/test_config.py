@@ -50,7 +50,8 @@ def test_shipped_sim_setup_validates():
     assert config.arm.driver == "sim"
     assert {"primary", "wrist"} <= set(config.cameras)
     names = [obj.name for obj in config.scene.objects]
-    assert names.count("red cup") >= 2 and "blue cup" in names and "green block" in names
+    assert sum(name.endswith("red cup") for name in names) >= 2  # ambiguous on purpose
+    assert "blue cup" in names and "green block" in names
 
 
 @pytest.mark.parametrize(
