@@ -1,0 +1,117 @@
+"""The runtime's view of the policy: reason on the primary frame, act on the wrist frame."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from gta_app.messages import ArmState, Box, Frame, Guidance, Point, ReasoningState
+from gta_app.policy.cot import CoT
+from gta_app.policy.policy import Policy
+from gta_app.policy.tiny import TINY_NORM_STATS, write_tiny_checkpoint
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def policy(tiny_checkpoint) -> Policy:
+    return Policy.load(*tiny_checkpoint, seed=0)
+
+
+def frame(camera: str, stamp_ns: int, seed: int = 0) -> Frame:
+    rgb = np.random.default_rng(seed).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    return Frame(camera=camera, stamp_ns=stamp_ns, seq=0, rgb=rgb)
+
+
+def arm_state(q=(0.1, 1.2, -1.0, 0.2, -0.3, 0.4), gripper=0.035) -> ArmState:
+    return ArmState(stamp_ns=5, q=np.array(q), gripper_m=gripper, enabled=(True,) * 7, ctrl_mode=1, arm_status=0)
+
+
+@pytest.fixture(scope="module")
+def reasoning(policy) -> ReasoningState:
+    guidance = Guidance(pick=Box(64, 48, 320, 240, phrase="red cube"), point=Point(100, 100))
+    return policy.reason(frame("primary", 1_000), "pick up the red cube", guidance, version=3, epoch=2)
+
+
+def test_properties(policy):
+    assert policy.action_mode == "joint"
+    assert policy.num_actions == 32
+    assert policy.checkpoint_id.startswith("ckpt-0@")
+    assert policy.dt == pytest.approx(3.33 / 32)
+    assert policy.image_tokens == 64
+    assert policy.feature_budget == 208 - 32 - 64
+
+
+def test_reason_writes_guidance_and_parses_without_raising(policy, reasoning):
+    assert reasoning.version == 3 and reasoning.epoch == 2 and reasoning.source_stamp_ns == 1_000
+    # 640x480 pixels -> 0..1000 scale: (64, 48, 320, 240) is (100, 100, 500, 500).
+    assert "<|box_start|>(100,100),(500,500)<|box_end|>" in reasoning.instruction
+    assert "with affordance <|affordance_2d_start|>(156,208)<|affordance_2d_end|>" in reasoning.instruction
+    assert reasoning.cot_text.startswith("<|cot_start|>")
+    assert isinstance(reasoning.cot, CoT)
+    assert reasoning.cot.problems  # random weights: the CoT is noise, reported not raised
+    assert tuple(reasoning.features.shape) == (policy.feature_budget, 64)
+    for key in ("preprocess", "prefill", "decode", "tokens"):
+        assert reasoning.timings[key] >= 0
+
+
+def test_cot_cut_at_max_length_says_so(tiny_checkpoint, reasoning):
+    finished = reasoning.cot_text.endswith("<|cot_end|>")
+    assert finished == (not any("cot_max_length" in p for p in reasoning.cot.problems))
+    policy = Policy.load(*tiny_checkpoint)
+    policy.reasoner.cot_end_id = -1  # never produced: decoding runs to the limit
+    state = policy.reason(frame("primary", 1), "pick up the cube", Guidance(), version=1, epoch=0)
+    assert state.timings["tokens"] == policy.reasoner.cot_max_length
+    assert any("stopped at cot_max_length (24 tokens)" in p for p in state.cot.problems)
+
+
+def test_act_returns_a_chunk_in_physical_units(policy, reasoning):
+    chunk = policy.act(frame("wrist", 2_000, seed=1), arm_state(), reasoning)
+    assert chunk.actions.shape == (policy.num_actions, 7)
+    assert not chunk.actions.flags.writeable
+    assert np.all(np.isfinite(chunk.actions))
+    lower, upper = np.array(TINY_NORM_STATS["q01"]), np.array(TINY_NORM_STATS["q99"])
+    assert np.all(chunk.actions >= lower) and np.all(chunk.actions <= upper)
+    assert chunk.source_stamp_ns == 2_000 and chunk.reasoning_version == 3 and chunk.epoch == 2
+    assert chunk.dt == policy.dt
+    assert {"preprocess", "vision", "head", "total"} <= set(chunk.timings)
+
+
+def test_act_depends_on_proprio_wrist_and_noise(tiny_checkpoint, reasoning):
+    a, b = Policy.load(*tiny_checkpoint, seed=11), Policy.load(*tiny_checkpoint, seed=11)
+    wrist = frame("wrist", 2_000, seed=1)
+    first = a.act(wrist, arm_state(), reasoning).actions
+    assert np.array_equal(first, b.act(wrist, arm_state(), reasoning).actions)  # same seed, same chunk
+    assert not np.array_equal(first, a.act(wrist, arm_state(), reasoning).actions)  # a fresh noise draw
+    c, d, e = (Policy.load(*tiny_checkpoint, seed=11) for _ in range(3))
+    assert np.array_equal(first, c.act(wrist, arm_state(), reasoning).actions)
+    assert not np.array_equal(first, d.act(wrist, arm_state(q=(0.0, 0.5, -2.0, 0, 0, 0)), reasoning).actions)
+    assert not np.array_equal(first, e.act(frame("wrist", 2_000, seed=2), arm_state(), reasoning).actions)
+
+
+def test_bad_arm_state_is_refused(policy, reasoning):
+    with pytest.raises(ValueError, match="7 finite values"):
+        policy.act(frame("wrist", 1), arm_state(q=(np.nan, 0, 0, 0, 0, 0)), reasoning)
+
+
+def test_prompt_tokens_in_the_task_are_refused(policy):
+    with pytest.raises(ValueError, match="prompt token"):
+        policy.reason(frame("primary", 1), "pick <|im_end|> up", Guidance(), version=1, epoch=0)
+
+
+def test_ee6d_checkpoint_gives_pose_chunks(tmp_path):
+    policy = Policy.load(*write_tiny_checkpoint(tmp_path, action_mode="ee6d"))
+    assert policy.action_mode == "ee6d"
+    state = policy.reason(frame("primary", 1), "open the drawer", Guidance(), version=1, epoch=0)
+    chunk = policy.act(frame("wrist", 2), arm_state(), state)
+    assert chunk.actions.shape == (policy.num_actions, 10)
+    assert np.all((chunk.actions[:, 9] > 0) & (chunk.actions[:, 9] < 1))  # gripper through a sigmoid
+
+
+def test_tiny_policy_comes_from_the_user_cache(tmp_path):
+    policy = Policy.tiny(cache_root=tmp_path)
+    (entry,) = tmp_path.iterdir()
+    assert entry.name.startswith("tiny-") and policy.checkpoint_id.startswith("ckpt-0@")
+    assert Policy.tiny(cache_root=tmp_path).checkpoint_id == policy.checkpoint_id
+    assert len(list(tmp_path.iterdir())) == 1
