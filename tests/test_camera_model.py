@@ -148,7 +148,8 @@ def test_sim_setup_loads_here_and_in_the_app_config() -> None:
 def test_save_changes_only_the_camera_and_keeps_comments(tmp_path: Path) -> None:
     path = tmp_path / "cell.toml"
     shutil.copy(SIM_SETUP, path)
-    path.write_text(path.read_text() + "\n# operator note: keep this line\n[arm]\ndriver = \"sim\"  # inline comment\n")
+    text = path.read_text().replace("fps = 30\n", "fps = 30  # inline comment\n")
+    path.write_text("# operator note: keep this line\n" + text)
     before = tomllib.loads(path.read_text())
     rng = np.random.default_rng(2)
     pose = np.eye(4)
@@ -160,7 +161,8 @@ def test_save_changes_only_the_camera_and_keeps_comments(tmp_path: Path) -> None
     save_camera_model(path, calibrated)
 
     text = path.read_text()
-    assert "# operator note: keep this line" in text and "# inline comment" in text
+    assert text.startswith("# operator note: keep this line\n")
+    assert text.count("fps = 30  # inline comment") == 2  # in the saved camera's section too
     assert "# Eye-in-hand: rigid on the flange" in text
     after = tomllib.loads(text)
     assert {k: v for k, v in after.items() if k != "cameras"} == {k: v for k, v in before.items() if k != "cameras"}

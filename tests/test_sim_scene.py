@@ -8,43 +8,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sim_poses import ArmStub, grasp_q
 
 from calibration.camera_model import CameraModel, load_camera_models
 from drivers.base import Camera
-from drivers.piper.kinematics import flange_pose, inverse_kinematics
+from drivers.piper.kinematics import flange_pose
 from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimCamera, SimScene, load_scene
 from gta_app.messages import Event
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 MODELS = load_camera_models(SIM_SETUP)
-REST = np.zeros(6)
 MAGENTA = (255, 0, 255)
-
-
-class ArmStub:
-    """Ground truth the scene reads: joint angles and gripper opening, set by the test."""
-
-    def __init__(self, q: np.ndarray = REST, gripper_m: float = 0.07) -> None:
-        self.q = np.asarray(q, dtype=float)
-        self.gripper_m = gripper_m
-
-    def __call__(self) -> tuple[np.ndarray, float]:
-        return self.q.copy(), self.gripper_m
-
-
-def grasp_q(x: float, y: float, tcp_z: float, seed: np.ndarray | None = None) -> np.ndarray:
-    """Joint angles that put the grasp centre at (x, y, tcp_z), fingers closing along base y
-    and pointing down, leaning 30 degrees away from the base (the Piper's wrist cannot point
-    straight down much above the table)."""
-    tilt = np.radians(30.0)
-    pose = np.eye(4)
-    pose[:3, :3] = np.column_stack(
-        [(-np.cos(tilt), 0.0, -np.sin(tilt)), (0.0, 1.0, 0.0), (np.sin(tilt), 0.0, -np.cos(tilt))]
-    )
-    pose[:3, 3] = np.array([x, y, tcp_z]) - FINGER_CENTER_Z_M * pose[:3, 2]
-    q = inverse_kinematics(pose, np.array([0.0, 1.77, -0.84, 0.0, 0.78, 0.0]) if seed is None else seed)
-    assert q is not None, f"no IK solution for a grasp at {(x, y, tcp_z)}"
-    return q
 
 
 def blob_centroid(image: np.ndarray) -> np.ndarray:
