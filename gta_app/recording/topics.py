@@ -256,7 +256,8 @@ def load_json(data: bytes) -> dict[str, Any]:
 
 def encode_frame(frame: Frame, jpeg_quality: int = 90) -> CompressedImage:
     """JPEG-encode an RGB frame (OpenCV wants BGR) into a Foxglove CompressedImage."""
-    ok, jpeg = cv2.imencode(".jpg", frame.rgb[..., ::-1], (cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)))
+    bgr = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)  # SIMD; half the cost of encoding a reversed view
+    ok, jpeg = cv2.imencode(".jpg", bgr, (cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)))
     if not ok:
         raise ValueError(f"JPEG encoding failed for {frame.camera} frame {frame.seq} of shape {frame.rgb.shape}")
     return CompressedImage(
@@ -274,7 +275,7 @@ def decode_frame(
     bgr = cv2.imdecode(np.frombuffer(image.data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"cannot decode {image.format!r} image of {len(image.data)} bytes from {camera}")
-    rgb = np.ascontiguousarray(bgr[..., ::-1])
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     rgb.flags.writeable = False
     stamp = timestamp_ns(image.timestamp) if stamp_ns is None else stamp_ns
     return Frame(camera=camera, stamp_ns=stamp, seq=seq, rgb=rgb, intrinsics=intrinsics)
