@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 # Feedback, arm -> host.
 ARM_STATUS = 0x2A1
@@ -91,6 +91,23 @@ class MalformedFrame(ValueError):
 # ---------------------------------------------------------------- value types
 
 
+def _slot_init(cls: type) -> type:
+    """Give a frozen slotted dataclass an __init__ that fills its slots directly.
+
+    The generated frozen __init__ routes every field through object.__setattr__; the RX
+    thread builds about 3,000 of these a second per arm and slot descriptors halve that
+    cost. Immutability is unchanged: assignment after construction still raises.
+    """
+    names = [f.name for f in fields(cls)]
+    setters = {f"_set_{name}": getattr(cls, name).__set__ for name in names}
+    body = "".join(f"    _set_{name}(self, {name})\n" for name in names)
+    namespace: dict[str, Callable[..., None]] = {}
+    exec(f"def __init__(self, {', '.join(names)}):\n{body}", setters, namespace)
+    cls.__init__ = namespace["__init__"]  # type: ignore[misc]
+    return cls
+
+
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class ArmStatus:
     """0x2A1: controller state; flag fields are bit masks, bit i = joint i+1."""
@@ -105,6 +122,7 @@ class ArmStatus:
     comm_error_flags: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class PosePair:
     """0x2A2-0x2A4 / 0x152-0x154: two of (x, y, z [m], rx, ry, rz [rad]); `part` 0, 1 or 2."""
@@ -114,6 +132,7 @@ class PosePair:
     second: float
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class JointPair:
     """0x2A5-0x2A7 / 0x155-0x157: joints 2*pair+1 and 2*pair+2, rad."""
@@ -123,6 +142,7 @@ class JointPair:
     second_rad: float
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class GripperFeedback:
     """0x2A8: stroke (0 = closed), effort, status (bit6 enabled, bits0-5 faults)."""
@@ -140,6 +160,7 @@ class GripperFeedback:
         return self.status & 0x3F
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotorHighSpeed:
     """0x251-0x256: joint 1..6 speed and current; `position_raw` has an unclear unit."""
@@ -150,6 +171,7 @@ class MotorHighSpeed:
     position_raw: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotorLowSpeed:
     """0x261-0x266: joint 1..6 driver health; status bit6 enabled, bit4 collision, bit7 stall."""
@@ -166,6 +188,7 @@ class MotorLowSpeed:
         return bool(self.status & 0x40)
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotorLimits:
     """0x473: the firmware's angle and speed limits of one motor."""
@@ -176,6 +199,7 @@ class MotorLimits:
     max_speed_rad_s: float
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class InstructionAck:
     """0x476: low byte of the acknowledged command id, and the set-zero result byte."""
@@ -184,6 +208,7 @@ class InstructionAck:
     set_zero_ok: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class FirmwareChunk:
     """0x4AF: a piece of the firmware version string (the query uses the same id)."""
@@ -191,6 +216,7 @@ class FirmwareChunk:
     data: bytes
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotionCtrl1:
     """0x150: stop (0 none, 1 quick stop, 2 resume/reset), trajectory and drag-teach codes."""
@@ -200,6 +226,7 @@ class MotionCtrl1:
     drag_teach: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotionCtrl2:
     """0x151: control mode, move mode, speed percent, MIT flag, dwell, mount."""
@@ -212,6 +239,7 @@ class MotionCtrl2:
     mount: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class GripperCommand:
     """0x159: stroke target, effort limit, enable code, set-zero byte."""
@@ -222,6 +250,7 @@ class GripperCommand:
     set_zero: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class LeaderFollower:
     """0x470: 0xFA leader, 0xFC follower (persisted in the arm's flash)."""
@@ -229,6 +258,7 @@ class LeaderFollower:
     role: int
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotorEnable:
     """0x471: motor 1..6 or 7 = all; enable True (2) or disable False (1)."""
@@ -237,6 +267,7 @@ class MotorEnable:
     enable: bool
 
 
+@_slot_init
 @dataclass(frozen=True, slots=True)
 class MotorQuery:
     """0x472: motor, query kind (1 -> 0x473 reply, 2 -> 0x47C reply)."""
@@ -264,12 +295,13 @@ def _wire_int(name: str, value: float, lo: int, hi: int) -> int:
     return wire
 
 
-def _i32(name: str, value: float) -> int:
-    return _wire_int(name, value, -0x8000_0000, 0x7FFF_FFFF)
-
-
 def _u8(name: str, value: int) -> int:
     return _wire_int(name, value, 0, 0xFF)
+
+
+def _unfit(what: str, *values: float) -> ValueError:
+    """The error of a hot-path encoder whose rounded values did not pack (NaN, overflow)."""
+    return ValueError(f"{what} {values!r} do not fit the wire range")
 
 
 # ---------------------------------------------------------------- feedback encoders
@@ -278,30 +310,32 @@ def _u8(name: str, value: int) -> int:
 def encode_arm_status(status: ArmStatus) -> bytes:
     """0x2A1 from an ArmStatus."""
     s = status
-    return _STATUS.pack(
-        _u8("ctrl mode", s.ctrl_mode), _u8("arm status", s.arm_status), _u8("mode feed", s.mode_feed),
-        _u8("teach status", s.teach_status), _u8("motion status", s.motion_status),
-        _u8("trajectory index", s.trajectory_index), _u8("angle-limit flags", s.angle_limit_flags),
-        _u8("comm-error flags", s.comm_error_flags),
-    )
+    values = (s.ctrl_mode, s.arm_status, s.mode_feed, s.teach_status, s.motion_status,
+              s.trajectory_index, s.angle_limit_flags, s.comm_error_flags)
+    try:
+        return _STATUS.pack(*values)
+    except struct.error:
+        raise _unfit("arm status bytes", *values) from None
 
 
 def encode_pose_pair(part: int, first: float, second: float) -> bytes:
     """0x2A2-0x2A4 / 0x152-0x154: part 0 (x, y m), 1 (z m, rx rad), 2 (ry, rz rad)."""
-    if part == 0:
-        return _I32_I32.pack(_i32("x", first * UM_PER_M), _i32("y", second * UM_PER_M))
-    if part == 1:
-        return _I32_I32.pack(_i32("z", first * UM_PER_M), _i32("rx", second * MDEG_PER_RAD))
-    if part == 2:
-        return _I32_I32.pack(_i32("ry", first * MDEG_PER_RAD), _i32("rz", second * MDEG_PER_RAD))
-    raise ValueError(f"pose part must be 0, 1 or 2, got {part}")
+    if part not in (0, 1, 2):
+        raise ValueError(f"pose part must be 0, 1 or 2, got {part}")
+    first_scale = UM_PER_M if part < 2 else MDEG_PER_RAD
+    second_scale = UM_PER_M if part == 0 else MDEG_PER_RAD
+    try:
+        return _I32_I32.pack(round(first * first_scale), round(second * second_scale))
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit(f"pose part {part} values", first, second) from None
 
 
 def encode_joint_pair(first_rad: float, second_rad: float) -> bytes:
     """0x2A5-0x2A7 / 0x155-0x157: two joint angles, rad -> 0.001 deg."""
-    return _I32_I32.pack(
-        _i32("joint angle", first_rad * MDEG_PER_RAD), _i32("joint angle", second_rad * MDEG_PER_RAD)
-    )
+    try:
+        return _I32_I32.pack(round(first_rad * MDEG_PER_RAD), round(second_rad * MDEG_PER_RAD))
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit("joint angles (rad)", first_rad, second_rad) from None
 
 
 def encode_joints(q: Iterable[float]) -> tuple[bytes, bytes, bytes]:
@@ -309,38 +343,46 @@ def encode_joints(q: Iterable[float]) -> tuple[bytes, bytes, bytes]:
     a = [float(v) for v in q]
     if len(a) != 6:
         raise ValueError(f"need 6 joint angles, got {len(a)}")
-    return encode_joint_pair(a[0], a[1]), encode_joint_pair(a[2], a[3]), encode_joint_pair(a[4], a[5])
+    k, pack = MDEG_PER_RAD, _I32_I32.pack
+    try:
+        return (
+            pack(round(a[0] * k), round(a[1] * k)),
+            pack(round(a[2] * k), round(a[3] * k)),
+            pack(round(a[4] * k), round(a[5] * k)),
+        )
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit("joint angles (rad)", *a) from None
 
 
 def encode_gripper_feedback(stroke_m: float, effort_nm: float, status: int) -> bytes:
     """0x2A8: stroke m -> 0.001 mm (i32), effort N*m -> 0.001 N*m (i16), status byte."""
-    return _GRIPPER_FB.pack(
-        _i32("gripper stroke", stroke_m * UM_PER_M),
-        _wire_int("gripper effort", effort_nm * 1000.0, -0x8000, 0x7FFF),
-        _u8("gripper status", status),
-    ) + b"\x00"
+    try:
+        return _GRIPPER_FB.pack(round(stroke_m * UM_PER_M), round(effort_nm * 1000.0), status) + b"\x00"
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit("gripper stroke (m), effort (N*m), status", stroke_m, effort_nm, status) from None
 
 
 def encode_motor_high_speed(speed_rad_s: float, current_a: float, position_raw: int) -> bytes:
     """0x251-0x256: speed 0.001 rad/s (i16), current 0.001 A (i16), position (i32)."""
-    return _HIGH_SPEED.pack(
-        _wire_int("motor speed", speed_rad_s * 1000.0, -0x8000, 0x7FFF),
-        _wire_int("motor current", current_a * 1000.0, -0x8000, 0x7FFF),
-        _i32("motor position", position_raw),
-    )
+    try:
+        return _HIGH_SPEED.pack(round(speed_rad_s * 1000.0), round(current_a * 1000.0), position_raw)
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit("motor speed (rad/s), current (A), position", speed_rad_s, current_a, position_raw) from None
 
 
 def encode_motor_low_speed(
     voltage_v: float, driver_temp_c: int, motor_temp_c: int, status: int, bus_current_a: float
 ) -> bytes:
     """0x261-0x266: 0.1 V (u16), driver deg C (i16), motor deg C (i8), status, 0.001 A (u16)."""
-    return _LOW_SPEED.pack(
-        _wire_int("voltage", voltage_v * 10.0, 0, 0xFFFF),
-        _wire_int("driver temperature", driver_temp_c, -0x8000, 0x7FFF),
-        _wire_int("motor temperature", motor_temp_c, -0x80, 0x7F),
-        _u8("motor status", status),
-        _wire_int("bus current", bus_current_a * 1000.0, 0, 0xFFFF),
-    )
+    try:
+        return _LOW_SPEED.pack(
+            round(voltage_v * 10.0), driver_temp_c, motor_temp_c, status, round(bus_current_a * 1000.0)
+        )
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit(
+            "voltage (V), temperatures (deg C), status, bus current (A)",
+            voltage_v, driver_temp_c, motor_temp_c, status, bus_current_a,
+        ) from None
 
 
 def encode_motor_limits(
@@ -389,10 +431,10 @@ def encode_motion_ctrl_2(
         raise ValueError(f"move mode must be 0..5, got {move_mode}")
     if mit_mode not in (MIT_OFF, MIT_ON):
         raise ValueError(f"MIT flag must be 0x00 or 0xAD, got {mit_mode:#x}")
-    return _BYTES6.pack(
-        _u8("ctrl mode", ctrl_mode), move_mode, speed_percent, mit_mode, _u8("dwell", dwell),
-        _u8("mount", mount),
-    ) + b"\x00\x00"
+    try:
+        return _BYTES6.pack(ctrl_mode, move_mode, speed_percent, mit_mode, dwell, mount) + b"\x00\x00"
+    except struct.error:
+        raise _unfit("ctrl mode, dwell, mount", ctrl_mode, dwell, mount) from None
 
 
 def encode_gripper_command(
@@ -405,9 +447,10 @@ def encode_gripper_command(
         raise ValueError(f"gripper code must be 0..3, got {code}")
     if set_zero not in (0, GRIPPER_SET_ZERO):
         raise ValueError(f"gripper set-zero byte must be 0 or 0xAE, got {set_zero:#x}")
-    return _GRIPPER_CMD.pack(
-        _i32("gripper stroke", stroke_m * UM_PER_M), round(effort_nm * 1000.0), code, set_zero
-    )
+    try:
+        return _GRIPPER_CMD.pack(round(stroke_m * UM_PER_M), round(effort_nm * 1000.0), code, set_zero)
+    except (struct.error, ValueError, OverflowError):
+        raise _unfit("gripper stroke (m)", stroke_m) from None
 
 
 def encode_leader_follower(role: int) -> bytes:
