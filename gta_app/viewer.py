@@ -1,0 +1,523 @@
+"""Rerun logging shared by live runs and replay.
+
+The viewer is a consumer behind a bounded queue: every `log_*` call is a non-blocking
+`put` that drops (and counts) when the queue is full, so the control loop, the camera
+readers and the workers never wait on rerun. All rerun work (JPEG encoding, overlays,
+`set_time`, `log`) happens on the viewer's own thread, into a `RecordingStream` the viewer
+owns, so two viewers (tests, a run and a replay) never share rerun's global state.
+
+Everything is logged on one `time` timeline stamped with the message's own wall-clock
+nanoseconds, never as static data, so a recording can be scrubbed back frame by frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from gta_app.messages import (
+    STATE_NAMES,
+    ActionChunk,
+    ArmState,
+    Box,
+    Event,
+    Frame,
+    Guidance,
+    GuidanceEvent,
+    JointCommand,
+    Point,
+    ReasoningState,
+    Trace,
+)
+from gta_app.policy.cot import CoT, model_box_to_pixels, model_to_pixels
+
+log = logging.getLogger(__name__)
+
+TIMELINE = "time"
+PRIMARY = "primary"
+WRIST = "wrist"
+SINKS = "none, spawn, web, or a file path ending in .rrd"
+
+# Entity paths (one place, so the blueprint, the tests and the replay agree).
+COT_TEXT = "reasoning/cot"
+REASONING_LOG = "log/reasoning"
+EVENTS_LOG = "log/events"
+GUIDANCE_LOG = "log/guidance"
+
+
+def image_path(camera: str) -> str:
+    return f"camera/{camera}/image"
+
+
+def cot_overlay_path() -> str:
+    return f"camera/{PRIMARY}/cot"
+
+
+def guidance_overlay_path() -> str:
+    return f"camera/{PRIMARY}/guidance"
+
+
+def joint_path(joint: str, series: str) -> str:
+    """`series` is measured, commanded or planned."""
+    return f"joints/{joint}/{series}"
+
+
+# The model's overlays and the operator's guidance must never be confused on screen.
+MODEL_COLOR = (0, 200, 255)
+OBJECT_COLOR = (200, 200, 200)
+GUIDANCE_COLOR = (255, 0, 200)
+SERIES_COLORS = {"measured": (80, 160, 255), "commanded": (255, 140, 0), "planned": (120, 220, 120)}
+WARN_KINDS = frozenset({"watchdog", "fault", "drop"})
+
+
+class ViewerError(RuntimeError):
+    """The requested viewer sink cannot be opened here; the message says why and what to use."""
+
+
+def has_display() -> bool:
+    """Whether a native viewer window can open (macOS and Windows always can)."""
+    if sys.platform != "linux":
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """Primary view with overlays, wrist view, CoT text, joint plots and the logs."""
+    joint_plots = rrb.Grid(
+        *(rrb.TimeSeriesView(origin=f"joints/{name}", name=name) for name in STATE_NAMES),
+        grid_columns=2,
+        name="joints",
+    )
+    cameras = rrb.Vertical(
+        rrb.Spatial2DView(origin=f"camera/{PRIMARY}", name="primary"),
+        rrb.Spatial2DView(origin=f"camera/{WRIST}", name="wrist"),
+        row_shares=[3, 2],
+    )
+    text = rrb.Horizontal(
+        rrb.TextDocumentView(origin=COT_TEXT, name="chain of thought"),
+        rrb.TextLogView(origin="log", name="events"),
+    )
+    return rrb.Blueprint(
+        rrb.Horizontal(cameras, rrb.Vertical(text, joint_plots, row_shares=[2, 3]), column_shares=[2, 3]),
+        collapse_panels=True,
+    )
+
+
+class Viewer:
+    """Non-blocking rerun logging of one episode (or one replay) to one sink.
+
+    `sink` is `none` (no thread, no rerun stream: every call returns at once), `spawn`
+    (a native viewer window; needs a display), `web` (a rerun gRPC server and web viewer,
+    both bound to 127.0.0.1; the URL is printed and kept in `url`) or a path ending in
+    `.rrd`. `RERUN=off` in the environment turns any sink into `none`.
+
+    `lossless=True` makes full-queue calls wait instead of dropping; it is meant for
+    offline producers such as replay, never for a live run.
+    """
+
+    def __init__(
+        self,
+        sink: str,
+        *,
+        application_id: str = "gta-app",
+        recording_id: str | None = None,
+        queue_size: int = 512,
+        jpeg_quality: int = 80,
+        lossless: bool = False,
+        grpc_port: int = 9876,
+        web_port: int = 9090,
+    ) -> None:
+        if queue_size < 1:
+            raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        if not 1 <= jpeg_quality <= 100:
+            raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
+        self.sink = sink
+        self.url: str | None = None
+        self._jpeg_params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality]
+        self._lossless = lossless
+        self._dropped = 0
+        self._failed = 0
+        self._drop_lock = threading.Lock()
+        self._queue: queue.Queue[tuple[Callable[[Any], None], Any] | None] | None = None
+        self._server: subprocess.Popen[bytes] | None = None
+        self._primary_size: tuple[int, int] | None = None
+        self._closed = False
+
+        kind = _sink_kind(sink)
+        if kind == "none":
+            return
+        recording = rr.RecordingStream(application_id, recording_id=recording_id)
+        if not recording.is_enabled():
+            log.info("RERUN=off: viewer sink %r disabled", sink)
+            return
+        recording.set_log_time_enabled(False)
+        self._recording = recording
+        self._open_sink(kind, sink, grpc_port, web_port)
+        self._queue = queue.Queue(maxsize=queue_size)
+        self._thread = threading.Thread(target=self._consume, name="viewer", daemon=True)
+        self._thread.start()
+        self._submit(self._draw_series_styles, None)
+
+    # ---- producer side: called from any thread, never blocks (unless lossless) ----
+
+    @property
+    def enabled(self) -> bool:
+        """False for sink `none` or `RERUN=off`: callers may skip building what they would log."""
+        return self._queue is not None
+
+    @property
+    def dropped(self) -> int:
+        """How many log calls were dropped because the queue was full."""
+        return self._dropped
+
+    @property
+    def failed(self) -> int:
+        """How many queued items raised while being logged (each is also logged once as an error)."""
+        return self._failed
+
+    def log_frame(self, frame: Frame) -> None:
+        """A camera image under `camera/<name>/image`, JPEG-encoded on the viewer thread."""
+        self._submit(self._draw_frame, frame)
+
+    def log_reasoning(self, state: ReasoningState) -> None:
+        """The CoT text, and its objects, pick, place, affordance and path over the primary image."""
+        self._submit(self._draw_reasoning, state)
+
+    def log_guidance(self, guidance: Guidance, stamp_ns: int) -> None:
+        """The operator's active spatial guidance over the primary image, in its own colour."""
+        self._submit(self._draw_guidance, (guidance, stamp_ns))
+
+    def log_guidance_event(self, event: GuidanceEvent) -> None:
+        """One operator line and what became of it, in the guidance log."""
+        self._submit(self._draw_guidance_event, event)
+
+    def log_state(self, state: ArmState) -> None:
+        """Measured joints and gripper, one plot per joint."""
+        self._submit(self._draw_state, state)
+
+    def log_command(self, command: JointCommand) -> None:
+        """Commanded joints and gripper, on the same plots as the measured ones."""
+        self._submit(self._draw_command, command)
+
+    def log_chunk(self, chunk: ActionChunk) -> None:
+        """The planned trajectory of a chunk, each action at the time it is due."""
+        self._submit(self._draw_chunk, chunk)
+
+    def log_event(self, event: Event) -> None:
+        """An episode event; watchdogs, faults and drops are warnings."""
+        self._submit(self._draw_event, event)
+
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until everything queued so far is logged and handed to the sink; False on timeout."""
+        if self._queue is None:
+            return True
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self._queue.unfinished_tasks:
+            if deadline is not None and time.monotonic() > deadline:
+                return False
+            if not self._thread.is_alive():
+                return False
+            time.sleep(0.002)
+        self._recording.flush(timeout_sec=1e38 if deadline is None else max(0.0, deadline - time.monotonic()))
+        return True
+
+    def close(self, timeout: float = 10.0) -> None:
+        """Log what is queued, finish the sink (an .rrd gets its footer) and stop the thread."""
+        if self._closed:
+            return
+        self._closed = True
+        if self._queue is None:
+            return
+        try:
+            self._queue.put(None, timeout=timeout)
+        except queue.Full:
+            log.error("viewer thread stalled; closing with %d items unlogged", self._queue.qsize())
+        self._thread.join(timeout)
+        try:
+            self._recording.flush(timeout_sec=timeout)
+        except Exception as exc:  # a stalled gRPC peer must not keep the app from shutting down
+            log.error("viewer flush failed: %s", exc)
+        self._recording.disconnect()
+        if self._server is not None:
+            self._server.terminate()
+            try:
+                self._server.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self._server.kill()
+                self._server.wait()
+        if self._dropped:
+            log.warning("viewer dropped %d log calls (queue full)", self._dropped)
+
+    def __enter__(self) -> Viewer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _submit(self, draw: Callable[[Any], None], payload: Any) -> None:
+        if self._queue is None or self._closed:
+            return
+        try:
+            if self._lossless:
+                self._queue.put((draw, payload))
+            else:
+                self._queue.put_nowait((draw, payload))
+        except queue.Full:
+            with self._drop_lock:
+                self._dropped += 1
+
+    # ---- sinks ----
+
+    def _open_sink(self, kind: str, sink: str, grpc_port: int, web_port: int) -> None:
+        blueprint = default_blueprint()
+        if kind == "rrd":
+            path = Path(sink)
+            if not path.parent.is_dir():
+                raise ViewerError(f"cannot write {sink}: folder {path.parent} does not exist")
+            self._recording.save(path, default_blueprint=blueprint)
+        elif kind == "spawn":
+            if not has_display():
+                raise ViewerError(
+                    "viewer 'spawn' needs a display (DISPLAY / WAYLAND_DISPLAY is not set); "
+                    "use --viewer web or --viewer PATH.rrd instead"
+                )
+            self._recording.spawn(port=grpc_port, default_blueprint=blueprint, hide_welcome_screen=True)
+        else:
+            self._server = _start_web_server(grpc_port, web_port)
+            grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            self._recording.connect_grpc(grpc_url, default_blueprint=blueprint)
+            self.url = f"http://127.0.0.1:{web_port}/?url={quote(grpc_url, safe='')}"
+            print(f"rerun web viewer: {self.url}", flush=True)
+
+    # ---- consumer side: the viewer thread only ----
+
+    def _consume(self) -> None:
+        assert self._queue is not None
+        reported: set[str] = set()
+        while True:
+            item = self._queue.get()
+            try:
+                if item is None:
+                    return
+                draw, payload = item
+                try:
+                    draw(payload)
+                except Exception:
+                    self._failed += 1
+                    if draw.__name__ not in reported:
+                        reported.add(draw.__name__)
+                        log.exception("viewer could not log %s", draw.__name__.removeprefix("_draw_"))
+            finally:
+                self._queue.task_done()
+
+    def _at(self, stamp_ns: int) -> None:
+        self._recording.set_time(TIMELINE, timestamp=np.datetime64(int(stamp_ns), "ns"))
+
+    def _draw_series_styles(self, _: None) -> None:
+        for name in STATE_NAMES:
+            for series, color in SERIES_COLORS.items():
+                style = (
+                    rr.SeriesPoints(colors=[color], names=[series], marker_sizes=[1.5])
+                    if series == "planned"
+                    else rr.SeriesLines(colors=[color], names=[series])
+                )
+                self._recording.log(joint_path(name, series), style, static=True)
+
+    def _draw_frame(self, frame: Frame) -> None:
+        ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), self._jpeg_params)
+        if not ok:
+            raise ValueError(f"JPEG encoding failed for a {frame.rgb.shape} frame from {frame.camera}")
+        if frame.camera == PRIMARY:
+            self._primary_size = (frame.rgb.shape[1], frame.rgb.shape[0])
+        self._at(frame.stamp_ns)
+        self._recording.log(image_path(frame.camera), rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+
+    def _draw_reasoning(self, state: ReasoningState) -> None:
+        self._at(state.source_stamp_ns)
+        self._recording.log(COT_TEXT, rr.TextDocument(cot_markdown(state), media_type="text/markdown"))
+        timings = ", ".join(f"{k} {v:.0f} ms" for k, v in state.timings.items())
+        summary = f"v{state.version} epoch {state.epoch}: {state.instruction}" + (f" ({timings})" if timings else "")
+        self._recording.log(REASONING_LOG, rr.TextLog(summary, level=rr.TextLogLevel.INFO))
+        root = cot_overlay_path()
+        if state.cot is None or self._primary_size is None:
+            # Pixels need the primary image size; without a frame yet, nothing would land right.
+            self._recording.log(root, rr.Clear(recursive=True))
+            return
+        objects, layer = cot_in_pixels(state.cot, self._primary_size)
+        self._log_or_clear(
+            f"{root}/objects",
+            objects
+            and rr.Boxes2D(
+                array=[[b.x1, b.y1, b.x2, b.y2] for b in objects],
+                array_format=rr.Box2DFormat.XYXY,
+                labels=[b.phrase or "" for b in objects],
+                colors=[OBJECT_COLOR],
+            ),
+        )
+        self._draw_spatial(root, MODEL_COLOR, layer)
+
+    def _draw_guidance(self, item: tuple[Guidance, int]) -> None:
+        guidance, stamp_ns = item
+        self._at(stamp_ns)
+        self._draw_spatial(guidance_overlay_path(), GUIDANCE_COLOR, guidance)
+
+    def _draw_spatial(self, root: str, color: tuple[int, int, int], layer: Guidance) -> None:
+        """Pick and place boxes, an affordance point and a path; whatever is absent is cleared."""
+        point, trace = layer.point, layer.trace
+        self._log_or_clear(f"{root}/pick", layer.pick and _box(layer.pick, "pick", color))
+        self._log_or_clear(f"{root}/place", layer.place and _box(layer.place, "place", color))
+        self._log_or_clear(
+            f"{root}/point",
+            point
+            and rr.Points2D([[point.x, point.y]], labels=[point.phrase or "point"], colors=[color], radii=[6.0]),
+        )
+        self._log_or_clear(
+            f"{root}/path",
+            trace and rr.LineStrips2D([list(trace.points)], colors=[color], radii=[2.0], labels=["path"]),
+        )
+
+    def _log_or_clear(self, path: str, archetype: Any) -> None:
+        self._recording.log(path, archetype if archetype else rr.Clear(recursive=False))
+
+    def _draw_guidance_event(self, event: GuidanceEvent) -> None:
+        self._at(event.stamp_ns)
+        if event.applied:
+            text, level = f"> {event.line}", rr.TextLogLevel.INFO
+        else:
+            text, level = f"> {event.line}: {event.error or 'not applied'}", rr.TextLogLevel.WARN
+        self._recording.log(GUIDANCE_LOG, rr.TextLog(text, level=level, color=GUIDANCE_COLOR))
+
+    def _draw_state(self, state: ArmState) -> None:
+        self._draw_joints(state.stamp_ns, "measured", (*state.q, state.gripper_m))
+
+    def _draw_command(self, command: JointCommand) -> None:
+        self._draw_joints(command.stamp_ns, "commanded", (*command.q, command.gripper_m))
+
+    def _draw_joints(self, stamp_ns: int, series: str, values: Sequence[float]) -> None:
+        self._at(stamp_ns)
+        for name, value in zip(STATE_NAMES, values, strict=True):
+            self._recording.log(joint_path(name, series), rr.Scalars(float(value)))
+
+    def _draw_chunk(self, chunk: ActionChunk) -> None:
+        due = np.array([chunk.due_ns(k) for k in range(len(chunk.actions))], dtype="datetime64[ns]")
+        times = [rr.TimeColumn(TIMELINE, timestamp=due)]
+        for i, name in enumerate(STATE_NAMES):
+            self._recording.send_columns(
+                joint_path(name, "planned"), indexes=times, columns=rr.Scalars.columns(scalars=chunk.actions[:, i])
+            )
+
+    def _draw_event(self, event: Event) -> None:
+        self._at(event.stamp_ns)
+        level = rr.TextLogLevel.WARN if event.kind in WARN_KINDS else rr.TextLogLevel.INFO
+        self._recording.log(EVENTS_LOG, rr.TextLog(f"{event.kind}: {event.message}", level=level))
+
+
+def _sink_kind(sink: str) -> str:
+    if sink in ("none", "spawn", "web"):
+        return sink
+    if sink.endswith(".rrd"):
+        return "rrd"
+    raise ViewerError(f"unknown viewer sink {sink!r}: use {SINKS}")
+
+
+def _box(box: Box, role: str, color: tuple[int, int, int]) -> rr.Boxes2D:
+    label = f"{role}: {box.phrase}" if box.phrase else role
+    return rr.Boxes2D(
+        array=[[box.x1, box.y1, box.x2, box.y2]], array_format=rr.Box2DFormat.XYXY, labels=[label], colors=[color]
+    )
+
+
+def cot_in_pixels(cot: CoT, image_size: tuple[int, int]) -> tuple[list[Box], Guidance]:
+    """The CoT's object boxes, and its pick, place, affordance and path as a pixel-space layer."""
+    objects = [Box(*model_box_to_pixels(box, image_size), phrase=name or None) for name, box in cot.objects]
+    pick = Box(*model_box_to_pixels(cot.pick[1], image_size), phrase=cot.pick[0] or None) if cot.pick else None
+    place = Box(*model_box_to_pixels(cot.place, image_size)) if cot.place else None
+    point = Point(*model_to_pixels(cot.affordance, image_size)) if cot.affordance else None
+    path = tuple(model_to_pixels(p, image_size) for p in cot.gripper_path)
+    trace = Trace(path) if len(path) >= 2 else None
+    return objects, Guidance(point=point, pick=pick, place=place, trace=trace)
+
+
+def cot_markdown(state: ReasoningState) -> str:
+    """The readable parts of a CoT first, then the exact text the model wrote."""
+    cot = state.cot
+    lines = [f"**instruction** {state.instruction}", ""]
+    if cot is not None:
+        if cot.task:
+            lines.append(f"**task** {cot.task}  ")
+        if cot.subtasks:
+            lines.append(f"**subtasks** {' → '.join(cot.subtasks)}  ")
+        if cot.current:
+            lines.append(f"**current** {cot.current}  ")
+        if cot.problems:
+            lines += ["", "**could not read**", *(f"- {problem}" for problem in cot.problems)]
+    return "\n".join([*lines, "", "```", state.cot_text, "```"])
+
+
+def _rerun_executable() -> str:
+    """The rerun CLI shipped with rerun-sdk (the one the SDK itself spawns), else the one on PATH."""
+    import rerun_cli
+
+    bundled = Path(rerun_cli.__file__).parent / "rerun"
+    if bundled.is_file():
+        return str(bundled)
+    found = shutil.which("rerun")
+    if found is None:
+        raise ViewerError("viewer 'web' needs the rerun CLI (from rerun-sdk), which is not installed")
+    return found
+
+
+def _start_web_server(grpc_port: int, web_port: int, startup_s: float = 15.0) -> subprocess.Popen[bytes]:
+    """A rerun gRPC server plus web viewer, both bound to 127.0.0.1 (the SDK's own web viewer binds all interfaces)."""
+    for port in (grpc_port, web_port):
+        if _port_in_use(port):
+            raise ViewerError(f"viewer 'web': port {port} on 127.0.0.1 is in use; pick other ports")
+    command = [
+        _rerun_executable(),
+        "--serve-web",
+        "--bind", "127.0.0.1",
+        "--port", str(grpc_port),
+        "--web-viewer-port", str(web_port),
+    ]  # fmt: skip
+    # The server's log goes to a file: an unread pipe would fill up and stall the server.
+    errors = tempfile.TemporaryFile()
+    server = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errors, env=_quiet_env())
+    deadline = time.monotonic() + startup_s
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            errors.seek(0)
+            tail = errors.read().decode(errors="replace").strip()[-500:]
+            raise ViewerError(f"rerun web server exited with code {server.returncode}: {tail}")
+        if _port_in_use(grpc_port) and _port_in_use(web_port):
+            return server
+        time.sleep(0.05)
+    server.kill()
+    server.wait()
+    raise ViewerError(f"rerun web server did not listen on ports {grpc_port}/{web_port} within {startup_s:.0f} s")
+
+
+def _port_in_use(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(0.2)
+        return probe.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _quiet_env() -> dict[str, str]:
+    return {**os.environ, "RERUN_APP_ONLY": "true", "RUST_LOG": "warn"}
