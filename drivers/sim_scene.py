@@ -58,6 +58,7 @@ AMBIENT = 0.45
 WALL_RGB = (172, 182, 192)
 TABLE_RGB = (158, 128, 96)
 TABLE_LINE_RGB = (140, 112, 84)
+SHADOW_RGB = (118, 96, 72)
 LINK_RGB = (226, 226, 230)
 BASE_RGB = (70, 70, 76)
 GRIPPER_RGB = (55, 55, 60)
@@ -344,6 +345,7 @@ class SimScene:
         polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]] = []
         lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]] = []
         for name, obj in self.objects.items():
+            self._add_shadow(polygons, self._meshes[name], state.poses[name], T_camera_base)
             self._add_mesh(polygons, self._meshes[name], state.poses[name], T_camera_base, obj.color_rgb)
         self._add_arm(polygons, lines, state, T_camera_base, links=model.parent == "base")
         self._draw(image, model, polygons, lines)
@@ -400,6 +402,27 @@ class SimScene:
                     continue
             shade = light[i] * mesh.face_shade[i]
             polygons.append((depth, polygon, tuple(int(c) for c in np.clip(base * shade, 0, 255))))
+
+    def _add_shadow(
+        self,
+        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
+        mesh: Mesh,
+        pose: np.ndarray,
+        T_camera_base: np.ndarray,
+    ) -> None:
+        """Queue the shadow a mesh casts on the table under the scene's light, drawn before
+        anything else: it tells how high a lifted object is."""
+        vertices = transform(pose, mesh.vertices)
+        above = vertices[:, 2] - self.table_height_m
+        on_table = vertices[:, :2] - above[:, None] * (LIGHT_DIR[:2] / LIGHT_DIR[2])
+        hull = cv2.convexHull(on_table.astype(np.float32)).reshape(-1, 2)
+        outline = np.column_stack([hull, np.full(len(hull), self.table_height_m)])
+        polygon = transform(T_camera_base, outline)
+        if polygon[:, 2].min() < NEAR_M:
+            polygon = clip_near(polygon)
+            if len(polygon) < 3:
+                return
+        polygons.append((math.inf, polygon, SHADOW_RGB))
 
     def _add_arm(
         self,

@@ -13,7 +13,7 @@ from sim_poses import ArmStub, grasp_q
 from calibration.camera_model import CameraModel, load_camera_models
 from drivers.base import Camera
 from drivers.piper.kinematics import flange_pose
-from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimCamera, SimScene, load_scene
+from drivers.sim_scene import FINGER_CENTER_Z_M, LIGHT_DIR, SHADOW_RGB, SceneObject, SimCamera, SimScene, load_scene
 from gta_app.messages import Event
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
@@ -140,6 +140,20 @@ def test_grasp_lift_succeeds_once_and_release_drops() -> None:
     assert cell.kinds() == ["grasp", "success", "drop", "grasp"]
     cell.scene.reset()
     np.testing.assert_allclose(cell.cup_pose()[:3, 3], [0.32, -0.12, 0.0])
+
+
+def test_a_lifted_object_casts_its_shadow_on_the_table() -> None:
+    cell = Cell()
+    centre = np.array([0.32, -0.12, 0.12])  # where the cup's middle will be once lifted
+    shadow = centre - centre[2] * LIGHT_DIR / LIGHT_DIR[2]
+    u, v = np.round(MODELS["primary"].project(shadow[None])[0]).astype(int)
+    before = cell.scene.render(MODELS["primary"])[v, u]
+    cell.move(0.32, -0.12, 0.045)
+    cell.move(0.32, -0.12, 0.045, gripper_m=0.0)
+    cell.move(0.32, -0.12, 0.045 + 0.08)
+    np.testing.assert_allclose(cell.cup_pose()[:3, 3], centre - [0.0, 0.0, 0.04], atol=2e-3)
+    after = cell.scene.render(MODELS["primary"])[v, u]
+    assert tuple(after) == SHADOW_RGB and tuple(before) != SHADOW_RGB
 
 
 def test_held_object_never_goes_below_the_table() -> None:
