@@ -139,6 +139,23 @@ def test_recover_refuses_to_overwrite_and_rejects_non_mcap(killed, tmp_path):
     assert result.exit_code == 2 and "not an MCAP file" in result.output
 
 
+def test_inspect_reports_rates_and_stream_gaps_but_not_quiet_topics(tmp_path):
+    path = tmp_path / "gaps.mcap"
+    with Recorder(path, {"task": "gaps"}) as recorder:
+        stamps = [T0 + i * 10_000_000 for i in range(100)] + [T0 + 1_790_000_000 + i * 10_000_000 for i in range(100)]
+        for stamp in stamps:  # 100 Hz with one 0.8 s hole
+            recorder.record_state(arm_state(stamp, [0.0] * 6))
+        recorder.record_event(Event(T0, "episode_start", "go"))
+        recorder.record_event(Event(T0 + 2_500_000_000, "episode_end", "done"))
+    report = inspect_recording(path, gap_threshold_s=0.2)
+    (state,) = [t for t in report.topics if t.topic == topics.ROBOT_STATE]
+    assert state.count == 200 and state.largest_gap_ns == 800_000_000
+    assert state.rate_hz == pytest.approx(199 / 2.78)
+    assert [(g.topic, g.start_ns, g.length_ns) for g in report.gaps] == [(topics.ROBOT_STATE, T0 + 990_000_000, 800_000_000)]
+    assert report.duration_s == pytest.approx(2.78) and report.truncation is None
+    assert topics.CAN_RX in report.empty_topics
+
+
 def _finished_recording(path: Path) -> None:
     with Recorder(path, {"task": "cut"}, chunk_size=64 * 1024) as recorder:
         for i in range(300):

@@ -6,6 +6,7 @@ so the first question after a crash, "what did we keep?", has an answer before r
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from rich.console import Console, Group
 from rich.table import Table
 from rich.text import Text
 
+from gta_app.recording import topics as layout
 from gta_app.recording.reader import Truncation, open_recording
 
 
@@ -45,7 +47,7 @@ class InspectionReport:
     metadata: dict[str, str]
     summary_metadata: dict[str, str]
     topics: tuple[TopicReport, ...]
-    gaps: tuple[Gap, ...]  # every gap above the threshold, longest first
+    gaps: tuple[Gap, ...]  # gaps above the threshold on streaming topics, longest first
     gap_threshold_ns: int
     truncation: Truncation | None
     empty_topics: tuple[str, ...]
@@ -70,9 +72,14 @@ class InspectionReport:
 
 
 def inspect_recording(path: str | Path, gap_threshold_s: float = 0.5, max_gaps: int = 20) -> InspectionReport:
-    """Read every message (undecoded) once and summarise it per topic."""
+    """Read every message (undecoded) once and summarise it per topic.
+
+    Gaps above the threshold are listed for streaming topics only (images, arm, CAN):
+    events and reasoning are quiet between occurrences by nature."""
     threshold_ns = round(gap_threshold_s * 1e9)
     with open_recording(path) as recording:
+        cameras = [m.group(1) for t in recording.topics if (m := re.fullmatch(r"/camera/([^/]+)/image", t))]
+        streams = layout.stream_topics(cameras)
         counts: dict[str, int] = {}
         first: dict[str, int] = {}
         last: dict[str, int] = {}
@@ -83,7 +90,7 @@ def inspect_recording(path: str | Path, gap_threshold_s: float = 0.5, max_gaps: 
             if topic in last:
                 gap = stamp - last[topic]
                 largest[topic] = max(largest[topic], gap)
-                if gap > threshold_ns:
+                if gap > threshold_ns and topic in streams:
                     gaps.append(Gap(topic, last[topic], gap))
             else:
                 first[topic] = stamp
@@ -142,7 +149,7 @@ def render(report: InspectionReport) -> Group:
     parts.append(table)
 
     if report.gaps:
-        gaps = Table(title=f"Gaps over {report.gap_threshold_ns / 1e6:.0f} ms (longest first)")
+        gaps = Table(title=f"Stream gaps over {report.gap_threshold_ns / 1e6:.0f} ms (longest first)")
         gaps.add_column("topic", no_wrap=True)
         gaps.add_column("at s", justify="right")
         gaps.add_column("length ms", justify="right")
@@ -150,7 +157,7 @@ def render(report: InspectionReport) -> Group:
             gaps.add_row(gap.topic, f"{(gap.start_ns - origin) / 1e9:.3f}", f"{gap.length_ns / 1e6:.1f}")
         parts.append(gaps)
     else:
-        parts.append(Text(f"No gaps over {report.gap_threshold_ns / 1e6:.0f} ms."))
+        parts.append(Text(f"No stream gaps over {report.gap_threshold_ns / 1e6:.0f} ms."))
 
     meta = Table(title="Episode metadata")
     meta.add_column("key")

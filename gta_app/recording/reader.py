@@ -69,6 +69,7 @@ class _ChunkRef:
     offset: int
     start_ns: int
     end_ns: int
+    channel_ids: frozenset[int]  # channels with messages in this chunk
 
 
 @dataclass(slots=True)
@@ -99,12 +100,17 @@ def _scan(stream: IO[bytes], file_size: int) -> _Scan:
                     )
                 return scan
             if isinstance(record, Chunk):
+                channel_ids = set()
                 for inner in breakup_chunk(record, validate_crc=True):
-                    if isinstance(inner, Schema):
+                    if isinstance(inner, Message):
+                        channel_ids.add(inner.channel_id)
+                    elif isinstance(inner, Schema):
                         scan.schemas[inner.id] = inner
                     elif isinstance(inner, Channel):
                         scan.channels[inner.id] = inner
-                scan.chunks.append(_ChunkRef(offset, record.message_start_time, record.message_end_time))
+                scan.chunks.append(
+                    _ChunkRef(offset, record.message_start_time, record.message_end_time, frozenset(channel_ids))
+                )
                 last_time = record.message_end_time if last_time is None else max(last_time, record.message_end_time)
             elif isinstance(record, Schema):
                 scan.schemas[record.id] = record
@@ -151,8 +157,11 @@ class Recording:
         if summary is not None and summary.chunk_indexes:
             self._schemas = summary.schemas
             self._channels = summary.channels
-            self._chunks = [_ChunkRef(c.chunk_start_offset, c.message_start_time, c.message_end_time)
-                            for c in summary.chunk_indexes]
+            self._chunks = [
+                _ChunkRef(c.chunk_start_offset, c.message_start_time, c.message_end_time,
+                          frozenset(c.message_index_offsets))
+                for c in summary.chunk_indexes
+            ]
             self._file.seek(0)
             self._metadata_records = list(SeekingReader(self._file).iter_metadata())
         else:
@@ -239,7 +248,8 @@ class Recording:
         # every chunk that could hold an earlier one has been opened.
         heap: list[tuple[int, int, int, Any]] = []
         for index, ref in enumerate(self._chunks):
-            if (end_ns is None or ref.start_ns < end_ns) and (start_ns is None or ref.end_ns >= start_ns):
+            in_range = (end_ns is None or ref.start_ns < end_ns) and (start_ns is None or ref.end_ns >= start_ns)
+            if in_range and not ref.channel_ids.isdisjoint(ids):
                 heap.append((ref.start_ns, 0, index, ref))
         heapq.heapify(heap)
         order = 0

@@ -95,6 +95,11 @@ def camera_frame_id(camera: str) -> str:
     return f"{camera}_camera"
 
 
+def stream_topics(cameras: Iterable[str] = CAMERAS) -> frozenset[str]:
+    """Topics that flow continuously, where a gap means lost data (not a quiet moment)."""
+    return frozenset({ROBOT_STATE, ROBOT_COMMAND, CAN_RX, CAN_TX, *(image_topic(c) for c in cameras)})
+
+
 # ---------------------------------------------------------------------------------------
 # Schemas and channels
 
