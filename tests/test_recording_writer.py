@@ -178,6 +178,16 @@ def test_full_queue_drops_and_counts_without_blocking_and_logs_the_drops(tmp_pat
     assert 1 <= len(drops) <= 9  # rate-limited to one per flush interval, not one per drop
 
 
+def test_a_camera_not_named_at_start_gets_its_channels_on_first_frame(tmp_path):
+    path = tmp_path / "third.mcap"
+    with Recorder(path, {"task": "t"}, cameras=("primary",)) as recorder:
+        recorder.record_frame(Frame("side", T0, 5, textured_image(48, 64)))
+    with open_recording(path) as recording:
+        assert topics.image_topic("side") in recording.topics and topics.image_topic("wrist") not in recording.topics
+        (frame,) = recording.frames("side")
+        assert (frame.camera, frame.stamp_ns, frame.seq) == ("side", T0, 5)
+
+
 def test_never_overwrites_and_default_path_takes_a_free_name(tmp_path):
     now = dt.datetime(2026, 12, 13, 9, 5, 7)
     first = default_recording_path(tmp_path, "Pick the RED cube!", now)

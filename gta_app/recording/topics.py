@@ -191,12 +191,16 @@ class ChannelSpec:
         return PROTOBUF if self.schema_name in PROTOBUF_TYPES else JSON
 
 
+def camera_channel_specs(camera: str) -> tuple[ChannelSpec, ...]:
+    return (
+        ChannelSpec(image_topic(camera), "foxglove.CompressedImage"),
+        ChannelSpec(calibration_topic(camera), "foxglove.CameraCalibration"),
+    )
+
+
 def channel_specs(cameras: Iterable[str] = CAMERAS) -> tuple[ChannelSpec, ...]:
     """Every channel of a recording, in registration order."""
-    specs = []
-    for camera in cameras:
-        specs.append(ChannelSpec(image_topic(camera), "foxglove.CompressedImage"))
-        specs.append(ChannelSpec(calibration_topic(camera), "foxglove.CameraCalibration"))
+    specs = [spec for camera in cameras for spec in camera_channel_specs(camera)]
     specs += [
         ChannelSpec(TF, "foxglove.FrameTransform"),
         ChannelSpec(ROBOT_STATE, "foxglove.JointStates"),

@@ -145,17 +145,9 @@ class Recorder:
             self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
             self._writer.start(library=f"gta-app/{__version__}")
             self._channels: dict[str, int] = {}
-            schema_ids: dict[str, int] = {}
+            self._schema_ids: dict[str, int] = {}
             for spec in topics.channel_specs(cameras):
-                if spec.schema_name not in schema_ids:
-                    encoding, data = topics.schema_record(spec.schema_name)
-                    schema_ids[spec.schema_name] = self._writer.register_schema(spec.schema_name, encoding, data)
-                self._channels[spec.topic] = self._writer.register_channel(
-                    spec.topic,
-                    spec.message_encoding,
-                    schema_ids[spec.schema_name],
-                    {"schema_version": str(topics.SCHEMA_VERSION)},
-                )
+                self._register(spec)
             self._writer.add_metadata(topics.EPISODE_METADATA, episode)
             self._sync()
         except BaseException:
@@ -164,6 +156,27 @@ class Recorder:
         self._thread = threading.Thread(target=self._run, name=f"recorder:{self.path.name}", daemon=True)
         self._thread.start()
         atexit.register(self._close_at_exit)
+
+    def _register(self, spec: topics.ChannelSpec) -> int:
+        if spec.schema_name not in self._schema_ids:
+            encoding, data = topics.schema_record(spec.schema_name)
+            self._schema_ids[spec.schema_name] = self._writer.register_schema(spec.schema_name, encoding, data)
+        channel_id = self._writer.register_channel(
+            spec.topic, spec.message_encoding, self._schema_ids[spec.schema_name],
+            {"schema_version": str(topics.SCHEMA_VERSION)},
+        )
+        self._channels[spec.topic] = channel_id
+        return channel_id
+
+    def _channel(self, topic: str) -> int:
+        """The channel of a topic; a camera not named at start gets its channels on first use."""
+        channel_id = self._channels.get(topic)
+        if channel_id is None:
+            camera = topic.split("/")[2]
+            for spec in topics.camera_channel_specs(camera):
+                self._register(spec)
+            channel_id = self._channels[topic]
+        return channel_id
 
     # -- producers: never block, never raise ---------------------------------------------
 
@@ -272,13 +285,10 @@ class Recorder:
             # One malformed message must not end the episode's recording: say so in the file.
             self._emit_event("fault", f"recorder could not encode a {topic} message: {exc}")
             return
-        if topic not in self._channels:
-            self._emit_event("fault", f"recorder has no channel {topic}; message dropped")
-            return
         if not sequence:
             self._sequences[topic] += 1
             sequence = self._sequences[topic]
-        self._writer.add_message(self._channels[topic], stamp_ns, data, stamp_ns, sequence)
+        self._writer.add_message(self._channel(topic), stamp_ns, data, stamp_ns, sequence)
         self._written[topic] += 1
         if topic == topics.EVENTS and json.loads(data)["kind"] in FSYNC_EVENT_KINDS:
             self._sync()
