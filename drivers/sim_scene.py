@@ -38,6 +38,9 @@ log = logging.getLogger(__name__)
 
 ArmStateSource = Callable[[], tuple[np.ndarray, float]]
 EventSink = Callable[[Event], None]
+RGB = tuple[int, int, int]
+Polygon = tuple[float, np.ndarray, RGB]  # depth, camera-frame vertices, colour
+Line = tuple[float, np.ndarray, float, RGB]  # depth, camera-frame end points, radius (m), colour
 
 # Gripper geometry in the flange frame (m): fingers close along flange y, approach along z.
 PALM_CENTER_M = (0.0, 0.0, 0.07)
@@ -62,7 +65,7 @@ SHADOW_RGB = (118, 96, 72)
 LINK_RGB = (226, 226, 230)
 BASE_RGB = (70, 70, 76)
 GRIPPER_RGB = (55, 55, 60)
-# Arm links as capsules: (from link index, to link index or flange offset along z, radius m).
+# Capsule radii along the arm: pedestal, upper arm, forearm, wrist, flange to palm.
 LINK_RADII_M = (0.045, 0.035, 0.03, 0.028, 0.025)
 SHIFT = 4  # fixed-point bits for sub-pixel polygon vertices
 SCALE = 1 << SHIFT
@@ -260,13 +263,15 @@ class SimScene:
 
     def update(self) -> SceneState:
         """Read the arm, advance grasping and return a consistent snapshot of the scene."""
-        q, gripper_m = self._arm_state()
-        q = np.asarray(q, dtype=np.float64)
-        gripper_m = float(gripper_m)
-        links = tuple(link_frames(q, self._fk_variant))
-        flange = links[-1]
         events: list[Event] = []
+        # Read the arm under the lock too: two cameras updating at once must apply their
+        # readings in the order they were taken, or a closing gripper could seem to reopen.
         with self._lock:
+            q, gripper_m = self._arm_state()
+            q = np.asarray(q, dtype=np.float64)
+            gripper_m = float(gripper_m)
+            links = tuple(link_frames(q, self._fk_variant))
+            flange = links[-1]
             previous = self._last_opening if self._last_opening is not None else gripper_m
             self._last_opening = gripper_m
             if self._held is None:
@@ -337,13 +342,13 @@ class SimScene:
 
     # rendering
 
-    def render(self, model: CameraModel, state: SceneState | None = None) -> np.ndarray:
-        """An RGB image (height x width x 3, uint8) of the scene seen by `model`."""
-        state = self.update() if state is None else state
+    def render(self, model: CameraModel) -> np.ndarray:
+        """An RGB image (height x width x 3, uint8) of the scene as `model` sees it now."""
+        state = self.update()
         T_camera_base = np.linalg.inv(model.T_base_camera(state.flange))
         image = self._background(model, T_camera_base)
-        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]] = []
-        lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]] = []
+        polygons: list[Polygon] = []
+        lines: list[Line] = []
         for name, obj in self.objects.items():
             self._add_shadow(polygons, self._meshes[name], state.poses[name], T_camera_base)
             self._add_mesh(polygons, self._meshes[name], state.poses[name], T_camera_base, obj.color_rgb)
@@ -377,7 +382,7 @@ class SimScene:
 
     def _add_mesh(
         self,
-        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
+        polygons: list[Polygon],
         mesh: Mesh,
         pose: np.ndarray,
         T_camera_base: np.ndarray,
@@ -405,7 +410,7 @@ class SimScene:
 
     def _add_shadow(
         self,
-        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
+        polygons: list[Polygon],
         mesh: Mesh,
         pose: np.ndarray,
         T_camera_base: np.ndarray,
@@ -426,8 +431,8 @@ class SimScene:
 
     def _add_arm(
         self,
-        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
-        lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]],
+        polygons: list[Polygon],
+        lines: list[Line],
         state: SceneState,
         T_camera_base: np.ndarray,
         *,
@@ -438,11 +443,9 @@ class SimScene:
         flange = state.flange
         wrist_end = transform(flange, np.array([[0.0, 0.0, PALM_CENTER_M[2] - PALM_SIZE_M[2] / 2]]))[0]
         chain = [np.zeros(3)] + [state.links[i][:3, 3] for i in (0, 2, 3, 5)] + [wrist_end]
-        segments = zip(zip(chain[:-1], chain[1:], strict=True), LINK_RADII_M, strict=True) if links else ()
-        for (a, b), radius in segments:
-            segment = transform(T_camera_base, np.array([a, b]))
-            color = BASE_RGB if radius == LINK_RADII_M[0] else LINK_RGB
-            lines.append((float(segment[:, 2].mean()), segment, radius, color))
+        for i, radius in enumerate(LINK_RADII_M if links else ()):
+            segment = transform(T_camera_base, np.array([chain[i], chain[i + 1]]))
+            lines.append((float(segment[:, 2].mean()), segment, radius, BASE_RGB if i == 0 else LINK_RGB))
         self._add_mesh(polygons, self._palm, flange, T_camera_base, GRIPPER_RGB)
         half = max(state.gripper_m, self.objects[state.held].width_m if state.held else 0.0) / 2
         for side in (-1.0, 1.0):
@@ -454,12 +457,12 @@ class SimScene:
         self,
         image: np.ndarray,
         model: CameraModel,
-        polygons: list[tuple[float, np.ndarray, tuple[int, int, int]]],
-        lines: list[tuple[float, np.ndarray, float, tuple[int, int, int]]],
+        polygons: list[Polygon],
+        lines: list[Line],
         segments_per_line: int = 1,
     ) -> None:
         """Project everything in one call, then paint far to near."""
-        items: list[tuple[float, str, np.ndarray, float, tuple[int, int, int]]] = []
+        items: list[tuple[float, str, np.ndarray, float, RGB]] = []
         for depth, polygon, color in polygons:
             items.append((depth, "polygon", polygon, 0.0, color))
         for depth, segment, radius, color in lines:

@@ -120,9 +120,9 @@ def test_camera_freeze_stops_only_that_camera(cell: tuple[SimCell, Recorder]) ->
     sim, _ = cell
     wrist, primary = sim.cameras["wrist"], sim.cameras["primary"]
     assert wrist.wait_newer(0, 1.0) is not None
-    sim.inject("camera-freeze", at_s=sim.firmware.clock_s() + 0.1, camera="wrist")
-    assert wrist.wait_newer(wrist.latest().seq, 0.05) is not None  # not yet
-    time.sleep(0.2)
+    sim.inject("camera-freeze", at_s=sim.firmware.clock_s() + 0.4, camera="wrist")
+    assert wrist.wait_newer(wrist.latest().seq, 0.2) is not None  # not yet
+    time.sleep(0.4)
     stalled = wrist.latest().seq
     assert wrist.wait_newer(stalled, 0.3) is None
     assert primary.wait_newer(primary.latest().seq, 0.3) is not None

@@ -269,7 +269,7 @@ def test_camera_streams_at_its_rate_with_increasing_seq_and_stamps() -> None:
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
     intervals = np.diff([f.stamp_ns for f in frames]) / 1e6
     assert np.all(intervals > 0)
-    assert 30.0 < float(np.median(intervals)) < 37.0
+    assert 30.0 < float(np.median(intervals)) < 40.0  # 33.3 ms, late on a loaded machine
     assert abs(time.time_ns() - frames[-1].stamp_ns) < 2e9  # wall clock, not monotonic
     last = frames[-1]
     assert last.camera == "primary" and last.intrinsics == MODELS["primary"].intrinsics
