@@ -18,7 +18,7 @@ from gta_app.messages import ActionChunk, Box, CanFrame, Event, Frame, GuidanceE
 from gta_app.policy.cot import CoT
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
-from gta_app.recording.writer import Recorder, RecorderError, default_recording_path
+from gta_app.recording.writer import Recorder, default_recording_path
 from recording_samples import INTRINSICS, SampleCamera, arm_state, textured_image
 
 T0 = 1_765_000_000_123_456_789
