@@ -12,7 +12,9 @@ nanoseconds, never as static data, so a recording can be scrubbed back frame by 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 import os
 import queue
 import shutil
@@ -22,7 +24,8 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -31,6 +34,8 @@ import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from gta_app.messages import (
     STATE_NAMES,
@@ -47,6 +52,8 @@ from gta_app.messages import (
     Trace,
 )
 from gta_app.policy.cot import CoT, model_box_to_pixels, model_to_pixels
+from gta_app.recording import topics
+from gta_app.recording.reader import Recording, Truncation
 
 log = logging.getLogger(__name__)
 
@@ -195,6 +202,10 @@ class Viewer:
     def log_frame(self, frame: Frame) -> None:
         """A camera image under `camera/<name>/image`, JPEG-encoded on the viewer thread."""
         self._submit(self._draw_frame, frame)
+
+    def log_jpeg(self, camera: str, stamp_ns: int, jpeg: bytes) -> None:
+        """An already JPEG-encoded image (a recorded one), logged as is."""
+        self._submit(self._draw_jpeg, (camera, stamp_ns, jpeg))
 
     def log_reasoning(self, state: ReasoningState) -> None:
         """The CoT text, and its objects, pick, place, affordance and path over the primary image."""
@@ -346,8 +357,21 @@ class Viewer:
             raise ValueError(f"JPEG encoding failed for a {frame.rgb.shape} frame from {frame.camera}")
         if frame.camera == PRIMARY:
             self._primary_size = (frame.rgb.shape[1], frame.rgb.shape[0])
-        self._at(frame.stamp_ns)
-        self._recording.log(image_path(frame.camera), rr.EncodedImage(contents=jpeg.tobytes(), media_type="image/jpeg"))
+        self._log_image(frame.camera, frame.stamp_ns, jpeg.tobytes())
+
+    def _draw_jpeg(self, item: tuple[str, int, bytes]) -> None:
+        camera, stamp_ns, jpeg = item
+        if camera == PRIMARY and self._primary_size is None:
+            # Overlays need the image size; decode the first primary image once to learn it.
+            image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+            if image is None:
+                raise ValueError(f"cannot decode the {len(jpeg)}-byte JPEG from {camera}")
+            self._primary_size = (image.shape[1], image.shape[0])
+        self._log_image(camera, stamp_ns, jpeg)
+
+    def _log_image(self, camera: str, stamp_ns: int, jpeg: bytes) -> None:
+        self._at(stamp_ns)
+        self._recording.log(image_path(camera), rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
 
     def _draw_reasoning(self, state: ReasoningState) -> None:
         self._at(state.source_stamp_ns)
@@ -427,6 +451,140 @@ class Viewer:
         self._at(event.stamp_ns)
         level = rr.TextLogLevel.WARN if event.kind in WARN_KINDS else rr.TextLogLevel.INFO
         self._recording.log(EVENTS_LOG, rr.TextLog(f"{event.kind}: {event.message}", level=level))
+
+
+# ---- replay: a recording's messages back through the same logging as a live run ----
+
+
+@dataclass(frozen=True, slots=True)
+class PlaybackReport:
+    """What `play` sent to the viewer, and why it stopped early if it did."""
+
+    per_topic: Mapping[str, int]
+    truncation: Truncation | None  # the recording had no footer (writer killed)
+    stopped: str | None  # reading failed part-way: what was played is everything before it
+    wall_s: float
+
+    @property
+    def messages(self) -> int:
+        return sum(self.per_topic.values())
+
+
+def play(
+    recording: Recording,
+    viewer: Viewer,
+    *,
+    speed: float = 1.0,
+    sleep: Callable[[float], None] = time.sleep,
+    clock: Callable[[], float] = time.monotonic,
+) -> PlaybackReport:
+    """Log every image, state, command, reasoning (with its CoT overlays), chunk, guidance
+    line and event of `recording` at its recorded pace divided by `speed` (0: no waiting).
+
+    Guidance overlays are rebuilt by applying each accepted guidance line, as the console did.
+    """
+    if speed < 0 or not math.isfinite(speed):
+        raise ValueError(f"speed must be a finite number >= 0 (0 = as fast as possible), got {speed}")
+    cameras = {topics.image_topic(name): name for name in topics.CAMERAS}
+    wanted = [*cameras, topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.REASONING, topics.CHUNK,
+              topics.GUIDANCE, topics.EVENTS]  # fmt: skip
+    per_topic: dict[str, int] = {}
+    guidance = Guidance()
+    stopped = None
+    started = clock()
+    first_ns: int | None = None
+    messages = recording.messages(wanted, decode=False)
+    while True:
+        try:
+            message = next(messages, None)
+        except Exception as exc:  # damage past the readable prefix: keep what was played
+            stopped = f"{type(exc).__name__}: {exc}"
+            break
+        if message is None:
+            break
+        if speed > 0:
+            first_ns = message.log_time_ns if first_ns is None else first_ns
+            delay = started + (message.log_time_ns - first_ns) / 1e9 / speed - clock()
+            if delay > 0:
+                sleep(delay)
+        topic, data, stamp = message.topic, message.data, message.log_time_ns
+        if topic in cameras:
+            image = CompressedImage.FromString(data)
+            if image.format == "jpeg":
+                viewer.log_jpeg(cameras[topic], stamp, image.data)
+            else:
+                viewer.log_frame(topics.decode_frame(image, cameras[topic], message.sequence, stamp_ns=stamp))
+        elif topic == topics.ROBOT_STATE:
+            viewer.log_state(topics.arm_state_from_message(JointStates.FromString(data)))
+        elif topic == topics.ROBOT_COMMAND:
+            viewer.log_command(topics.command_from_message(JointStates.FromString(data)))
+        elif topic == topics.REASONING:
+            viewer.log_reasoning(reasoning_from_json(data))
+        elif topic == topics.CHUNK:
+            viewer.log_chunk(topics.chunk_from_json(data))
+        elif topic == topics.GUIDANCE:
+            event = topics.guidance_from_json(data, stamp)
+            viewer.log_guidance_event(event)
+            changed = guidance_after(event, guidance)
+            if changed is not guidance:
+                guidance = changed
+                viewer.log_guidance(guidance, stamp)
+        else:
+            viewer.log_event(topics.event_from_json(data, stamp))
+        per_topic[topic] = per_topic.get(topic, 0) + 1
+    return PlaybackReport(per_topic, recording.truncation, stopped, clock() - started)
+
+
+def reasoning_from_json(data: bytes) -> ReasoningState:
+    """A recorded reasoning (features are not recorded)."""
+    value = topics.load_json(data)
+    return ReasoningState(
+        version=value["version"],
+        epoch=value["epoch"],
+        source_stamp_ns=value["source_stamp_ns"],
+        instruction=value["instruction"],
+        cot_text=value["cot_text"],
+        cot=None if value["cot"] is None else cot_from_json(value["cot"]),
+        features=None,
+        timings=value["timings"],
+    )
+
+
+def cot_from_json(value: Mapping[str, Any]) -> CoT:
+    """Back from the recorded `dataclasses.asdict` form, where tuples became lists."""
+
+    def pair(item: Sequence[Any] | None) -> Any:
+        return None if item is None else tuple(item)
+
+    pick = value.get("pick")
+    return CoT(
+        task=value.get("task"),
+        subtasks=tuple(value.get("subtasks", ())),
+        current=value.get("current"),
+        objects=tuple((name, tuple(box)) for name, box in value.get("objects", ())),
+        pick=None if pick is None else (pick[0], tuple(pick[1])),
+        place=pair(value.get("place")),
+        affordance=pair(value.get("affordance")),
+        gripper_path=tuple(tuple(p) for p in value.get("gripper_path", ())),
+        problems=tuple(value.get("problems", ())),
+    )
+
+
+def guidance_after(event: GuidanceEvent, guidance: Guidance) -> Guidance:
+    """The active guidance after one recorded operator line (unchanged unless it applied one)."""
+    parsed = event.parsed or {}
+    command = parsed.get("command")
+    if not event.applied or command not in ("point", "pick", "place", "trace", "clear"):
+        return guidance
+    if command == "clear":
+        return Guidance()
+    if command == "point":
+        x, y = parsed["point"]
+        return dataclasses.replace(guidance, point=Point(x, y, parsed.get("phrase")))
+    if command == "trace":
+        return dataclasses.replace(guidance, trace=Trace(tuple((x, y) for x, y in parsed["points"])))
+    box = Box(*parsed["box"], phrase=parsed.get("phrase"))
+    return dataclasses.replace(guidance, **{command: box})
 
 
 def _sink_kind(sink: str) -> str:
