@@ -104,7 +104,7 @@ def test_inspect_says_truncated_and_still_reports_what_is_readable(killed, tmp_p
     report = inspect_recording(path)
     assert report.truncation is not None
     counts = {t.topic: t.count for t in report.topics}
-    assert counts[topics.ROBOT_STATE] > 150 and counts[topics.CAN_RX] == counts[topics.ROBOT_STATE]
+    assert counts[topics.ROBOT_STATE] > 150 and abs(counts[topics.CAN_RX] - counts[topics.ROBOT_STATE]) <= 1  # a flush may split a tick
     rate = next(t.rate_hz for t in report.topics if t.topic == topics.ROBOT_STATE)
     assert 50 < rate < 210
 
