@@ -39,6 +39,8 @@ log = logging.getLogger(__name__)
 ArmStateSource = Callable[[], tuple[np.ndarray, float]]
 EventSink = Callable[[Event], None]
 RGB = tuple[int, int, int]
+Overlay = Callable[[np.ndarray, CameraModel, "SceneState"], None]  # paints into the RGB image in place
+OVERLAY_LAYERS = ("table", "top")
 Polygon = tuple[float, np.ndarray, RGB]  # depth, camera-frame vertices, colour
 Line = tuple[float, np.ndarray, float, RGB]  # depth, camera-frame end points, radius (m), colour
 
@@ -244,7 +246,21 @@ class SimScene:
         self._finger = box_mesh(FINGER_SIZE_M)
         self._lock = threading.Lock()
         self._backgrounds: dict[str, tuple[CameraModel, np.ndarray]] = {}
+        self._overlays: dict[str, tuple[Overlay, ...]] = {layer: () for layer in OVERLAY_LAYERS}
         self.reset()
+
+    def add_overlay(self, overlay: Overlay, *, layer: Literal["table", "top"] = "top") -> None:
+        """Paint something extra into every view, e.g. a calibration board: on the "table"
+        layer it lies under the objects and the arm, on the "top" layer it is in front of them."""
+        if layer not in OVERLAY_LAYERS:
+            raise ValueError(f"overlay layer must be 'table' or 'top', not {layer!r}")
+        with self._lock:
+            self._overlays[layer] = (*self._overlays[layer], overlay)
+
+    def remove_overlay(self, overlay: Overlay) -> None:
+        with self._lock:
+            for layer, overlays in self._overlays.items():
+                self._overlays[layer] = tuple(o for o in overlays if o is not overlay)
 
     # state
 
@@ -347,6 +363,9 @@ class SimScene:
         state = self.update()
         T_camera_base = np.linalg.inv(model.T_base_camera(state.flange))
         image = self._background(model, T_camera_base)
+        overlays = dict(self._overlays)
+        for overlay in overlays["table"]:
+            overlay(image, model, state)
         polygons: list[Polygon] = []
         lines: list[Line] = []
         for name, obj in self.objects.items():
@@ -354,6 +373,8 @@ class SimScene:
             self._add_mesh(polygons, self._meshes[name], state.poses[name], T_camera_base, obj.color_rgb)
         self._add_arm(polygons, lines, state, T_camera_base, links=model.parent == "base")
         self._draw(image, model, polygons, lines)
+        for overlay in overlays["top"]:
+            overlay(image, model, state)
         return image
 
     def _background(self, model: CameraModel, T_camera_base: np.ndarray) -> np.ndarray:

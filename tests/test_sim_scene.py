@@ -317,3 +317,27 @@ def test_camera_survives_a_failing_arm_source() -> None:
         camera.stop()
     with pytest.raises(ValueError, match="fps must be positive"):
         SimCamera("primary", camera.scene, MODELS["primary"], fps=0)
+
+
+def test_overlays_paint_under_or_over_the_scene() -> None:
+    cup = SceneObject("cup", "cup", (200, 30, 30), (0.3, 0.0), (0.055, 0.08))
+    scene = SimScene([cup], 0.0, arm_state=ArmStub())
+    middle = np.array([[0.3, 0.0, 0.04]])
+    u, v = np.round(MODELS["primary"].project(middle)[0]).astype(int)
+    seen_states = []
+
+    def paint(image: np.ndarray, model: CameraModel, state) -> None:
+        seen_states.append(state)
+        image[v - 2 : v + 3, u - 2 : u + 3] = MAGENTA
+
+    plain = scene.render(MODELS["primary"])[v, u]
+    scene.add_overlay(paint, layer="table")
+    assert tuple(scene.render(MODELS["primary"])[v, u]) == tuple(plain)  # the cup stands on it
+    scene.remove_overlay(paint)
+    scene.add_overlay(paint)
+    assert tuple(scene.render(MODELS["primary"])[v, u]) == MAGENTA
+    assert seen_states[-1].poses["cup"][2, 3] == 0.0
+    scene.remove_overlay(paint)
+    assert tuple(scene.render(MODELS["primary"])[v, u]) == tuple(plain)
+    with pytest.raises(ValueError, match="layer must be 'table' or 'top'"):
+        scene.add_overlay(paint, layer="floor")  # type: ignore[arg-type]
