@@ -80,6 +80,14 @@ def test_rpy_round_trip(rpy: tuple[float, float, float]) -> None:
     np.testing.assert_allclose(rpy_from_rotation(rotation_from_rpy(*rpy)), rpy, atol=1e-12)
 
 
+@pytest.mark.parametrize("pitch", [math.pi / 2, -math.pi / 2])
+def test_rpy_at_gimbal_lock_gives_the_same_rotation(pitch: float) -> None:
+    rotation = rotation_from_rpy(0.7, pitch, 0.0)
+    roll, pitch_back, yaw = rpy_from_rotation(rotation)
+    assert yaw == 0.0 and pitch_back == pytest.approx(pitch)
+    np.testing.assert_allclose(rotation_from_rpy(roll, pitch_back, yaw), rotation, atol=1e-12)
+
+
 def test_jacobian_matches_finite_differences() -> None:
     q = RANDOM_Q[0]
     jac = jacobian(q)

@@ -5,6 +5,8 @@ A python-can Notifier thread decodes every feedback frame into running accumulat
 asked (a silent bus sends no frames to react to). `command()` sends one control cycle:
 0x151 (CAN, joint mode, speed %), 0x155-0x157, 0x159. `close()` only stops commanding and
 releases the bus: it never disables motors, resets (0x150=2) or sets zero.
+`listen()` opens the bus for feedback only and sends nothing, for a follower that a
+leader arm commands.
 
 Fault vocabulary (ArmState.faults; the runtime holds or stops on any of them):
 - "bus_silent": no feedback frame of any kind for longer than `feedback_timeout_s`
@@ -65,7 +67,13 @@ class PiperConnectionError(ConnectionError):
 
 
 class PiperArm:
-    """An AgileX Piper on a python-can bus, commanded with absolute joint targets."""
+    """An AgileX Piper on a python-can bus, commanded with absolute joint targets.
+
+    `tap` sees every frame sent (from the commanding thread) and received (from the RX
+    thread), so it must be thread-safe and quick, e.g. a bounded queue's put_nowait.
+    Joint targets are clipped to the joint limits and the gripper to 0..GRIPPER_MAX_M;
+    step and velocity limits belong to the runtime's safety filter.
+    """
 
     def __init__(
         self,
@@ -98,6 +106,7 @@ class PiperArm:
         self.unknown_frames = 0
         self.tx_errors = 0
         self._tx_failed = False
+        self._listen_only = False
         self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
 
     def _reset_feedback(self) -> None:
@@ -116,6 +125,33 @@ class PiperArm:
 
     def connect(self, timeout: float = 5.0) -> None:
         """Open the bus, enable all motors and the gripper, and hold where the arm is."""
+        where = self._open()
+        try:
+            self._bring_up(timeout, where)
+        except BaseException:
+            self.close()
+            raise
+
+    def listen(self, timeout: float = 5.0) -> None:
+        """Open the bus and decode the arm's feedback without ever sending a frame.
+
+        For a follower commanded by a leader arm on the same bus (recording demonstrations):
+        the host must stay silent, so `command()` and `hold()` raise until `close()`.
+        Returns once joint feedback arrived; raises PiperConnectionError if none does.
+        """
+        where = self._open()
+        self._listen_only = True
+        deadline = time.monotonic() + timeout
+        while self.state() is None:
+            if time.monotonic() > deadline:
+                self.close()
+                raise PiperConnectionError(
+                    f"no joint feedback (0x2A5-0x2A7) from a follower Piper on {where} within {timeout:.1f} s; "
+                    + HINTS.format(channel=self.channel)
+                )
+            time.sleep(ENABLE_RETRY_S)
+
+    def _open(self) -> str:
         if self._bus is not None:
             raise RuntimeError("PiperArm already connected")
         kwargs = {"bitrate": self.bitrate} if self.bitrate is not None else {}
@@ -129,11 +165,7 @@ class PiperArm:
         with self._lock:
             self._reset_feedback()
         self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.05)
-        try:
-            self._bring_up(timeout, where)
-        except BaseException:
-            self.close()
-            raise
+        return where
 
     def _bring_up(self, timeout: float, where: str) -> None:
         deadline = time.monotonic() + timeout
@@ -177,6 +209,7 @@ class PiperArm:
         if self._bus is not None:
             self._bus.shutdown()
             self._bus = None
+        self._listen_only = False
 
     def __enter__(self) -> PiperArm:
         return self
@@ -236,6 +269,8 @@ class PiperArm:
         bus = self._bus
         if bus is None:
             raise RuntimeError("PiperArm is not connected")
+        if self._listen_only:
+            raise RuntimeError(f"PiperArm on {self.interface}:{self.channel} is listening only; it never transmits")
         try:
             bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=TX_TIMEOUT_S)
         except (can.CanError, OSError) as exc:

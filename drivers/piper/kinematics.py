@@ -82,7 +82,7 @@ def rpy_from_rotation(rotation: np.ndarray) -> tuple[float, float, float]:
     r = rotation
     pitch = math.atan2(-r[2, 0], math.hypot(r[0, 0], r[1, 0]))
     if abs(r[2, 0]) > 1.0 - 1e-9:
-        return math.atan2(-r[0, 1] * math.copysign(1.0, -r[2, 0]), r[1, 1]), pitch, 0.0
+        return math.atan2(r[0, 1] * math.copysign(1.0, -r[2, 0]), r[1, 1]), pitch, 0.0
     return math.atan2(r[2, 1], r[2, 2]), pitch, math.atan2(r[1, 0], r[0, 0])
 
 
