@@ -36,43 +36,45 @@ def prompt_text() -> str:
     return build_prompt("pick up the red cube and put it in the bowl", 64)
 
 
-def reference_decode(reasoner: Reasoner, rgb: np.ndarray, prompt_text: str, limit: int):
-    """The reference's loop: re-run the whole sequence for every token, no cache.
+def reference_pass(reasoner: Reasoner, rgb: np.ndarray, prompt_text: str, continuation: list[int]):
+    """One uncached forward over prompt + `continuation`, built as the reference does.
 
-    Returns the generated ids (starting with <|cot_start|>) and the fed sequence.
+    Image features are scattered into the prompt's embeddings (`masked_scatter`), the
+    prompt's M-RoPE positions come from `get_rope_index`, and each later token takes the
+    previous position + 1 on all three axes. Returns (last-token logits, features).
     """
+    vlm = reasoner.vlm
     prompt = reasoner.encode(rgb, prompt_text)
-    vlm = reasoner.vlm
-    ids = prompt.input_ids
-    generated = [reasoner.cot_start_id]
+    ids, grid = prompt.input_ids, prompt.patches.grid_thw
     with torch.no_grad():
-        for _ in range(limit - 1):
-            out = vlm(
-                input_ids=ids,
-                pixel_values=prompt.patches.pixel_values,
-                image_grid_thw=prompt.patches.grid_thw,
-                mm_token_type_ids=(ids == vlm.config.image_token_id).int(),
-            )
-            token = int(out.logits[0, -1].argmax())
-            generated.append(token)
-            if token == reasoner.cot_end_id:
-                break
-            ids = torch.cat([ids, torch.tensor([[token]])], dim=1)
-    return generated, ids
-
-
-def full_pass_features(reasoner: Reasoner, rgb: np.ndarray, ids: torch.Tensor) -> torch.Tensor:
-    patches = reasoner.preprocessor(rgb)
-    vlm = reasoner.vlm
-    with torch.no_grad():
-        out = vlm(
-            input_ids=ids,
-            pixel_values=patches.pixel_values,
-            image_grid_thw=patches.grid_thw,
-            mm_token_type_ids=(ids == vlm.config.image_token_id).int(),
+        image = vlm.model.get_image_features(prompt.patches.pixel_values, grid, return_dict=True)
+        image_mask = ids == vlm.config.image_token_id
+        positions, _ = vlm.model.get_rope_index(ids, image_mask.int(), image_grid_thw=grid)
+        embed = vlm.model.language_model.embed_tokens
+        embeds = embed(ids).masked_scatter(image_mask[..., None], torch.cat(image.pooler_output))
+        if continuation:
+            n = len(continuation)
+            embeds = torch.cat([embeds, embed(torch.tensor([continuation]))], dim=1)
+            positions = torch.cat([positions, positions[:, :, -1:] + torch.arange(1, n + 1)], dim=2)
+            image_mask = torch.nn.functional.pad(image_mask, (0, n), value=False)
+        out = vlm.model.language_model(
+            inputs_embeds=embeds, position_ids=positions, visual_pos_masks=image_mask,
+            deepstack_visual_embeds=[torch.cat(f) for f in image.deepstack_features],
             output_hidden_states=True,
         )
-    return torch.stack([out.hidden_states[i] for i in LAYERS]).mean(0)[0]
+        logits = vlm.lm_head(out.last_hidden_state[0, -1])
+    return logits, torch.stack([out.hidden_states[i] for i in LAYERS]).mean(0)[0]
+
+
+def reference_decode(reasoner: Reasoner, rgb: np.ndarray, prompt_text: str, limit: int) -> list[int]:
+    """The reference's loop (`_generate_actions_with_cot`): the whole sequence again per token."""
+    generated = [reasoner.cot_start_id]
+    for _ in range(limit - 1):
+        logits, _ = reference_pass(reasoner, rgb, prompt_text, generated[1:])
+        generated.append(int(logits.argmax()))
+        if generated[-1] == reasoner.cot_end_id:
+            break
+    return generated
 
 
 @pytest.mark.parametrize("shape", [(480, 640), (720, 1280), (256, 256), (300, 200)])
@@ -98,7 +100,7 @@ def test_prompt_with_the_wrong_image_token_count_is_refused(reasoner, frame):
 
 def test_cached_decode_matches_the_reference_loop(reasoner, frame, prompt_text):
     thought = reasoner.think(frame, prompt_text)
-    expected, _ = reference_decode(reasoner, frame, prompt_text, reasoner.cot_max_length)
+    expected = reference_decode(reasoner, frame, prompt_text, reasoner.cot_max_length)
     assert list(thought.token_ids) == expected
     assert len(set(expected[1:])) > 3  # the tiny model really decodes, not one repeated token
 
@@ -106,9 +108,9 @@ def test_cached_decode_matches_the_reference_loop(reasoner, frame, prompt_text):
 def test_features_equal_one_full_pass_over_the_fed_sequence(reasoner, frame, prompt_text):
     thought = reasoner.think(frame, prompt_text)
     prompt = reasoner.encode(frame, prompt_text)
-    fed = torch.cat([prompt.input_ids, torch.tensor([list(thought.token_ids[1:-1])])], dim=1)
-    expected = full_pass_features(reasoner, frame, fed)
-    assert thought.features.shape == expected.shape == (fed.shape[1], 64)
+    _, expected = reference_pass(reasoner, frame, prompt_text, list(thought.token_ids[1:-1]))
+    fed = prompt.input_ids.shape[1] + len(thought.token_ids) - 2
+    assert thought.features.shape == expected.shape == (fed, 64)
     torch.testing.assert_close(thought.features, expected, rtol=1e-4, atol=1e-4)
     assert thought.timings["tokens"] == len(thought.token_ids)
     assert thought.timings["prompt_tokens"] == prompt.input_ids.shape[1]
@@ -133,6 +135,17 @@ def test_forced_length_and_budget(reasoner, frame, prompt_text):
     assert forced.features.shape == (30, 64)
 
 
+@pytest.mark.parametrize("compiled", [False, True])
+def test_static_cache_and_compiled_step_decode_the_same(loaded, reasoner, frame, prompt_text, compiled):
+    expected = reasoner.think(frame, prompt_text, decode_tokens=12)
+    static = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor, layers=LAYERS, static_cache=True)
+    if compiled:
+        static.compile_decode(mode="default", backend="eager")  # the CPU stand-in for CUDA graphs
+    thought = static.think(frame, prompt_text, decode_tokens=12)
+    assert thought.token_ids == expected.token_ids
+    torch.testing.assert_close(thought.features, expected.features, rtol=1e-4, atol=1e-4)
+
+
 def test_multi_token_verification_pass_and_rollback(reasoner, frame, prompt_text):
     drafts = list(reasoner.think(frame, prompt_text).token_ids[1:6])
     prompt = reasoner.encode(frame, prompt_text)
@@ -150,6 +163,7 @@ def test_multi_token_verification_pass_and_rollback(reasoner, frame, prompt_text
 def test_without_cot_only_the_prompt_is_encoded(loaded, frame, prompt_text):
     plain = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor, use_cot=False, layers=LAYERS)
     thought = plain.think(frame, prompt_text)
-    ids = plain.encode(frame, prompt_text).input_ids
     assert thought.token_ids == () and thought.timings["tokens"] == 0
-    torch.testing.assert_close(thought.features, full_pass_features(plain, frame, ids), rtol=1e-4, atol=1e-4)
+    _, expected = reference_pass(plain, frame, prompt_text, [])
+    assert expected.shape[0] == plain.encode(frame, prompt_text).input_ids.shape[1]
+    torch.testing.assert_close(thought.features, expected, rtol=1e-4, atol=1e-4)

@@ -14,18 +14,20 @@ token fed later sits at `cache length + rope delta` on all three axes.
 
 `forward_tokens` is one cached pass over any number of new tokens and returns logits and
 features for each of them, so a verification pass over several draft tokens followed by
-`rollback` (a cache crop) fits the same loop.
+`rollback` (a cache crop) fits the same loop. On a GPU, `static_cache` preallocates the
+KV cache for the whole thought and `compile_decode` captures the single-token step
+(torch.compile, CUDA graphs), which only static shapes allow.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
-from transformers import DynamicCache, PreTrainedTokenizerBase, Qwen3VLForConditionalGeneration
+from transformers import Cache, DynamicCache, PreTrainedTokenizerBase, Qwen3VLForConditionalGeneration, StaticCache
 
 from gta_app.policy.vision import ImagePreprocessor, Patches
 
@@ -54,7 +56,7 @@ class Step:
 class Decoding:
     """The state of one decode: its cache, rope offset and everything collected so far."""
 
-    cache: DynamicCache
+    cache: Cache
     rope_delta: int
     token_ids: list[int]  # generated ids, starting with <|cot_start|>
     features: list[torch.Tensor] = field(default_factory=list)  # per pass, [n, hidden]
@@ -83,6 +85,7 @@ class Reasoner:
         use_cot: bool = True,
         cot_max_length: int = 768,
         layers: Sequence[int] = DEFAULT_LAYERS,
+        static_cache: bool = False,
     ) -> None:
         if cot_max_length < 2:
             raise ValueError(f"cot_max_length must be at least 2, got {cot_max_length}")
@@ -92,6 +95,8 @@ class Reasoner:
         self.use_cot = use_cot
         self.cot_max_length = cot_max_length
         self.layers = list(layers)
+        self.static_cache = static_cache
+        self._compiled_step: Callable[..., Step] | None = None
         self.device = vlm.device
         self.image_token_id = vlm.config.image_token_id
         if use_cot:
@@ -111,7 +116,12 @@ class Reasoner:
             ids.append(self.cot_start_id)
         return Prompt(torch.tensor([ids], device=self.device), patches)
 
-    def _forward(self, input_ids: torch.Tensor, position_ids: torch.Tensor, cache: DynamicCache,
+    def compile_decode(self, mode: str = "reduce-overhead", backend: str = "inductor") -> None:
+        """Compile the single-token step; switches to a static cache, whose shapes never change."""
+        self.static_cache = True
+        self._compiled_step = torch.compile(self._forward, mode=mode, backend=backend, dynamic=False)
+
+    def _forward(self, input_ids: torch.Tensor, position_ids: torch.Tensor, cache: Cache,
                  **extra: object) -> Step:
         out = self.vlm(
             input_ids=input_ids,
@@ -127,14 +137,22 @@ class Reasoner:
         return Step(logits=out.logits[0], features=features)
 
     @torch.inference_mode()
-    def prefill(self, prompt: Prompt) -> tuple[Decoding, Step]:
-        """Encode the image and run the whole prompt through the model once."""
+    def prefill(self, prompt: Prompt, max_new_tokens: int | None = None) -> tuple[Decoding, Step]:
+        """Encode the image and run the whole prompt through the model once.
+
+        `max_new_tokens` sizes a static cache (default: `cot_max_length`).
+        """
         pixel_values = prompt.patches.pixel_values.to(self.device, self.vlm.dtype)
         grid = prompt.patches.grid_thw.to(self.device)
         image = self.vlm.model.get_image_features(pixel_values, grid, return_dict=True)
         token_types = (prompt.input_ids == self.image_token_id).to(torch.int32)
         positions, delta = self.vlm.model.get_rope_index(prompt.input_ids, token_types, image_grid_thw=grid)
-        cache = DynamicCache(config=self.vlm.config.text_config)
+        text_config = self.vlm.config.text_config
+        if self.static_cache:
+            length = prompt.input_ids.shape[1] + (max_new_tokens or self.cot_max_length)
+            cache: Cache = StaticCache(config=text_config, max_cache_len=length)
+        else:
+            cache = DynamicCache(config=text_config)
         step = self._forward(prompt.input_ids, positions, cache, mm_encoder_outputs={"image": image})
         start = [self.cot_start_id] if self.use_cot else []
         decoding = Decoding(cache=cache, rope_delta=int(delta[0, 0]), token_ids=start, features=[step.features])
@@ -143,10 +161,14 @@ class Reasoner:
     @torch.inference_mode()
     def forward_tokens(self, token_ids: torch.Tensor, decoding: Decoding) -> Step:
         """Feed `token_ids` [1, n] after what the cache holds; logits and features for each."""
-        past = decoding.cache.get_seq_length()
+        past = decoding.cache.get_seq_length()  # an int, or a 0-d tensor for a static cache
         n = token_ids.shape[1]
-        text_positions = torch.arange(past, past + n, device=self.device) + decoding.rope_delta
+        text_positions = torch.arange(n, device=self.device) + (past + decoding.rope_delta)
         positions = text_positions.view(1, 1, n).expand(3, 1, n)
+        if n == 1 and self._compiled_step is not None:
+            step = self._compiled_step(token_ids, positions, decoding.cache)
+            # CUDA-graph outputs are overwritten by the next replay: keep copies.
+            return Step(logits=step.logits.clone(), features=step.features.clone())
         return self._forward(token_ids, positions, decoding.cache)
 
     @staticmethod
@@ -175,11 +197,11 @@ class Reasoner:
         clock = _Clock(self.device)
         prompt = self.encode(rgb, prompt_text)
         clock.lap("preprocess")
-        decoding, step = self.prefill(prompt)
+        limit = self.cot_max_length if decode_tokens is None else decode_tokens + 1
+        decoding, step = self.prefill(prompt, limit)
         clock.lap("prefill")
         finished = False
         if self.use_cot:
-            limit = self.cot_max_length if decode_tokens is None else decode_tokens + 1
             finished = self._decode(decoding, step, limit, stop=decode_tokens is None)
         clock.lap("decode")
         features = torch.cat(decoding.features, dim=0)
