@@ -96,3 +96,118 @@ def recover(
     where = "the source was complete" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
     typer.echo(f"wrote {output}: {report.messages} messages on {len(report.per_topic)} topics, "
                f"{report.metadata} metadata, {report.attachments} attachments; {where}")
+
+
+@app.command()
+def run(
+    task: str = typer.Option(..., "--task", "-t", help="What the robot should do, e.g. \"pick the red cup\"."),
+    config: Path | None = CONFIG_OPTION,
+    sim: bool = typer.Option(False, "--sim", help="Run on the simulated cell (simulated Piper on a virtual CAN bus, rendered cameras)."),
+    replay: Path | None = typer.Option(None, "--replay", help="Run the whole app on a recording through the replay drivers."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="GTA-VLA checkpoint directory (default: the built-in tiny model)."),
+    base_model: Path | None = typer.Option(None, "--base-model", help="Local Qwen3-VL base-model directory (tokenizer, preprocessor)."),
+    duration: float | None = typer.Option(None, "--duration", min=0.1, help="End the episode cleanly after this many seconds."),
+    record: Path | None = typer.Option(None, "--record", help="Recording path (default: recordings/<time>_<task>.mcap)."),
+    no_record: bool = typer.Option(False, "--no-record", help="Do not record this episode."),
+    viewer: str | None = typer.Option(None, "--viewer", help="none | spawn | web | PATH.rrd (default: the setup's viewer.sink)."),
+    point: str | None = typer.Option(None, "--point", help="Affordance point X,Y in primary-image pixels."),
+    box: str | None = typer.Option(None, "--box", help="Pick box X1,Y1,X2,Y2 in primary-image pixels."),
+    place_box: str | None = typer.Option(None, "--place-box", help="Place box X1,Y1,X2,Y2 in primary-image pixels."),
+    trace: str | None = typer.Option(None, "--trace", help="Gripper path \"X,Y;X,Y;...\" in primary-image pixels."),
+    object_phrase: str | None = typer.Option(None, "--object", help="The phrase in the task that --box/--point refer to."),
+    place_phrase: str | None = typer.Option(None, "--place", help="The phrase in the task that --place-box refers to."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the flow-matching noise and the simulated cell."),
+    sim_fault: list[str] = typer.Option([], "--sim-fault", help="KIND[:CAMERA]@SECONDS: can-silence, camera-freeze[:primary|:wrist], reasoner-crash, actor-crash."),
+    reasoner_device: str | None = typer.Option(None, "--reasoner-device", help="cpu, cuda:0, ... (default: the setup's)."),
+    actor_device: str | None = typer.Option(None, "--actor-device", help="cpu, cuda:0, cuda:1, ... (default: the setup's)."),
+    overrides: list[str] = typer.Option([], "--set", help="Override a setup value: KEY=VALUE, e.g. control.rate_hz=100."),
+) -> None:
+    """Run one episode: reason, act and record, steered by typed guidance on stdin (type `help`)."""
+    from gta_app.config import ConfigError, parse_override
+    from gta_app.guidance import GuidanceError, guidance_from_flags
+    from gta_app.runtime.cell import parse_sim_fault
+    from gta_app.runtime.session import RunOptions, Session
+
+    if sim and replay is not None:
+        _usage("--sim and --replay exclude each other")
+    if record is not None and no_record:
+        _usage("--record and --no-record exclude each other")
+    if replay is not None and not replay.is_file():
+        _usage(f"--replay {replay}: no such recording")
+    try:
+        values = dict(parse_override(text) for text in overrides)
+        faults = tuple(parse_sim_fault(text) for text in sim_fault)
+    except ConfigError as exc:
+        _usage(str(exc))
+    values |= {"policy.checkpoint": checkpoint and str(checkpoint), "policy.base_model": base_model and str(base_model),
+               "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device}
+    setup = load_setup(config, values)
+    source = "replay" if replay is not None else "sim" if sim or setup.arm.driver == "sim" else "hardware"
+    if faults and any(f.kind in ("can-silence", "camera-freeze") for f in faults) and source != "sim":
+        _usage("--sim-fault can-silence/camera-freeze need the simulated cell (--sim)")
+    primary = setup.cameras["primary"]
+    flags = {"point": point, "box": box, "place_box": place_box, "trace": trace,
+             "object_phrase": object_phrase, "place_phrase": place_phrase}
+    try:
+        guidance = guidance_from_flags((primary.width, primary.height), **flags)
+    except GuidanceError as exc:
+        _usage(str(exc))
+    typed = " ".join(f"--{k.replace('_phrase', '').replace('_', '-')} {v}" for k, v in flags.items() if v is not None)
+    options = RunOptions(
+        task=task, source=source, replay=replay, duration_s=duration, record=not no_record, record_path=record,
+        viewer=viewer, guidance=guidance, guidance_flags=typed or None, seed=seed, faults=faults,
+    )
+    raise typer.Exit(Session(setup, options).run())
+
+
+def _usage(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def replay(
+    file: Path = typer.Argument(..., help="Recording (.mcap), finished or truncated."),
+    viewer: str | None = typer.Option(None, "--viewer", help="spawn | web | PATH.rrd (default: spawn when a display exists)."),
+    speed: float = typer.Option(1.0, "--speed", min=0.0, help="Playback speed factor; 0 plays as fast as possible."),
+) -> None:
+    """Play a recording into the rerun viewer at its recorded pace: images, CoT overlays, guidance, joints, events."""
+    import time
+
+    from gta_app.recording.reader import RecordingError, open_recording
+    from gta_app.viewer import Viewer, ViewerError, has_display, play
+
+    if viewer is None:
+        if not has_display():
+            _usage("no display here for a viewer window: pass --viewer web or --viewer PATH.rrd")
+        viewer = "spawn"
+    if viewer == "none":
+        _usage("--viewer none would show nothing; use spawn, web or PATH.rrd")
+    try:
+        recording = open_recording(file)
+    except (OSError, RecordingError) as exc:
+        _usage(str(exc))
+    with recording:
+        cut = recording.truncation
+        if cut is not None:
+            typer.echo(f"warning: {file} is truncated at byte {cut.offset} of {cut.file_size} ({cut.reason}); "
+                       "playing what is readable", err=True)
+        try:
+            sink = Viewer(viewer, recording_id=recording.metadata.get("episode_id"), lossless=True)
+        except ViewerError as exc:
+            _usage(str(exc))
+        try:
+            report = play(recording, sink, speed=speed)
+            sink.flush()
+            if report.stopped:
+                typer.echo(f"warning: reading stopped early ({report.stopped}); played what came before", err=True)
+            counts = ", ".join(f"{topic} {n}" for topic, n in sorted(report.per_topic.items()))
+            typer.echo(f"replayed {report.messages} messages in {report.wall_s:.1f} s into {viewer}: {counts}")
+            if viewer == "web":
+                typer.echo(f"serving {sink.url}; press Ctrl-C to stop")
+                while True:
+                    time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            sink.close()

@@ -51,6 +51,8 @@ class LimitsConfig(Section):
     gripper_max_m: Annotated[float, Field(gt=0.0, le=0.1)] = GRIPPER_MAX_M
     max_velocity_rad_s: Vec6 = (1.5,) * 6
     max_gripper_velocity_m_s: Positive = 0.1
+    max_step_rad: Vec6 = (0.01,) * 6  # per control tick, on top of the velocity limit
+    max_gripper_step_m: Positive = 0.001
 
     @model_validator(mode="after")
     def _within_hardware(self) -> LimitsConfig:

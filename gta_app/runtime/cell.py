@@ -1,0 +1,175 @@
+"""The cell an episode runs on: an arm and two cameras, real, simulated or replayed.
+
+The session sees only the Arm and Camera Protocols; this module is where the setup file's
+choice of hardware becomes objects, and where `--sim-fault` injections are aimed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from calibration.camera_model import CameraModel, camera_model_from_table
+from drivers.base import Arm, Camera, FrameTap
+from gta_app.config import AppConfig, ConfigError
+from gta_app.messages import Event
+
+CELL_FAULTS = ("can-silence", "camera-freeze")
+WORKER_FAULTS = ("reasoner-crash", "actor-crash")
+CAMERA_NAMES = ("primary", "wrist")
+
+
+@dataclass(frozen=True)
+class SimFault:
+    """A `--sim-fault KIND[:CAMERA]@SECONDS` request, seconds counted from the episode start."""
+
+    kind: str
+    at_s: float
+    camera: str = "primary"
+
+
+def parse_sim_fault(text: str) -> SimFault:
+    kind_part, sep, at = text.partition("@")
+    kind, _, camera = kind_part.partition(":")
+    known = CELL_FAULTS + WORKER_FAULTS
+    if not sep:
+        raise ConfigError(f"--sim-fault {text!r}: expected KIND@SECONDS, e.g. camera-freeze:wrist@3 or can-silence@5")
+    if kind not in known:
+        raise ConfigError(f"--sim-fault {text!r}: unknown kind {kind!r}; known: {', '.join(known)}")
+    try:
+        at_s = float(at)
+    except ValueError:
+        raise ConfigError(f"--sim-fault {text!r}: {at!r} is not a number of seconds") from None
+    if not at_s >= 0:
+        raise ConfigError(f"--sim-fault {text!r}: the time must be >= 0 s")
+    if camera and kind != "camera-freeze":
+        raise ConfigError(f"--sim-fault {text!r}: only camera-freeze takes a camera")
+    if camera and camera not in CAMERA_NAMES:
+        raise ConfigError(f"--sim-fault {text!r}: camera must be primary or wrist, not {camera!r}")
+    return SimFault(kind, at_s, camera or "primary")
+
+
+def camera_models(config: AppConfig) -> dict[str, CameraModel]:
+    return {name: camera_model_from_table(name, cam.model_dump()) for name, cam in config.cameras.items()}
+
+
+@dataclass
+class Cell:
+    """Arm, cameras and their models, with the lifecycle of whatever drives them."""
+
+    arm: Arm
+    cameras: dict[str, Camera]
+    models: dict[str, CameraModel]
+    kind: str
+    serials: dict[str, str] = field(default_factory=dict)
+    _start: Callable[[], None] | None = None
+    _stop: Callable[[], None] | None = None
+    _inject: Callable[[SimFault], None] | None = None
+
+    def start(self) -> None:
+        """Connect the arm and start the cameras; raises if the hardware cannot be reached."""
+        assert self._start is not None
+        self._start()
+
+    def stop(self) -> None:
+        """Stop the cameras and release the arm (it keeps holding its last target)."""
+        if self._stop is not None:
+            self._stop()
+
+    def inject(self, fault: SimFault) -> None:
+        if self._inject is None:
+            raise ConfigError(f"--sim-fault {fault.kind} needs the simulated cell (--sim)")
+        self._inject(fault)
+
+
+def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None], seed: int) -> Cell:
+    from drivers.sim_cell import SimCell
+    from drivers.sim_scene import SceneObject
+
+    if config.scene is None:
+        raise ConfigError("the simulated cell needs a [scene] section with [[scene.objects]]")
+    models = camera_models(config)
+    objects = [SceneObject(o.name, o.shape, tuple(o.color_rgb), tuple(o.position_m), tuple(o.size_m)) for o in config.scene.objects]
+    sim = SimCell(
+        models,
+        objects,
+        table_height_m=config.scene.table_height_m,
+        tap=tap,
+        on_event=on_event,
+        seed=seed,
+        fps={name: float(cam.fps) for name, cam in config.cameras.items()},
+        speed_percent=config.arm.speed_percent,
+        gripper_effort_nm=config.arm.gripper_effort_nm,
+        fk_variant=config.arm.fk_variant,
+    )
+    return Cell(
+        sim.arm, dict(sim.cameras), models, "sim",
+        _start=lambda: sim.start(connect_timeout=config.arm.connect_timeout_s),
+        _stop=sim.stop,
+        _inject=lambda fault: sim.inject(fault.kind, fault.at_s, camera=fault.camera),
+    )
+
+
+def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Cell:
+    """Cameras and an arm served from a recording; the arm follows the commands it is sent."""
+    from drivers.replay import ReplayArm, ReplayCamera, ReplayClock
+
+    clock = ReplayClock(speed=speed)
+    cameras = {name: ReplayCamera(recording, name, speed=speed, clock=clock) for name in CAMERA_NAMES}
+    arm = ReplayArm(recording, follow_commands=True, speed=speed, clock=clock)
+
+    def start() -> None:
+        arm.connect(timeout=config.arm.connect_timeout_s)
+        for camera in cameras.values():
+            camera.start()
+
+    def stop() -> None:
+        for camera in cameras.values():
+            camera.stop()
+        arm.close()
+
+    return Cell(arm, dict(cameras), camera_models(config), "replay", _start=start, _stop=stop)
+
+
+def hardware_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None]) -> Cell:
+    """The Piper on SocketCAN and RealSense cameras, as the setup file names them."""
+    from drivers.piper.arm import PiperArm
+    from drivers.realsense import realsense_camera
+
+    if config.arm.driver != "piper":
+        raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim or --replay the setup must use driver = \"piper\"")
+    arm = PiperArm(
+        interface=config.arm.interface,
+        channel=config.arm.channel,
+        speed_percent=config.arm.speed_percent,
+        gripper_effort_nm=config.arm.gripper_effort_nm,
+        tap=tap,
+    )
+    cameras: dict[str, Camera] = {}
+    for name, cam in config.cameras.items():
+        if cam.driver != "realsense" or not cam.serial:
+            raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to run on hardware")
+        cameras[name] = realsense_camera(
+            name, cam.serial, width=cam.width, height=cam.height, fps=cam.fps,
+            stale_after_s=config.watchdog.frame_s, on_event=on_event,
+        )
+    started: list[Callable[[], None]] = []
+
+    def start() -> None:
+        try:
+            arm.connect(timeout=config.arm.connect_timeout_s)
+            started.append(arm.close)
+            for camera in cameras.values():
+                camera.start()
+                started.append(camera.stop)
+        except BaseException:
+            stop()
+            raise
+
+    def stop() -> None:
+        while started:
+            started.pop()()
+
+    serials = {name: cam.serial for name, cam in config.cameras.items()} | {"arm": f"{config.arm.interface}:{config.arm.channel}"}
+    return Cell(arm, cameras, camera_models(config), "hardware", serials, _start=start, _stop=stop)

@@ -1,0 +1,442 @@
+"""One episode: wiring and lifecycle of everything `gta-app run` starts.
+
+Start in dependency order (recorder, viewer, cell, control loop, policy, workers, console),
+supervise until the duration ends, the operator quits or Ctrl-C arrives, then stop in reverse.
+Whatever happens, the arm is left holding (never disabled) and the recording is closed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from gta_app.clock import monotonic, wall_ns
+from gta_app.config import AppConfig, ConfigError
+from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
+from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
+from gta_app.runtime.console import Console, collect_status
+from gta_app.runtime.control import ControlLoop
+from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
+from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+
+EXIT_OK, EXIT_USAGE, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
+HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
+
+
+class HardwareUnreachable(RuntimeError):
+    """The arm or a camera could not be brought up at start (exit code 3)."""
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """What `gta-app run` was asked to do, beyond the setup file."""
+
+    task: str
+    source: str = "sim"  # sim | replay | hardware
+    replay: Path | None = None
+    duration_s: float | None = None
+    record: bool = True
+    record_path: Path | None = None
+    viewer: str | None = None
+    guidance: Guidance = Guidance()
+    guidance_flags: str | None = None  # the up-front flags as typed, for /operator/guidance
+    seed: int = 0
+    faults: tuple[SimFault, ...] = ()
+
+
+class Fanout:
+    """Calls every sink with a message; a failing sink is reported once and never stops the rest."""
+
+    def __init__(self, name: str, sinks: Iterable[Callable[[Any], Any]]) -> None:
+        self.name = name
+        self.sinks = list(sinks)
+        self._failed: set[int] = set()
+
+    def __call__(self, message: Any) -> None:
+        for i, sink in enumerate(self.sinks):
+            try:
+                sink(message)
+            except Exception as exc:  # a sink bug must not take the producer thread down
+                if i not in self._failed:
+                    self._failed.add(i)
+                    print(f"warning: {self.name} sink {getattr(sink, '__qualname__', sink)} failed: {exc}", file=sys.stderr)
+
+
+class Pump(threading.Thread):
+    """Moves newest values from a driver to recorder and viewer, off every producer's thread."""
+
+    def __init__(self, name: str, step: Callable[[], None], stop: threading.Event) -> None:
+        super().__init__(name=name, daemon=True)
+        self._step = step
+        self._stop = stop
+
+    def run(self) -> None:
+        while not self._stop.is_set():
+            self._step()
+
+
+def camera_pump(camera, sink: Callable[[Any], None], stop: threading.Event) -> Pump:
+    seq = 0
+
+    def step() -> None:
+        nonlocal seq
+        frame = camera.wait_newer(seq, 0.1)
+        if frame is not None:
+            seq = frame.seq
+            sink(frame)
+
+    return Pump(f"pump-{camera.name}", step, stop)
+
+
+def arm_pump(arm, sink: Callable[[Any], None], stop: threading.Event, rate_hz: float) -> Pump:
+    """Arm state at the feedback rate: the newest decoded state whenever its stamp moved."""
+    last = 0
+    period = 1.0 / rate_hz
+
+    def step() -> None:
+        nonlocal last
+        state = arm.state()
+        if state is not None and state.stamp_ns != last:
+            last = state.stamp_ns
+            sink(state)
+        stop.wait(period)
+
+    return Pump("pump-arm", step, stop)
+
+
+def safety_filter(config: AppConfig) -> SafetyFilter:
+    lim, wd = config.limits, config.watchdog
+    limits = SafetyLimits(
+        lower=[*lim.joint_lower_rad, 0.0],
+        upper=[*lim.joint_upper_rad, lim.gripper_max_m],
+        max_step=[*lim.max_step_rad, lim.max_gripper_step_m],
+        max_velocity=[*lim.max_velocity_rad_s, lim.max_gripper_velocity_m_s],
+    )
+    return SafetyFilter(limits, WatchdogConfig(wd.feedback_s, wd.frame_s, wd.reasoning_s, wd.chunk_s))
+
+
+def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
+    """The configured checkpoint, or the built-in tiny model with a loud note."""
+    from gta_app.policy.policy import Policy
+
+    p = config.policy
+    dtype = None if p.dtype == "auto" else getattr(__import__("torch"), p.dtype)
+    if p.checkpoint is None:
+        say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
+        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device)
+    if p.base_model is None:
+        raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
+    return Policy.load(p.checkpoint, p.base_model, reasoner_device=p.reasoner_device,
+                       actor_device=p.actor_device, dtype=dtype, seed=seed)
+
+
+def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
+    """One reason + act on a blank view, so first-call costs (lazy imports, allocator growth,
+    kernel selection) are paid before the arm and cameras are live."""
+    from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
+
+    width, height = image_size
+    blank = frozen_array(np.zeros((height, width, 3)), np.uint8)
+    now = wall_ns()
+    primary, wrist = Frame("primary", now, 0, blank), Frame("wrist", now, 0, blank)
+    mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
+    state = ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
+    reasoning = policy.reason(primary, task, Guidance(), version=0, epoch=0)
+    policy.act(wrist, state, reasoning)
+
+
+class Session:
+    """Runs one episode; `run()` returns the process exit code."""
+
+    def __init__(self, config: AppConfig, options: RunOptions, *, stdin: IO[Any] | None = None,
+                 stdout: IO[str] | None = None) -> None:
+        self.config = config
+        self.options = options
+        self._stdin = stdin if stdin is not None else sys.stdin
+        self._stdout = stdout if stdout is not None else sys.stdout
+        self._quit = threading.Event()
+        self._pumps_stop = threading.Event()
+        self._teardown: list[Callable[[], None]] = []
+        self.recording_path: Path | None = None
+        self.console: Console | None = None
+        self.recorder = None
+        self.viewer = None
+        self.cell: Cell | None = None
+
+        self.on_event = Fanout("event", [self._print_event])
+        self.on_frame = Fanout("frame", [])
+        self.on_state = Fanout("state", [])
+        self.on_can = Fanout("can", [])
+        self.on_command = Fanout("command", [])
+        self.on_chunk = Fanout("chunk", [])
+        self.on_reasoning = Fanout("reasoning", [])
+        self.on_guidance = Fanout("guidance", [])
+
+    # ---- output ---------------------------------------------------------------------------
+
+    def say(self, text: str) -> None:
+        if self.console is not None:
+            self.console.say(text)
+        else:
+            print(text, file=self._stdout, flush=True)
+
+    def _print_event(self, event: Event) -> None:
+        if self.console is not None:
+            self.console.notify(event)
+        else:
+            print(f"[{event.kind}] {event.message}", file=self._stdout, flush=True)
+
+    def event(self, kind: str, message: str) -> None:
+        self.on_event(Event(wall_ns(), kind, message))
+
+    # ---- lifecycle --------------------------------------------------------------------------
+
+    def run(self) -> int:
+        code = EXIT_OK
+        interrupted = False
+        try:
+            self._start()
+            interrupted = self._supervise()
+        except KeyboardInterrupt:
+            interrupted = True
+        except HardwareUnreachable as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            code = EXIT_HARDWARE
+        except ConfigError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            code = EXIT_USAGE
+        finally:
+            previous = signal.signal(signal.SIGINT, self._interrupt_during_stop) if _main_thread() else None
+            try:
+                self._stop(interrupted)
+            finally:
+                if previous is not None:
+                    signal.signal(signal.SIGINT, previous)
+        return EXIT_INTERRUPTED if interrupted and code == EXIT_OK else code
+
+    def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
+        print("still stopping: the arm is being left holding and the recording closed", file=sys.stderr)
+
+    def _start(self) -> None:
+        config, opts = self.config, self.options
+        self._open_recording()
+        self._open_viewer()
+        # The policy loads before anything live starts: loading holds the GIL for seconds,
+        # which would starve the CAN and camera threads and trip every watchdog.
+        self.say(f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
+        try:
+            self.policy = load_policy(config, opts.seed, self.say)
+        except ConfigError:
+            raise
+        except (OSError, ValueError) as exc:
+            raise ConfigError(str(exc)) from exc
+        self.event("policy", f"checkpoint {self.policy.checkpoint_id}, action mode {self.policy.action_mode}")
+        warm_up(self.policy, self._image_size(), opts.task)
+        self.cell = self._build_cell()
+        try:
+            self.cell.start()
+        except (ConnectionError, TimeoutError, OSError, RuntimeError) as exc:
+            raise HardwareUnreachable(str(exc)) from exc
+        self._teardown.append(self.cell.stop)
+        if self.recorder is not None:
+            for model in self.cell.models.values():
+                self.recorder.record_calibration(model)
+        for camera in self.cell.cameras.values():
+            pump = camera_pump(camera, self.on_frame, self._pumps_stop)
+            pump.start()
+        arm_pump(self.cell.arm, self.on_state, self._pumps_stop, config.control.rate_hz).start()
+
+        self.directives = DirectiveHolder(opts.task, opts.guidance)
+        self.cache = ReasoningCache()
+        self.control = ControlLoop(
+            self.cell.arm, safety_filter(config),
+            rate_hz=config.control.rate_hz, blend_s=config.control.blend_s, ease_in_s=config.control.ease_in_s,
+            cameras=list(self.cell.cameras.values()), reasoning=self.cache,
+            epoch=lambda: self.directives.epoch, on_command=self.on_command, on_event=self.on_event,
+        )
+        self.control.start()
+        self._teardown.append(self.control.stop)
+
+        self._start_workers()
+        self._start_console()
+        self._record_flags()
+        for fault in opts.faults:
+            if fault.kind not in WORKER_FAULTS:
+                self.cell.inject(fault)
+        self.event("episode_start", f"task {opts.task!r} on the {self.cell.kind} cell")
+
+    def _open_recording(self) -> None:
+        from gta_app.recording.writer import Recorder, default_recording_path
+
+        config, opts = self.config, self.options
+        if not opts.record:
+            return
+        path = opts.record_path or default_recording_path(config.recording.directory, opts.task)
+        metadata = {
+            "task": opts.task,
+            "source": opts.source,
+            "replay_of": str(opts.replay) if opts.replay else "",
+            "config": config.model_dump(mode="json"),
+            "checkpoint": str(config.policy.checkpoint or "tiny"),
+            "seed": opts.seed,
+            "serials": {name: cam.serial for name, cam in config.cameras.items()},
+        }
+        try:
+            self.recorder = Recorder(path, metadata, flush_interval_s=config.recording.flush_interval_s,
+                                     jpeg_quality=config.recording.jpeg_quality, queue_size=config.recording.queue_size)
+        except (FileExistsError, OSError) as exc:
+            raise ConfigError(f"cannot record to {path}: {exc}") from exc
+        self.recording_path = path
+        r = self.recorder
+        self.on_event.sinks.append(r.record_event)
+        self.on_frame.sinks.append(r.record_frame)
+        self.on_state.sinks.append(r.record_state)
+        self.on_can.sinks.append(r.record_can)
+        self.on_command.sinks.append(r.record_command)
+        self.on_chunk.sinks.append(r.record_chunk)
+        self.on_reasoning.sinks.append(self._record_reasoning)
+        self.on_guidance.sinks.append(r.record_guidance)
+        self.say(f"recording to {path}")
+
+    def _record_reasoning(self, state: ReasoningState) -> None:
+        from gta_app.overlays import annotation_layers
+
+        assert self.recorder is not None
+        self.recorder.record_reasoning(state)
+        width, height = self._image_size()
+        layers = annotation_layers(state.cot, self.directives.current().guidance, (width, height))
+        self.recorder.record_annotations(state.source_stamp_ns, **layers)
+
+    def _open_viewer(self) -> None:
+        from gta_app.viewer import Viewer
+
+        sink = self.options.viewer or self.config.viewer.sink
+        self.viewer = Viewer(sink)
+        v = self.viewer
+        if v.url:
+            self.say(f"viewer: {v.url}")
+        self._teardown.append(v.close)
+        if not v.enabled:
+            return
+        self.on_event.sinks.append(v.log_event)
+        self.on_frame.sinks.append(v.log_frame)
+        self.on_state.sinks.append(v.log_state)
+        self.on_command.sinks.append(v.log_command)
+        self.on_chunk.sinks.append(v.log_chunk)
+        self.on_reasoning.sinks.append(v.log_reasoning)
+        self.on_guidance.sinks.append(v.log_guidance_event)
+
+    def _build_cell(self) -> Cell:
+        opts = self.options
+        if opts.source == "sim":
+            return sim_cell(self.config, tap=self.on_can, on_event=self.on_event, seed=opts.seed)
+        if opts.source == "replay":
+            assert opts.replay is not None
+            return replay_cell(self.config, opts.replay)
+        return hardware_cell(self.config, tap=self.on_can, on_event=self.on_event)
+
+    def _image_size(self) -> tuple[int, int]:
+        cam = self.config.cameras["primary"]
+        return cam.width, cam.height
+
+    def _start_workers(self) -> None:
+        from drivers.piper.kinematics import inverse_kinematics
+
+        assert self.cell is not None
+        crash = {f.kind: f.at_s for f in self.options.faults if f.kind in WORKER_FAULTS}
+        threads = self.config.policy.torch_threads
+        self.reasoner = ReasonerWorker(
+            self.policy, self.cell.cameras["primary"], self.directives, self.cache,
+            on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=threads,
+            crash_at_s=crash.get("reasoner-crash"),
+        )
+        ik = inverse_kinematics if self.policy.action_mode == "ee6d" else None
+        self.actor = ActorWorker(
+            self.policy, self.cell.cameras["wrist"], self.cell.arm, self.cache, self.control,
+            epoch=lambda: self.directives.epoch, steps=self.config.policy.flow_steps, ik=ik,
+            gripper_open_m=self.config.limits.gripper_max_m, on_chunk=self.on_chunk, on_event=self.on_event,
+            num_threads=threads, crash_at_s=crash.get("actor-crash"),
+        )
+        for worker in (self.reasoner, self.actor):
+            worker.start()
+            self._teardown.append(worker.stop)
+
+    def _start_console(self) -> None:
+        self.console = Console(
+            self._stdin, self._stdout, self.directives, image_size=self._image_size(),
+            on_guidance_event=self._guidance_event, on_hold=self.control.hold, on_resume=self.control.resume,
+            on_quit=self._quit.set,
+            status=lambda: collect_status(self.directives, self.cache, self.control.stats,
+                                          self.reasoner.stats, self.actor.stats),
+        )
+        self.console.start()
+        self._teardown.append(self.console.stop)
+
+    def _guidance_event(self, event: GuidanceEvent) -> None:
+        self.on_guidance(event)
+
+    def _record_flags(self) -> None:
+        """Up-front guidance flags are recorded like a typed line that was applied."""
+        from gta_app.policy.prompt import build_instruction
+
+        opts = self.options
+        if opts.guidance_flags is None:
+            return
+        instruction = build_instruction(opts.task, opts.guidance, self._image_size())
+        self.on_guidance(GuidanceEvent(wall_ns(), opts.guidance_flags, dataclasses.asdict(opts.guidance),
+                                       True, None, instruction))
+        self.say(f"guidance from flags: {instruction}")
+
+    def _supervise(self) -> bool:
+        """Wait for the end of the episode; True when it ended by Ctrl-C."""
+        deadline = None if self.options.duration_s is None else monotonic() + self.options.duration_s
+        try:
+            while not self._quit.wait(0.05):
+                if deadline is not None and monotonic() >= deadline:
+                    self.event("episode_end", f"duration of {self.options.duration_s:g} s reached")
+                    return False
+                if self.recorder is not None and self.recorder.error is not None:
+                    self.event("fault", f"recording failed: {self.recorder.error}; stopping the episode")
+                    return False
+        except KeyboardInterrupt:
+            self.event("episode_end", "interrupted (Ctrl-C)")
+            return True
+        self.event("episode_end", "operator quit")
+        return False
+
+    def _stop(self, interrupted: bool) -> None:
+        """Reverse order of start; every step runs even if an earlier one fails."""
+        control = getattr(self, "control", None)
+        if control is not None:
+            control.hold("episode ending")
+            threading.Event().wait(HOLD_SETTLE_S)
+        while self._teardown:
+            step = self._teardown.pop()
+            try:
+                step()
+            except Exception as exc:
+                print(f"warning: while stopping, {getattr(step, '__qualname__', step)} failed: {exc}", file=sys.stderr)
+        self._pumps_stop.set()
+        if self.recorder is not None:
+            try:
+                self.recorder.close()
+            except Exception as exc:
+                print(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
+                      f"run `gta-app recover` on it", file=sys.stderr)
+            else:
+                stats = self.recorder.stats()
+                print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
+                      + (f" ({stats.total_dropped} dropped)" if stats.total_dropped else ""), file=self._stdout, flush=True)
+
+
+def _main_thread() -> bool:
+    return threading.current_thread() is threading.main_thread()
