@@ -298,3 +298,27 @@ def test_thread_runs_at_rate_survives_a_failing_send_and_stop_leaves_the_arm_hol
     with pytest.raises(RuntimeError, match="control loop already started"):
         loop.start()
     loop.stop()
+
+
+def test_refused_real_time_priority_is_reported_and_the_loop_runs_on(monkeypatch):
+    import errno
+    import os
+    import sys
+
+    def refuse(*args):
+        raise PermissionError(errno.EPERM, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    events = []
+    before = sys.getswitchinterval()
+    loop = make_loop(arm, events=events, realtime_priority=20, gil_switch_interval_s=0.0005)
+    loop.start()
+    assert sys.getswitchinterval() == pytest.approx(0.0005)
+    time.sleep(0.1)
+    loop.stop()
+    assert sys.getswitchinterval() == before
+    assert len(arm.commands) > 5
+    assert events[0].kind == "control" and events[0].message.startswith(
+        "real-time priority 20 refused (Operation not permitted); running at normal priority"
+    )

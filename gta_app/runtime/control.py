@@ -7,10 +7,17 @@ by blending from what is being executed over `blend_s`; on start and after resum
 chunk eases in from the measured pose over `ease_in_s` instead. With nothing valid to
 execute (no chunk, chunk exhausted, hold requested, watchdog tripped) the loop keeps
 commanding the held pose: it never stops sending and never disables the motors.
+
+Two process-level knobs tighten the timing when model threads share the cores: a SCHED_FIFO
+priority for the loop thread (`realtime_priority`, needs CAP_SYS_NICE or an rtprio limit)
+and a shorter GIL switch interval (`gil_switch_interval_s`, process-wide while the loop runs),
+which bounds how long a model thread can keep the loop waiting for the interpreter.
 """
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -87,6 +94,8 @@ class ControlLoop:
         blend_s: float = 0.2,
         ease_in_s: float = 1.0,
         spin_s: float = 0.0005,
+        realtime_priority: int | None = None,
+        gil_switch_interval_s: float | None = None,
         cameras: Sequence[Camera] = (),
         reasoning: ReasoningCache | None = None,
         epoch: Callable[[], int] | None = None,
@@ -104,6 +113,9 @@ class ControlLoop:
         self.period_s = 1.0 / rate_hz
         self._period_ns = round(1e9 / rate_hz)
         self._spin_ns = round(spin_s * 1e9)
+        self._realtime_priority = realtime_priority
+        self._gil_switch_interval_s = gil_switch_interval_s
+        self._saved_switch_interval: float | None = None
         self.blend_s = blend_s
         self.ease_in_s = ease_in_s
         self._cameras = tuple(cameras)
@@ -176,6 +188,9 @@ class ControlLoop:
         if self._thread is not None:
             raise RuntimeError("control loop already started")
         self._stop.clear()
+        if self._gil_switch_interval_s is not None:
+            self._saved_switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(self._gil_switch_interval_s)
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
 
@@ -185,8 +200,25 @@ class ControlLoop:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+        if self._saved_switch_interval is not None:
+            sys.setswitchinterval(self._saved_switch_interval)
+            self._saved_switch_interval = None
+
+    def _raise_priority(self) -> None:
+        """Ask for SCHED_FIFO on this thread; without the privilege say so and run on."""
+        assert self._realtime_priority is not None
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._realtime_priority))
+        except OSError as error:
+            self._emit(
+                "control",
+                f"real-time priority {self._realtime_priority} refused ({error.strerror}); running at normal "
+                "priority (grant it with CAP_SYS_NICE or an rtprio limit in /etc/security/limits.conf)",
+            )
 
     def _run(self) -> None:
+        if self._realtime_priority is not None:
+            self._raise_priority()
         period = self._period_ns
         spin = self._spin_ns
         histogram = self._histogram

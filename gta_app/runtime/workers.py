@@ -200,7 +200,9 @@ class ReasonerWorker(Worker):
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
     ) -> None:
-        super().__init__(on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event)
+        super().__init__(
+            on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event
+        )
         self._policy = policy
         self._camera = camera
         self._directives = directives
@@ -253,7 +255,9 @@ class ActorWorker(Worker):
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
     ) -> None:
-        super().__init__(on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event)
+        super().__init__(
+            on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event
+        )
         self._policy = policy
         self._camera = wrist_camera
         self._arm = arm
