@@ -173,6 +173,10 @@ def test_save_changes_only_the_camera_and_keeps_comments(tmp_path: Path) -> None
     np.testing.assert_allclose(reloaded.T_parent_camera, pose, atol=1e-9)
     assert (reloaded.residual_mm, reloaded.residual_deg, reloaded.calibrated) == (1.25, 0.31, "2026-12-13")
     load_config(path)  # still a valid setup for the application
+    # A pose saved without provenance must not keep the previous calibration's.
+    save_camera_model(path, reloaded.with_pose(np.eye(4)))
+    assert "calibrated" not in tomllib.loads(path.read_text())["cameras"]["primary"]["calibration"]
+    assert load_camera_model(path, "primary").residual_mm is None
 
 
 def test_saving_an_undeclared_camera_changes_nothing(tmp_path: Path) -> None:
