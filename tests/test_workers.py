@@ -204,3 +204,43 @@ def test_ee6d_chunk_becomes_joint_targets_and_is_cut_at_an_unreachable_pose():
     nothing, why = ee6d_chunk_to_joints(ActionChunk(1, 1, 0, 1 / 30, frozen_array(actions[5:])), q0,
                                         inverse_kinematics, 0.07)
     assert nothing is None and why.startswith("ee6d pose 0 of 3")
+
+
+class Ee6dPolicy(FakePolicy):
+    """Acts in ee6d: the flange pose of the measured joints, nudged; far away when told to."""
+
+    def __init__(self):
+        super().__init__()
+        self.unreachable = False
+
+    def act(self, wrist_frame, arm_state, reasoning, *, steps):
+        self.act_calls.append(wrist_frame.seq)
+        path = [np.asarray(arm_state.q) + k * 0.01 for k in range(4)]
+        actions = ee6d_actions(path, [0.9] * 4)
+        if self.unreachable:
+            actions[:, :3] = [3.0, 0.0, 0.0]
+        return ActionChunk(wrist_frame.stamp_ns, reasoning.version, reasoning.epoch, 1 / 30, frozen_array(actions))
+
+
+def test_actor_converts_ee6d_chunks_and_reports_an_unreachable_target_once():
+    wrist, cache = FakeCamera("wrist"), ReasoningCache()
+    arm = FakeArm(q=(0.1, 1.2, -1.1, 0.1, 0.3, 0.2))
+    cache.publish(ReasoningState(1, 0, wall_ns(), "", "", None, None))
+    policy, loop, events = Ee6dPolicy(), Submissions(), []
+    stop = threading.Event()
+    feeder = feed(wrist, stop)
+    worker = ActorWorker(policy, wrist, arm, cache, loop, ik=inverse_kinematics, gripper_open_m=0.07,
+                         on_event=events.append)
+    worker.start()
+    assert wait_until(lambda: len(loop.chunks) >= 2)
+    policy.unreachable = True
+    assert wait_until(lambda: len(policy.act_calls) >= len(loop.chunks) + 4)
+    worker.stop()
+    stop.set()
+    feeder.join()
+    assert all(c.actions.shape == (4, 7) for c in loop.chunks)
+    assert np.allclose(loop.chunks[0].actions[:, :6], [np.asarray(arm.q) + k * 0.01 for k in range(4)], atol=1e-3)
+    assert loop.chunks[0].actions[:, 6].tolist() == [0.0] * 4  # P(closed) 0.9 -> closed
+    assert [(e.kind, e.message) for e in events] == [
+        ("hold", "actor: ee6d pose 0 of 4 (xyz 3.000, 0.000, 0.000 m) is unreachable; holding at the last reachable target")
+    ]
