@@ -6,10 +6,12 @@ import time
 import pytest
 
 from gta_app.guidance import GuidanceError, parse_line
-from gta_app.messages import Box, Event, Guidance, Point, Trace
+from gta_app.messages import Box, Event, Guidance, Point, ReasoningState, Trace
+from gta_app.policy.cot import parse_cot
 from gta_app.policy.prompt import build_instruction
-from gta_app.runtime.console import Console, Status, describe_guidance
-from gta_app.runtime.slots import DirectiveHolder
+from gta_app.runtime.console import Console, Status, collect_status, describe_guidance
+from gta_app.runtime.control import ChunkInfo, ControlStats
+from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import WorkerStats
 
 SIZE = (640, 480)
@@ -200,7 +202,7 @@ def test_status_line_on_request_and_when_it_changes():
         actor = WorkerStats("actor", False, 5, 9.5, 80.0, 81.0, "ValueError: bad")
         reasons = ("chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms)",) if state["holding"] else ()
         return Status(d.epoch, d.task, describe_guidance(d.guidance), "grasp the red cube", reasoner, actor,
-                      state["holding"], reasons, ("actor: ValueError: bad",))
+                      state["holding"], reasons, ("actor: ValueError: bad",), chunk_version=7)
 
     console = Console(io.StringIO(), out, holder, image_size=SIZE, status=status, status_check_s=0.02)
     console.handle_line("status")
@@ -212,8 +214,20 @@ def test_status_line_on_request_and_when_it_changes():
     lines = [line for line in out.getvalue().splitlines() if line.startswith("[status]")]
     assert lines[0] == (
         "[status] epoch 0 | reasoner 2.0 Hz 410 ms | actor 9.5 Hz 80 ms (stopped) | subtask grasp the red cube | "
-        "guidance none | moving | faults: actor: ValueError: bad"
+        "guidance none | executing chunk of reasoning v7 | faults: actor: ValueError: bad"
     )
     assert lines[-1].endswith("| HOLD: chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms) | "
                               "faults: actor: ValueError: bad")
     assert 3 <= len(lines) <= 4  # requested, first check, and the change; not every check
+
+
+def test_collect_status_reads_the_live_parts():
+    holder, cache = DirectiveHolder(TASK), ReasoningCache()
+    holder.update(guidance=Guidance(pick=Box(1, 2, 30, 40, "cube")))
+    cot = parse_cot("<CURRENT>grasp the red cube</CURRENT>")
+    cache.publish(ReasoningState(3, 1, 5, TASK, "", cot, None))
+    control = ControlStats(10, 0, {}, False, (), 0, 1, 0, 0, 0, 0, ChunkInfo(3, 1, 5, 30, 2.5), False)
+    actor = WorkerStats("actor", False, 5, 9.5, 80.0, 81.0, "ValueError: bad")
+    status = collect_status(holder, cache, lambda: control, None, lambda: actor)
+    assert (status.epoch, status.subtask, status.chunk_version) == (1, "grasp the red cube", 3)
+    assert status.guidance == "pick [1,2,30,40] 'cube'" and status.faults == ("actor: ValueError: bad",)

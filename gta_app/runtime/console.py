@@ -84,10 +84,12 @@ class Status:
     holding: bool
     hold_reasons: tuple[str, ...]
     faults: tuple[str, ...]
+    chunk_version: int | None = None  # reasoning version of the chunk being executed
 
     def key(self) -> tuple[object, ...]:
         """The part whose change is worth a line of its own (not the ever-moving rates)."""
-        return (self.epoch, self.subtask, self.guidance, self.holding, self.hold_reasons, self.faults)
+        return (self.epoch, self.subtask, self.guidance, self.holding, self.hold_reasons, self.faults,
+                self.chunk_version is None)
 
     def line(self) -> str:
         def rate(stats: WorkerStats | None) -> str:
@@ -96,7 +98,12 @@ class Status:
             state = "" if stats.alive else " (stopped)"
             return f"{stats.rate_hz:.1f} Hz {stats.latency_ms:.0f} ms{state}"
 
-        hold = "HOLD: " + "; ".join(self.hold_reasons) if self.holding else "moving"
+        if self.holding:
+            hold = "HOLD: " + "; ".join(self.hold_reasons)
+        elif self.chunk_version is None:
+            hold = "holding pose: no chunk to execute"
+        else:
+            hold = f"executing chunk of reasoning v{self.chunk_version}"
         text = (
             f"[status] epoch {self.epoch} | reasoner {rate(self.reasoner)} | actor {rate(self.actor)} | "
             f"subtask {self.subtask or '-'} | guidance {self.guidance} | {hold}"
@@ -130,6 +137,9 @@ def collect_status(
         holding=control_stats.holding if control_stats is not None else False,
         hold_reasons=control_stats.hold_reasons if control_stats is not None else (),
         faults=tuple(f"{w.name}: {w.error}" for w in (reasoner_stats, actor_stats) if w is not None and w.error),
+        chunk_version=None
+        if control_stats is None or control_stats.active_chunk is None
+        else control_stats.active_chunk.reasoning_version,
     )
 
 
