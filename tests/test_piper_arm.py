@@ -165,6 +165,22 @@ def test_tap_sees_tx_and_rx_frames_as_on_the_wire(rig: Rig) -> None:
     assert len(matched) >= 0.9 * len(rx)
 
 
+def test_a_failing_tap_costs_a_count_not_feedback_or_commands(rig: Rig) -> None:
+    def broken(frame: CanFrame) -> None:
+        raise OSError("recorder disk full")
+
+    rig.arm.tap = broken
+    t0 = time.time()
+    rig.arm.command(Q_START, 0.01)
+    assert wait_for(lambda: [m.arbitration_id for m in rig.witness.sent_by_host(since=t0)]
+                    == [0x151, 0x155, 0x156, 0x157, 0x159])
+    before = rig.arm.state()
+    time.sleep(0.05)
+    after = rig.arm.state()
+    assert before is not None and after is not None and after.stamp_ns > before.stamp_ns
+    assert rig.arm.tap_errors > 5
+
+
 def test_close_sends_no_disable_reset_or_zeroing(rig: Rig) -> None:
     for _ in range(20):
         rig.arm.command(Q_START, 0.02)

@@ -105,6 +105,7 @@ class PiperArm:
         self.malformed_frames = 0
         self.unknown_frames = 0
         self.tx_errors = 0
+        self.tap_errors = 0
         self._tx_failed = False
         self._listen_only = False
         self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
@@ -279,8 +280,15 @@ class PiperArm:
             return False
         self._tx_failed = False
         if self.tap is not None:
-            self.tap(CanFrame(time.time_ns(), can_id, bytes(data), "tx"))
+            self._tap(CanFrame(time.time_ns(), can_id, bytes(data), "tx"))
         return True
+
+    def _tap(self, frame: CanFrame) -> None:
+        """Hand a frame to the tap; a failing consumer costs a count, never feedback or a command."""
+        try:
+            self.tap(frame)  # type: ignore[misc]
+        except Exception:
+            self.tap_errors += 1
 
     # ------------------------------------------------------------ feedback
 
@@ -291,10 +299,7 @@ class PiperArm:
         can_id = msg.arbitration_id
         self.rx_frames += 1
         if self.tap is not None:
-            try:
-                self.tap(CanFrame(stamp_ns, can_id, data, "rx"))
-            except Exception:  # a faulty consumer must not stop feedback
-                pass
+            self._tap(CanFrame(stamp_ns, can_id, data, "rx"))
         if msg.is_error_frame or msg.is_remote_frame:
             return
         try:
