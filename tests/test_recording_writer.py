@@ -8,6 +8,7 @@ import math
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import numpy as np
@@ -146,36 +147,57 @@ def test_json_channels_carry_their_json_schema(tmp_path):
 
 def test_full_queue_drops_and_counts_without_blocking_and_logs_the_drops(tmp_path, monkeypatch):
     real = topics.can_json
+    gate = threading.Event()
 
-    def slow_can_json(frame):
-        time.sleep(0.002)  # a writer far slower than its producer
+    def stuck_can_json(frame):
+        gate.wait(10)  # the writer is stuck on its first message until the gate opens
         return real(frame)
 
-    monkeypatch.setattr(topics, "can_json", slow_can_json)
+    monkeypatch.setattr(topics, "can_json", stuck_can_json)
     path = tmp_path / "drops.mcap"
     recorder = Recorder(path, {"task": "drops"}, queue_size=20, flush_interval_s=0.1)
-    accepted = 0
-    slowest = 0.0
-    deadline = time.monotonic() + 0.6
-    sent = 0
-    while time.monotonic() < deadline:
-        start = time.perf_counter()
-        accepted += recorder.record_can(CanFrame(T0 + sent, 0x251, b"\x01", "rx"))
-        slowest = max(slowest, time.perf_counter() - start)
-        sent += 1
-    time.sleep(0.25)  # let the writer report the drops of the last interval
+    sent = 5000
+    start = time.monotonic()
+    accepted = sum(recorder.record_can(CanFrame(T0 + i, 0x251, b"\x01", "rx")) for i in range(sent))
+    elapsed = time.monotonic() - start
+    assert elapsed < 2.0  # 5000 calls against a writer that makes no progress at all
+    assert accepted in (20, 21)  # the bounded queue, plus the one the writer holds
+    assert recorder.stats().dropped[topics.CAN_RX] == sent - accepted
+    gate.set()
+    time.sleep(0.3)  # one flush interval or more: the writer reports the drops
     recorder.close()
-    stats = recorder.stats()
-    assert sent > 1000 and stats.dropped[topics.CAN_RX] == sent - accepted > 0
-    assert stats.written[topics.CAN_RX] == accepted
-    assert slowest < 0.05  # a producer never waits for the writer's 2 ms per message
+    assert recorder.stats().written[topics.CAN_RX] == accepted
 
     with open_recording(path) as recording:
         assert sum(1 for _ in recording.messages(topics.CAN_RX)) == accepted
         drops = [m.data for m in recording.messages(topics.EVENTS) if m.data["kind"] == "drop"]
-    reported = sum(int(d["message"].split("/can/rx ")[1]) for d in drops)
-    assert reported == sent - accepted
-    assert 1 <= len(drops) <= 9  # rate-limited to one per flush interval, not one per drop
+    assert len(drops) == 1  # rate-limited: one report per flush interval, not one per drop
+    assert drops[0]["message"].endswith(f"dropped {sent - accepted} messages: /can/rx {sent - accepted}")
+
+
+def test_slow_writer_keeps_up_with_what_fits_and_counts_the_rest(tmp_path, monkeypatch):
+    real = topics.can_json
+
+    def slow_can_json(frame):
+        time.sleep(0.002)
+        return real(frame)
+
+    monkeypatch.setattr(topics, "can_json", slow_can_json)
+    path = tmp_path / "slow.mcap"
+    recorder = Recorder(path, {"task": "slow"}, queue_size=50, flush_interval_s=0.1)
+    results = []
+    for i in range(400):
+        results.append(recorder.record_can(CanFrame(T0 + i, 0x251, b"\x02", "rx")))
+        time.sleep(0.0005)
+    recorder.close()
+    stats = recorder.stats()
+    assert stats.written[topics.CAN_RX] == sum(results) and stats.dropped[topics.CAN_RX] == results.count(False) > 0
+    with open_recording(path) as recording:
+        kept = [m.log_time_ns - T0 for m in recording.messages(topics.CAN_RX)]
+        reported = sum(int(m.data["message"].rsplit(" ", 1)[1]) for m in recording.messages(topics.EVENTS)
+                       if m.data["kind"] == "drop")
+    assert kept == [i for i, ok in enumerate(results) if ok]  # exactly the accepted ones, in order
+    assert reported == results.count(False)
 
 
 def test_a_camera_not_named_at_start_gets_its_channels_on_first_frame(tmp_path):

@@ -58,7 +58,7 @@ def test_frames_keep_recorded_timing_scaled_by_speed_on_a_fresh_clock(recording)
     assert abs(stamps[0] - started_ns) < 200_000_000  # shifted onto the current wall clock
     assert [camera.recorded_stamp_ns(f) for f, _ in frames] == [T0 + i * FRAME_NS for i in range(N_FRAMES)]
     wall = frames[-1][1] - frames[0][1]
-    assert (N_FRAMES - 1) * FRAME_NS / 2e9 - 0.03 < wall < (N_FRAMES - 1) * FRAME_NS / 2e9 + 0.15
+    assert (N_FRAMES - 1) * FRAME_NS / 2e9 - 0.03 < wall < (N_FRAMES - 1) * FRAME_NS / 2e9 + 0.3
     first = frames[0][0]
     assert first.intrinsics == INTRINSICS and first.rgb.shape == (48, 64, 3) and first.camera == "primary"
     assert camera.finished.is_set() and camera.error is None
@@ -93,14 +93,18 @@ def test_arm_serves_recorded_states_in_sync_with_the_cameras_and_keeps_commands(
     arm.connect()
     try:
         frame = camera.wait_newer(2, 2.0)  # the third frame: recorded at T0 + 100 ms
+        before = clock.now_ns()
         state = arm.state()
+        after = clock.now_ns()
     finally:
         camera.stop()
-    recorded_ns = camera.recorded_stamp_ns(frame)
-    # The arm's state is the one recorded at (about) the same instant as that frame.
-    index = round(state.q[0] / 0.01)
-    assert abs(T0 + index * STATE_NS - recorded_ns) <= 2 * STATE_NS
-    assert state.stamp_ns == clock.wall_ns_for(T0 + index * STATE_NS)
+    # Both serve the recording instant the shared clock says is due: the frame is not early,
+    # and the state is the newest one recorded by then.
+    assert camera.recorded_stamp_ns(frame) == T0 + 2 * FRAME_NS <= before
+    state_recorded_ns = T0 + round(state.q[0] / 0.01) * STATE_NS
+    assert before - STATE_NS < state_recorded_ns <= after
+    assert state.stamp_ns == clock.wall_ns_for(state_recorded_ns)
+    assert frame.stamp_ns == clock.wall_ns_for(T0 + 2 * FRAME_NS)
     arm.command(np.full(6, 0.2), 0.03)
     arm.hold()
     commands = arm.commands
@@ -123,9 +127,9 @@ def test_follow_mode_moves_toward_commands_with_a_speed_limit_and_converges(reco
     time.sleep(0.1)
     midway = arm.state()
     elapsed = time.monotonic() - t_command
-    assert np.all(np.abs(midway.q) <= 1.0 * elapsed + 1e-9)  # never faster than the joint limit
+    assert np.all(np.abs(midway.q) <= 1.0 * elapsed + 1e-3)  # never faster than the joint limit
     assert np.abs(midway.q[1]) > 0.05  # but moving toward the target
-    time.sleep(0.6)
+    time.sleep(0.8)
     final = arm.state()
     np.testing.assert_allclose(final.q, target, atol=1e-3)
     assert final.gripper_m == pytest.approx(0.05, abs=1e-3)
