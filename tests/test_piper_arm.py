@@ -254,8 +254,16 @@ def test_bad_commands_are_rejected_and_send_nothing(rig: Rig) -> None:
     assert rig.witness.sent_by_host(since=t0) == []
 
 
-def test_firmware_query(rig: Rig) -> None:
+def test_firmware_and_limit_queries(rig: Rig) -> None:
     assert rig.arm.query_firmware().startswith("S-V1.")
+    limits = rig.arm.query_joint_limits()
+    assert [m.motor for m in limits] == [1, 2, 3, 4, 5, 6]
+    np.testing.assert_allclose([m.max_angle_rad for m in limits], JOINT_UPPER_RAD, atol=1e-3)
+    np.testing.assert_allclose([m.min_angle_rad for m in limits], JOINT_LOWER_RAD, atol=1e-3)
+    rig.sim.inject("silence")
+    time.sleep(0.02)  # the firmware applies faults on its next 5 ms tick
+    with pytest.raises(TimeoutError, match=r"motors \[1, 2, 3, 4, 5, 6\]"):
+        rig.arm.query_joint_limits(timeout=0.1)
 
 
 def test_connect_without_firmware_times_out_with_what_to_check() -> None:

@@ -121,6 +121,7 @@ class PiperArm:
         self._period_s: dict[int, float] = {}
         self._q_stamp_ns = 0
         self._firmware = bytearray()
+        self._motor_limits: dict[int, codec.MotorLimits] = {}
 
     # ------------------------------------------------------------ lifecycle
 
@@ -266,6 +267,22 @@ class PiperArm:
             raise TimeoutError(f"no firmware reply (0x4AF) from the Piper on {self.interface}:{self.channel}")
         return text.replace(b"\x00", b"").decode("ascii", errors="replace").strip()
 
+    def query_joint_limits(self, timeout: float = 1.0) -> list[codec.MotorLimits]:
+        """Ask motors 1..6 for the angle and speed limits their firmware enforces (0x472 -> 0x473)."""
+        with self._lock:
+            self._motor_limits.clear()
+        for motor in range(1, 7):
+            self._send(codec.MOTOR_QUERY, codec.encode_motor_query(motor, codec.QUERY_ANGLE_SPEED_LIMITS))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._lock:
+                if len(self._motor_limits) == 6:
+                    return [self._motor_limits[m] for m in range(1, 7)]
+            time.sleep(0.01)
+        with self._lock:
+            missing = sorted(set(range(1, 7)) - set(self._motor_limits))
+        raise TimeoutError(f"no limit reply (0x473) from motors {missing} of the Piper on {self.interface}:{self.channel}")
+
     def _send(self, can_id: int, data: bytes) -> bool:
         bus = self._bus
         if bus is None:
@@ -335,6 +352,8 @@ class PiperArm:
                     self._pose[2 * k + 1] = value.second
                 case codec.FirmwareChunk():
                     self._firmware += value.data
+                case codec.MotorLimits(motor=motor):
+                    self._motor_limits[motor] = value
 
     def state(self) -> ArmState | None:
         """The latest feedback with faults judged now; None before joint feedback arrived."""
