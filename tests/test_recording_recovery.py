@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
-from mcap.writer import Writer
+from mcap.writer import IndexType, Writer
 from typer.testing import CliRunner
 
 from gta_app.cli import app
@@ -226,3 +226,19 @@ def test_schema_version_is_checked(tmp_path):
     _raw_recording(current, {"task": "t", "schema_version": str(topics.SCHEMA_VERSION)})
     with open_recording(current) as recording:
         assert recording.schema_version == 1 and list(recording.messages()) == []
+
+
+def test_files_without_message_indexes_are_read_in_full(tmp_path):
+    path = tmp_path / "chunk_index_only.mcap"
+    with open(path, "wb") as f:
+        writer = Writer(f, index_types=IndexType.CHUNK | IndexType.METADATA)
+        writer.start()
+        writer.add_metadata(topics.EPISODE_METADATA, {"schema_version": "1"})
+        channel = writer.register_channel(topics.EVENTS, "json", writer.register_schema("gta_app.Event", "jsonschema", b"{}"))
+        writer.add_message(channel, T0 + 2, b'{"kind":"hold","message":"b"}', T0 + 2)
+        writer.add_message(channel, T0 + 1, b'{"kind":"resume","message":"a"}', T0 + 1)
+        writer.finish()
+    with open_recording(path) as recording:
+        assert not recording.truncated
+        assert [(m.log_time_ns, m.data["kind"]) for m in recording.messages(topics.EVENTS)] == [
+            (T0 + 1, "resume"), (T0 + 2, "hold")]

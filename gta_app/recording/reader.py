@@ -69,7 +69,7 @@ class _ChunkRef:
     offset: int
     start_ns: int
     end_ns: int
-    channel_ids: frozenset[int]  # channels with messages in this chunk
+    channel_ids: frozenset[int] | None  # channels with messages in this chunk; None: not indexed
 
 
 @dataclass(slots=True)
@@ -159,7 +159,7 @@ class Recording:
             self._channels = summary.channels
             self._chunks = [
                 _ChunkRef(c.chunk_start_offset, c.message_start_time, c.message_end_time,
-                          frozenset(c.message_index_offsets))
+                          frozenset(c.message_index_offsets) or None)
                 for c in summary.chunk_indexes
             ]
             self._file.seek(0)
@@ -249,7 +249,7 @@ class Recording:
         heap: list[tuple[int, int, int, Any]] = []
         for index, ref in enumerate(self._chunks):
             in_range = (end_ns is None or ref.start_ns < end_ns) and (start_ns is None or ref.end_ns >= start_ns)
-            if in_range and not ref.channel_ids.isdisjoint(ids):
+            if in_range and (ref.channel_ids is None or not ref.channel_ids.isdisjoint(ids)):
                 heap.append((ref.start_ns, 0, index, ref))
         heapq.heapify(heap)
         order = 0
