@@ -1,22 +1,23 @@
 """Rerun logging shared by live runs and replay.
 
-The viewer is a consumer behind a bounded queue: every `log_*` call is a non-blocking
-`put` that drops (and counts) when the queue is full, so the control loop, the camera
-readers and the workers never wait on rerun. All rerun work (JPEG encoding, overlays,
+The viewer is a consumer behind a bounded queue: every `log_*` call is a deque append
+that drops (and counts) when the queue is full, so the control loop, the camera readers
+and the workers never wait on rerun (nor pay for waking its thread: it polls). All rerun work (JPEG encoding, overlays,
 `set_time`, `log`) happens on the viewer's own thread, into a `RecordingStream` the viewer
 owns, so two viewers (tests, a run and a replay) never share rerun's global state.
 
 Everything is logged on one `time` timeline stamped with the message's own wall-clock
 nanoseconds, never as static data, so a recording can be scrubbed back frame by frame.
+`play` drives the same logging from a recording, so a replay looks like the live run.
 """
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import logging
 import math
 import os
-import queue
 import shutil
 import socket
 import subprocess
@@ -92,6 +93,8 @@ OBJECT_COLOR = (200, 200, 200)
 GUIDANCE_COLOR = (255, 0, 200)
 SERIES_COLORS = {"measured": (80, 160, 255), "commanded": (255, 140, 0), "planned": (120, 220, 120)}
 WARN_KINDS = frozenset({"watchdog", "fault", "drop"})
+POLL_S = 0.01  # how often the viewer thread looks for new items: a view 10 ms late is not noticed
+JOINT_BATCH_S = 0.1
 
 
 class ViewerError(RuntimeError):
@@ -123,7 +126,9 @@ def default_blueprint() -> rrb.Blueprint:
     )
     return rrb.Blueprint(
         rrb.Horizontal(cameras, rrb.Vertical(text, joint_plots, row_shares=[2, 3]), column_shares=[2, 3]),
-        collapse_panels=True,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="expanded"),  # the scrub bar
     )
 
 
@@ -162,9 +167,13 @@ class Viewer:
         self._dropped = 0
         self._failed = 0
         self._drop_lock = threading.Lock()
-        self._queue: queue.Queue[tuple[Callable[[Any], None], Any] | None] | None = None
+        self._queue_size = queue_size
+        self._items: collections.deque[tuple[Callable[[Any], None], Any]] | None = None
+        self._stopping = threading.Event()
         self._server: subprocess.Popen[bytes] | None = None
         self._primary_size: tuple[int, int] | None = None
+        self._joint_rows: dict[str, list[tuple[int, Sequence[float]]]] = {"measured": [], "commanded": []}
+        self._joints_due: float | None = None
         self._closed = False
 
         kind = _sink_kind(sink)
@@ -177,7 +186,7 @@ class Viewer:
         recording.set_log_time_enabled(False)
         self._recording = recording
         self._open_sink(kind, sink, grpc_port, web_port)
-        self._queue = queue.Queue(maxsize=queue_size)
+        self._items = collections.deque()
         self._thread = threading.Thread(target=self._consume, name="viewer", daemon=True)
         self._thread.start()
         self._submit(self._draw_series_styles, None)
@@ -187,7 +196,7 @@ class Viewer:
     @property
     def enabled(self) -> bool:
         """False for sink `none` or `RERUN=off`: callers may skip building what they would log."""
-        return self._queue is not None
+        return self._items is not None
 
     @property
     def dropped(self) -> int:
@@ -237,15 +246,13 @@ class Viewer:
 
     def flush(self, timeout: float | None = None) -> bool:
         """Wait until everything queued so far is logged and handed to the sink; False on timeout."""
-        if self._queue is None:
+        if self._items is None or self._closed:
             return True
         deadline = None if timeout is None else time.monotonic() + timeout
-        while self._queue.unfinished_tasks:
-            if deadline is not None and time.monotonic() > deadline:
-                return False
-            if not self._thread.is_alive():
-                return False
-            time.sleep(0.002)
+        logged = threading.Event()
+        self._items.append((self._mark, logged))  # past the bound: flushing is not a live-path call
+        if not logged.wait(timeout):
+            return False
         self._recording.flush(timeout_sec=1e38 if deadline is None else max(0.0, deadline - time.monotonic()))
         return True
 
@@ -254,13 +261,12 @@ class Viewer:
         if self._closed:
             return
         self._closed = True
-        if self._queue is None:
+        if self._items is None:
             return
-        try:
-            self._queue.put(None, timeout=timeout)
-        except queue.Full:
-            log.error("viewer thread stalled; closing with %d items unlogged", self._queue.qsize())
+        self._stopping.set()
         self._thread.join(timeout)
+        if self._thread.is_alive():
+            log.error("viewer thread stalled; closing with %d items unlogged", len(self._items))
         try:
             self._recording.flush(timeout_sec=timeout)
         except Exception as exc:  # a stalled gRPC peer must not keep the app from shutting down
@@ -283,16 +289,18 @@ class Viewer:
         self.close()
 
     def _submit(self, draw: Callable[[Any], None], payload: Any) -> None:
-        if self._queue is None or self._closed:
+        # A deque append under the GIL: no lock, no wake-up of the viewer thread (it polls).
+        items = self._items
+        if items is None or self._closed:
             return
-        try:
-            if self._lossless:
-                self._queue.put((draw, payload))
-            else:
-                self._queue.put_nowait((draw, payload))
-        except queue.Full:
+        if self._lossless:
+            while len(items) >= self._queue_size and self._thread.is_alive():
+                time.sleep(POLL_S / 10)
+        elif len(items) >= self._queue_size:
             with self._drop_lock:
                 self._dropped += 1
+            return
+        items.append((draw, payload))
 
     # ---- sinks ----
 
@@ -320,23 +328,32 @@ class Viewer:
     # ---- consumer side: the viewer thread only ----
 
     def _consume(self) -> None:
-        assert self._queue is not None
+        assert self._items is not None
+        items = self._items
         reported: set[str] = set()
         while True:
-            item = self._queue.get()
-            try:
-                if item is None:
-                    return
-                draw, payload = item
-                try:
-                    draw(payload)
-                except Exception:
-                    self._failed += 1
-                    if draw.__name__ not in reported:
-                        reported.add(draw.__name__)
-                        log.exception("viewer could not log %s", draw.__name__.removeprefix("_draw_"))
-            finally:
-                self._queue.task_done()
+            if items:
+                self._run(*items.popleft(), reported)
+            elif self._stopping.is_set():
+                self._run(self._send_joints, None, reported)
+                return
+            else:
+                self._stopping.wait(POLL_S)
+            if self._joints_due is not None and time.monotonic() >= self._joints_due:
+                self._run(self._send_joints, None, reported)
+
+    def _mark(self, logged: threading.Event) -> None:
+        self._send_joints(None)
+        logged.set()
+
+    def _run(self, draw: Callable[[Any], None], payload: Any, reported: set[str]) -> None:
+        try:
+            draw(payload)
+        except Exception:
+            self._failed += 1
+            if draw.__name__ not in reported:
+                reported.add(draw.__name__)
+                log.exception("viewer could not log %s", draw.__name__.removeprefix("_draw_"))
 
     def _at(self, stamp_ns: int) -> None:
         self._recording.set_time(TIMELINE, timestamp=np.datetime64(int(stamp_ns), "ns"))
@@ -429,15 +446,32 @@ class Viewer:
         self._recording.log(GUIDANCE_LOG, rr.TextLog(text, level=level, color=GUIDANCE_COLOR))
 
     def _draw_state(self, state: ArmState) -> None:
-        self._draw_joints(state.stamp_ns, "measured", (*state.q, state.gripper_m))
+        self._buffer_joints("measured", state.stamp_ns, (*state.q, state.gripper_m))
 
     def _draw_command(self, command: JointCommand) -> None:
-        self._draw_joints(command.stamp_ns, "commanded", (*command.q, command.gripper_m))
+        self._buffer_joints("commanded", command.stamp_ns, (*command.q, command.gripper_m))
 
-    def _draw_joints(self, stamp_ns: int, series: str, values: Sequence[float]) -> None:
-        self._at(stamp_ns)
-        for name, value in zip(STATE_NAMES, values, strict=True):
-            self._recording.log(joint_path(name, series), rr.Scalars(float(value)))
+    def _buffer_joints(self, series: str, stamp_ns: int, values: Sequence[float]) -> None:
+        """Joint samples arrive at the control rate; they go out as columns every JOINT_BATCH_S
+        (14 `send_columns` per batch instead of 14 `log` calls per sample)."""
+        if len(values) != len(STATE_NAMES):
+            raise ValueError(f"expected {len(STATE_NAMES)} joint and gripper values, got {len(values)}")
+        self._joint_rows[series].append((int(stamp_ns), values))
+        if self._joints_due is None:
+            self._joints_due = time.monotonic() + JOINT_BATCH_S
+
+    def _send_joints(self, _: None) -> None:
+        self._joints_due = None
+        for series, rows in self._joint_rows.items():
+            if not rows:
+                continue
+            self._joint_rows[series] = []
+            times = [rr.TimeColumn(TIMELINE, timestamp=np.array([stamp for stamp, _ in rows], dtype="datetime64[ns]"))]
+            values = np.array([v for _, v in rows], dtype=np.float64)
+            for j, name in enumerate(STATE_NAMES):
+                self._recording.send_columns(
+                    joint_path(name, series), indexes=times, columns=rr.Scalars.columns(scalars=values[:, j])
+                )
 
     def _draw_chunk(self, chunk: ActionChunk) -> None:
         due = np.array([chunk.due_ns(k) for k in range(len(chunk.actions))], dtype="datetime64[ns]")
