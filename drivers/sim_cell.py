@@ -88,15 +88,20 @@ class SimCell:
         fps = {name: float(section.get("fps", 30)) for name, section in cameras.items()}
         return cls(load_camera_models(path), objects, table_height_m=table_height_m, fps=fps, **kwargs)  # type: ignore[arg-type]
 
-    def start(self, connect_timeout: float = 5.0) -> None:
+    def start(self, connect_timeout: float = 5.0, *, listen_only: bool = False) -> None:
         """Power the firmware, connect the driver, then start the cameras; on any failure
-        whatever already started is stopped again before the error propagates."""
+        whatever already started is stopped again before the error propagates.
+        `listen_only`: the driver only listens (`PiperArm.listen`), because a leader arm or
+        its stand-in commands the firmware."""
         if self._started:
             raise RuntimeError("SimCell already started")
         try:
             self.firmware.start()
             self._started.append(self.firmware.stop)
-            self.arm.connect(timeout=connect_timeout)
+            if listen_only:
+                self.arm.listen(timeout=connect_timeout)
+            else:
+                self.arm.connect(timeout=connect_timeout)
             self._started.append(self.arm.close)
             for camera in self.sim_cameras.values():
                 camera.start()

@@ -13,6 +13,9 @@ Fault vocabulary (ArmState.faults; the runtime holds or stops on any of them):
   (bus-off, cable out, arm off; SocketCAN reports nothing itself).
 - "feedback_stale:0x2A5": one expected feedback id is overdue while others arrive.
 - "tx_failed": the latest send() raised (TX queue full, nobody ACKs); cleared by a good send.
+- "bus_off", "no_ack", "bus_error": a SocketCAN error frame of that class (bus-off; no node
+  acknowledges, e.g. the arm is off; any other controller or protocol error) arrived within
+  the last ERROR_FRAME_HOLD_S.
 - "joint_comm_error:J<n>", "angle_limit:J<n>": 0x2A1 per-joint flags.
 - "arm_status:<name>": 0x2A1 arm status other than normal, e.g. "arm_status:emergency_stop",
   "arm_status:collision", "arm_status:joint_comm_error" (names in ARM_STATUS_NAMES).
@@ -53,6 +56,8 @@ LOW_RATE_MIN_TIMEOUT_S = 0.1  # 0x261-0x266 arrive at ~40 Hz
 ENABLE_RETRY_S = 0.01
 TX_TIMEOUT_S = 0.002
 _RATE_ALPHA = 0.05
+ERROR_FRAME_HOLD_S = 1.0
+CAN_ERR_ACK, CAN_ERR_BUSOFF = 0x20, 0x40  # error classes in an error frame's id (linux/can/error.h)
 
 HINTS = (
     "check: is the interface up (`ip -details link show {channel}`, bring it up with "
@@ -106,6 +111,7 @@ class PiperArm:
         self.unknown_frames = 0
         self.tx_errors = 0
         self.tap_errors = 0
+        self.error_frames = 0
         self._tx_failed = False
         self._listen_only = False
         self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
@@ -122,6 +128,8 @@ class PiperArm:
         self._q_stamp_ns = 0
         self._firmware = bytearray()
         self._motor_limits: dict[int, codec.MotorLimits] = {}
+        self._error_class = 0
+        self._error_ns = 0
 
     # ------------------------------------------------------------ lifecycle
 
@@ -317,7 +325,12 @@ class PiperArm:
         self.rx_frames += 1
         if self.tap is not None:
             self._tap(CanFrame(stamp_ns, can_id, data, "rx"))
-        if msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame:
+            self.error_frames += 1
+            with self._lock:
+                self._error_class, self._error_ns = can_id, stamp_ns
+            return
+        if msg.is_remote_frame:
             return
         try:
             value = codec.decode_frame(can_id, data)
@@ -392,6 +405,13 @@ class PiperArm:
                         faults.append(f"feedback_stale:0x{can_id:03X}")
         if self._tx_failed:
             faults.append("tx_failed")
+        if self._error_ns and now_ns - self._error_ns <= ERROR_FRAME_HOLD_S * 1e9:
+            if self._error_class & CAN_ERR_BUSOFF:
+                faults.append("bus_off")
+            elif self._error_class & CAN_ERR_ACK:
+                faults.append("no_ack")
+            else:
+                faults.append("bus_error")
         if status is not None:
             faults += [f"joint_comm_error:J{j + 1}" for j in range(6) if status.comm_error_flags >> j & 1]
             faults += [f"angle_limit:J{j + 1}" for j in range(6) if status.angle_limit_flags >> j & 1]

@@ -1,0 +1,247 @@
+"""A scripted expert that plays the leader arm in the simulated cell.
+
+It does what an operator holding a Piper leader arm does, and puts on the bus what that
+leader arm would: the follower's control cycle at 200 Hz, 0x151 (CAN, joint mode, speed %),
+0x155-0x157 (joint targets) and 0x159 (gripper), encoded by the same codec. The simulated
+follower firmware executes those frames; nothing else in the cell is driven, so what gets
+recorded is exactly what a teleoperated demonstration on the bench would record.
+
+A pick has four phases: move above the object while opening the gripper, descend
+straight onto it, close the gripper, lift straight up. Joint targets come from the
+kinematics' IK along the Cartesian path, fingers closing across the radial direction and
+the gripper leaning 30 degrees away from the base (the Piper's wrist cannot point straight
+down close to the table). Between demonstrations the leader stays where it last was.
+
+A follower in linkage mode is powered by the linkage itself; the simulated firmware has no
+linkage mode, so `start()` sends the enable (0x471) a follower needs, twice as the vendor
+advises, before streaming.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import can
+import numpy as np
+
+from drivers.piper import codec
+from drivers.piper.kinematics import GRIPPER_MAX_M, inverse_kinematics
+from drivers.sim_scene import FINGER_CENTER_Z_M, ArmStateSource, SimScene
+
+RATE_HZ = 200.0
+TILT_RAD = math.radians(30.0)
+REACH_SEED = np.array([0.0, 1.77, -0.84, 0.0, 0.78, 0.0])  # a forward, fingers-down posture
+ABOVE_M = 0.10  # pre-grasp height over the grasp point
+LIFT_M = 0.15
+APPROACH_SPEED_RAD_S = 1.2  # sets the approach duration from the largest joint move
+MIN_APPROACH_S = 1.0
+DESCEND_S = 1.0
+SETTLE_S = 0.2
+CLOSE_S = 0.6
+LIFT_S = 1.0
+PATH_STEPS = 10  # IK points along each straight segment
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """Joint targets from `start_s` to `start_s + duration_s`, eased at both ends."""
+
+    start_s: float
+    duration_s: float
+    q: np.ndarray  # (n, 6) waypoints, evenly spaced along the segment
+    gripper: tuple[float, float]
+
+    def at(self, t: float) -> tuple[np.ndarray, float]:
+        s = min(max((t - self.start_s) / self.duration_s, 0.0), 1.0)
+        s = s * s * (3.0 - 2.0 * s)  # smoothstep: no velocity jump at either end
+        x = s * (len(self.q) - 1)
+        i = min(int(x), len(self.q) - 2)
+        q = self.q[i] + (x - i) * (self.q[i + 1] - self.q[i])
+        g0, g1 = self.gripper
+        return q, g0 + s * (g1 - g0)
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.duration_s
+
+
+def grasp_pose(x: float, y: float, tcp_z: float) -> np.ndarray:
+    """Flange pose putting the grasp centre at (x, y, tcp_z), fingers closing across the
+    line from the base, approach leaning TILT_RAD away from the base."""
+    yaw = math.atan2(y, x)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    tilted = np.column_stack(
+        [(-math.cos(TILT_RAD), 0.0, -math.sin(TILT_RAD)), (0.0, 1.0, 0.0), (math.sin(TILT_RAD), 0.0, -math.cos(TILT_RAD))]
+    )
+    pose = np.eye(4)
+    pose[:3, :3] = rz @ tilted
+    pose[:3, 3] = np.array([x, y, tcp_z]) - FINGER_CENTER_Z_M * pose[:3, 2]
+    return pose
+
+
+class SimExpert:
+    """The leader arm's stand-in on a virtual bus: streams commands, demonstrates picks."""
+
+    def __init__(
+        self,
+        channel: str,
+        scene: SimScene,
+        arm_state: ArmStateSource,
+        *,
+        interface: str = "virtual",
+        speed_percent: int = 100,
+        gripper_effort_nm: float = 1.0,
+        fk_variant: str = "2deg",
+    ) -> None:
+        self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
+        codec.encode_gripper_command(0.0, gripper_effort_nm)  # validates the effort
+        self.channel = channel
+        self.interface = interface
+        self.scene = scene
+        self.gripper_effort_nm = gripper_effort_nm
+        self.fk_variant = fk_variant
+        self._arm_state = arm_state
+        self._lock = threading.Lock()
+        self._segments: list[_Segment] = []
+        self._t0 = 0.0
+        self._target: tuple[np.ndarray, float] | None = None
+        self._bus: can.BusABC | None = None
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self.frames_sent = 0
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> None:
+        """Enable the follower, then stream its current pose as the leader's command."""
+        if self._thread is not None:
+            raise RuntimeError("SimExpert already started")
+        self._bus = can.Bus(interface=self.interface, channel=self.channel)
+        q, gripper_m = self._arm_state()
+        self._target = (np.asarray(q, dtype=float).copy(), float(gripper_m))
+        enable = codec.encode_motor_enable(codec.ALL_MOTORS, True)
+        for _ in range(2):
+            self._send(codec.MOTOR_ENABLE, enable)
+        self._running.set()
+        self._thread = threading.Thread(target=self._run, name=f"sim-expert-{self.channel}", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop streaming and release the bus (the follower holds its last target)."""
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def __enter__(self) -> SimExpert:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------ demonstrations
+
+    def demonstrate(self, target: str) -> float:
+        """Pick up the scene object `target`, starting now from where the leader is.
+        Returns the planned duration in seconds; raises ValueError naming what is wrong."""
+        if target not in self.scene.objects:
+            raise ValueError(f"no object {target!r} in the scene; objects: {', '.join(self.scene.objects)}")
+        with self._lock:
+            current = self._target
+        if current is None:
+            raise RuntimeError("start the expert before asking for a demonstration")
+        segments = self._plan(target, *current)
+        with self._lock:
+            self._t0 = time.monotonic()
+            self._segments = segments
+        return segments[-1].end_s
+
+    def busy(self) -> bool:
+        """True while a demonstration is being played."""
+        with self._lock:
+            return bool(self._segments) and time.monotonic() - self._t0 < self._segments[-1].end_s
+
+    def target(self) -> tuple[np.ndarray, float] | None:
+        """The leader's current command: joint angles (rad) and gripper opening (m)."""
+        with self._lock:
+            return None if self._target is None else (self._target[0].copy(), self._target[1])
+
+    def _plan(self, target: str, q_now: np.ndarray, gripper_now: float) -> list[_Segment]:
+        obj = self.scene.objects[target]
+        x, y = obj.position_m
+        table = self.scene.table_height_m
+        grasp_z = table + max(obj.height_m / 2.0, 0.025)
+        seed = REACH_SEED.copy()
+        seed[0] = math.atan2(y, x)
+        above = self._ik(x, y, grasp_z + ABOVE_M, seed, target)
+        descent = self._line(x, y, grasp_z + ABOVE_M, grasp_z, above, target)
+        lift = self._line(x, y, grasp_z, grasp_z + LIFT_M, descent[-1], target)
+        approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
+        t = 0.0
+        segments = [_Segment(t, approach_s, np.stack([q_now, above]), (gripper_now, GRIPPER_MAX_M))]
+        t += approach_s
+        segments.append(_Segment(t, DESCEND_S, descent, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
+        t += DESCEND_S + SETTLE_S
+        hold = np.stack([descent[-1], descent[-1]])
+        segments.append(_Segment(t, CLOSE_S, hold, (GRIPPER_MAX_M, 0.0)))
+        t += CLOSE_S + SETTLE_S
+        segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
+        return segments
+
+    def _ik(self, x: float, y: float, z: float, seed: np.ndarray, target: str) -> np.ndarray:
+        q = inverse_kinematics(grasp_pose(x, y, z), seed, variant=self.fk_variant)
+        if q is None:
+            raise ValueError(f"{target!r} at ({x:.3f}, {y:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
+        return q
+
+    def _line(self, x: float, y: float, z0: float, z1: float, q0: np.ndarray, target: str) -> np.ndarray:
+        """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
+        points = [q0]
+        for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
+            points.append(self._ik(x, y, float(z), points[-1], target))
+        return np.stack(points)
+
+    # ------------------------------------------------------------ streaming
+
+    def _run(self) -> None:
+        assert self._bus is not None
+        period = 1.0 / RATE_HZ
+        deadline = time.monotonic()
+        while self._running.is_set():
+            deadline += period
+            # Waiting on the bus doubles as draining what the follower streams at us.
+            while (remaining := deadline - time.monotonic()) > 0.0:
+                self._bus.recv(timeout=remaining)
+            now = time.monotonic()
+            if now - deadline > 10 * period:  # fell far behind (paused process): resynchronise
+                deadline = now
+            with self._lock:
+                if self._segments:
+                    t = now - self._t0
+                    active = next((seg for seg in self._segments if t < seg.end_s), self._segments[-1])
+                    self._target = active.at(t)
+                q, gripper_m = self._target  # type: ignore[misc]
+            self._send_cycle(q, gripper_m)
+
+    def _send_cycle(self, q: np.ndarray, gripper_m: float) -> None:
+        j12, j34, j56 = codec.encode_joints(q)
+        grip = codec.encode_gripper_command(
+            min(max(gripper_m, 0.0), GRIPPER_MAX_M), self.gripper_effort_nm, codec.GRIPPER_ENABLE
+        )
+        self._send(codec.MOTION_CTRL_2, self._motion_ctrl)
+        for can_id, data in zip(codec.JOINT_TARGET_IDS, (j12, j34, j56), strict=True):
+            self._send(can_id, data)
+        self._send(codec.GRIPPER_COMMAND, grip)
+
+    def _send(self, can_id: int, data: bytes) -> None:
+        assert self._bus is not None
+        self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        self.frames_sent += 1

@@ -1,0 +1,87 @@
+"""The scripted expert plays the leader arm: its frames on the bus make the follower pick."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from calibration.camera_model import load_camera_models
+from drivers.piper import codec
+from drivers.piper.leader import LeaderDecoder
+from drivers.sim_cell import SimCell
+from drivers.sim_expert import SimExpert
+from drivers.sim_scene import SceneObject, SimScene
+from gta_app.messages import Event
+
+SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+
+
+def test_the_expert_lifts_the_named_object_through_the_follower_firmware() -> None:
+    events: list[Event] = []
+    cell = SimCell.from_setup(SIM_SETUP, on_event=events.append)
+    witness = can.Bus(interface="virtual", channel=cell.channel)
+    heard = can.BufferedReader()
+    notifier = can.Notifier(witness, [heard], timeout=0.05)
+    cell.start(listen_only=True)
+    expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
+    try:
+        expert.start()
+        planned_s = expert.demonstrate("blue cup")
+        assert 3.0 < planned_s < 6.0 and expert.busy()
+        started = time.monotonic()
+        while expert.busy() and time.monotonic() - started < planned_s + 2.0:
+            time.sleep(0.05)
+        time.sleep(0.2)  # the follower settles on the leader's last command
+        state = cell.scene.update()
+        q_true, gripper_true = cell.firmware.true_state()
+    finally:
+        expert.stop()
+        cell.stop()
+        notifier.stop()
+        witness.shutdown()
+    assert [e.kind for e in events] == ["grasp", "success"], events
+    assert "blue cup" in events[1].message
+    assert state.held == "blue cup"
+    lift = state.poses["blue cup"][2, 3] - cell.scene.table_height_m
+    assert lift > 0.05
+    # The fingers closed onto the cup: the commanded 0 m stopped nowhere, the cup is held between them.
+    assert gripper_true < cell.scene.objects["blue cup"].width_m
+    # On the bus: the follower's control cycle, as a leader arm sends it, at about 200 Hz.
+    frames = []
+    while (msg := heard.get_message(timeout=0.0)) is not None:
+        frames.append(msg)
+    sent_ids = [m.arbitration_id for m in frames if m.arbitration_id < 0x200 or m.arbitration_id == codec.MOTOR_ENABLE]
+    assert sent_ids[:2] == [codec.MOTOR_ENABLE] * 2
+    decoder = LeaderDecoder()
+    commands = [c for m in frames if (c := decoder.feed(int(m.timestamp * 1e9), m.arbitration_id, bytes(m.data)))]
+    span_s = (commands[-1].stamp_ns - commands[0].stamp_ns) / 1e9
+    assert 150 < len(commands) / span_s < 230
+    assert decoder.mode == codec.MotionCtrl2(codec.CTRL_MODE_CAN, codec.MOVE_J, 100, codec.MIT_OFF, 0, 0)
+    # The follower executed the leader's last command.
+    np.testing.assert_allclose(q_true, commands[-1].q, atol=0.01)
+
+
+def test_unknown_and_unreachable_objects_are_refused_by_name() -> None:
+    models = load_camera_models(SIM_SETUP)
+    far = SceneObject("far cup", "cup", (200, 30, 30), (1.5, 0.0), (0.055, 0.08))
+    scene = SimScene([far], 0.0, arm_state=lambda: (np.zeros(6), 0.0))
+    expert = SimExpert("unused", scene, lambda: (np.zeros(6), 0.0))
+    with pytest.raises(RuntimeError, match="start the expert"):
+        expert.demonstrate("far cup")
+    cell = SimCell(models, [far])
+    cell.firmware.start()
+    expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
+    expert.start()
+    try:
+        with pytest.raises(ValueError, match=r"no object 'red cup' in the scene; objects: far cup"):
+            expert.demonstrate("red cup")
+        with pytest.raises(ValueError, match=r"'far cup' at \(1.500, 0.000\) m: no joint solution"):
+            expert.demonstrate("far cup")
+        assert not expert.busy()
+    finally:
+        expert.stop()
+        cell.firmware.stop()
