@@ -52,7 +52,8 @@ from gta_app.messages import (
     ReasoningState,
     Trace,
 )
-from gta_app.policy.cot import CoT, model_box_to_pixels, model_to_pixels
+from gta_app.overlays import GUIDANCE_RGBA, MODEL_RGBA, OBJECT_RGBA, cot_in_pixels
+from gta_app.policy.cot import CoT
 from gta_app.recording import topics
 from gta_app.recording.reader import Recording, Truncation
 
@@ -87,10 +88,16 @@ def joint_path(joint: str, series: str) -> str:
     return f"joints/{joint}/{series}"
 
 
-# The model's overlays and the operator's guidance must never be confused on screen.
-MODEL_COLOR = (0, 200, 255)
-OBJECT_COLOR = (200, 200, 200)
-GUIDANCE_COLOR = (255, 0, 200)
+
+
+def _rgba8(rgba: tuple[float, float, float, float]) -> tuple[int, int, int, int]:
+    return tuple(round(255 * c) for c in rgba)  # type: ignore[return-value]
+
+
+# The same colours as the recording's annotations: the model's and the operator's never mix.
+MODEL_COLOR = _rgba8(MODEL_RGBA)
+OBJECT_COLOR = _rgba8(OBJECT_RGBA)
+GUIDANCE_COLOR = _rgba8(GUIDANCE_RGBA)
 SERIES_COLORS = {"measured": (80, 160, 255), "commanded": (255, 140, 0), "planned": (120, 220, 120)}
 WARN_KINDS = frozenset({"watchdog", "fault", "drop"})
 POLL_S = 0.01  # how often the viewer thread looks for new items: a view 10 ms late is not noticed
@@ -174,6 +181,7 @@ class Viewer:
         self._primary_size: tuple[int, int] | None = None
         self._joint_rows: dict[str, list[tuple[int, Sequence[float]]]] = {"measured": [], "commanded": []}
         self._joints_due: float | None = None
+        self._guidance = Guidance()
         self._closed = False
 
         kind = _sink_kind(sink)
@@ -221,11 +229,12 @@ class Viewer:
         self._submit(self._draw_reasoning, state)
 
     def log_guidance(self, guidance: Guidance, stamp_ns: int) -> None:
-        """The operator's active spatial guidance over the primary image, in its own colour."""
+        """Replace the operator's active guidance, drawn over the primary image in its own colour."""
         self._submit(self._draw_guidance, (guidance, stamp_ns))
 
     def log_guidance_event(self, event: GuidanceEvent) -> None:
-        """One operator line and what became of it, in the guidance log."""
+        """One operator line and what became of it, in the guidance log; a line that changed
+        the guidance (or up-front flags) also redraws the guidance overlay."""
         self._submit(self._draw_guidance_event, event)
 
     def log_state(self, state: ArmState) -> None:
@@ -415,9 +424,9 @@ class Viewer:
         self._draw_spatial(root, MODEL_COLOR, layer)
 
     def _draw_guidance(self, item: tuple[Guidance, int]) -> None:
-        guidance, stamp_ns = item
+        self._guidance, stamp_ns = item
         self._at(stamp_ns)
-        self._draw_spatial(guidance_overlay_path(), GUIDANCE_COLOR, guidance)
+        self._draw_spatial(guidance_overlay_path(), GUIDANCE_COLOR, self._guidance)
 
     def _draw_spatial(self, root: str, color: tuple[int, int, int], layer: Guidance) -> None:
         """Pick and place boxes, an affordance point and a path; whatever is absent is cleared."""
@@ -444,6 +453,9 @@ class Viewer:
         else:
             text, level = f"> {event.line}: {event.error or 'not applied'}", rr.TextLogLevel.WARN
         self._recording.log(GUIDANCE_LOG, rr.TextLog(text, level=level, color=GUIDANCE_COLOR))
+        changed = guidance_after(event, self._guidance)
+        if changed is not self._guidance:
+            self._draw_guidance((changed, event.stamp_ns))
 
     def _draw_state(self, state: ArmState) -> None:
         self._buffer_joints("measured", state.stamp_ns, (*state.q, state.gripper_m))
@@ -513,9 +525,8 @@ def play(
     clock: Callable[[], float] = time.monotonic,
 ) -> PlaybackReport:
     """Log every image, state, command, reasoning (with its CoT overlays), chunk, guidance
-    line and event of `recording` at its recorded pace divided by `speed` (0: no waiting).
-
-    Guidance overlays are rebuilt by applying each accepted guidance line, as the console did.
+    line (its overlay rebuilt line by line, as the console applied them) and event of
+    `recording` at its recorded pace divided by `speed` (0: no waiting).
     """
     if speed < 0 or not math.isfinite(speed):
         raise ValueError(f"speed must be a finite number >= 0 (0 = as fast as possible), got {speed}")
@@ -523,7 +534,6 @@ def play(
     wanted = [*cameras, topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.REASONING, topics.CHUNK,
               topics.GUIDANCE, topics.EVENTS]  # fmt: skip
     per_topic: dict[str, int] = {}
-    guidance = Guidance()
     stopped = None
     started = clock()
     first_ns: int | None = None
@@ -557,12 +567,7 @@ def play(
         elif topic == topics.CHUNK:
             viewer.log_chunk(topics.chunk_from_json(data))
         elif topic == topics.GUIDANCE:
-            event = topics.guidance_from_json(data, stamp)
-            viewer.log_guidance_event(event)
-            changed = guidance_after(event, guidance)
-            if changed is not guidance:
-                guidance = changed
-                viewer.log_guidance(guidance, stamp)
+            viewer.log_guidance_event(topics.guidance_from_json(data, stamp))
         else:
             viewer.log_event(topics.event_from_json(data, stamp))
         per_topic[topic] = per_topic.get(topic, 0) + 1
@@ -605,11 +610,15 @@ def cot_from_json(value: Mapping[str, Any]) -> CoT:
 
 
 def guidance_after(event: GuidanceEvent, guidance: Guidance) -> Guidance:
-    """The active guidance after one recorded operator line (unchanged unless it applied one)."""
+    """The active guidance after one operator line: `guidance` itself unless the line applied
+    a change. `parsed` is a console command (`guidance.describe`) or, for up-front flags, the
+    whole guidance (`dataclasses.asdict`)."""
     parsed = event.parsed or {}
-    command = parsed.get("command")
-    if not event.applied or command not in ("point", "pick", "place", "trace", "clear"):
+    if not event.applied or not parsed:
         return guidance
+    command = parsed.get("command")
+    if command is None:
+        return guidance_from_json(parsed)
     if command == "clear":
         return Guidance()
     if command == "point":
@@ -617,8 +626,20 @@ def guidance_after(event: GuidanceEvent, guidance: Guidance) -> Guidance:
         return dataclasses.replace(guidance, point=Point(x, y, parsed.get("phrase")))
     if command == "trace":
         return dataclasses.replace(guidance, trace=Trace(tuple((x, y) for x, y in parsed["points"])))
-    box = Box(*parsed["box"], phrase=parsed.get("phrase"))
-    return dataclasses.replace(guidance, **{command: box})
+    if command in ("pick", "place"):
+        return dataclasses.replace(guidance, **{command: Box(*parsed["box"], phrase=parsed.get("phrase"))})
+    return guidance
+
+
+def guidance_from_json(value: Mapping[str, Any]) -> Guidance:
+    """Back from the `dataclasses.asdict` form of a Guidance."""
+    point, pick, place, trace = (value.get(k) for k in ("point", "pick", "place", "trace"))
+    return Guidance(
+        point=None if point is None else Point(**point),
+        pick=None if pick is None else Box(**pick),
+        place=None if place is None else Box(**place),
+        trace=None if trace is None else Trace(tuple((x, y) for x, y in trace["points"])),
+    )
 
 
 def _sink_kind(sink: str) -> str:
@@ -634,17 +655,6 @@ def _box(box: Box, role: str, color: tuple[int, int, int]) -> rr.Boxes2D:
     return rr.Boxes2D(
         array=[[box.x1, box.y1, box.x2, box.y2]], array_format=rr.Box2DFormat.XYXY, labels=[label], colors=[color]
     )
-
-
-def cot_in_pixels(cot: CoT, image_size: tuple[int, int]) -> tuple[list[Box], Guidance]:
-    """The CoT's object boxes, and its pick, place, affordance and path as a pixel-space layer."""
-    objects = [Box(*model_box_to_pixels(box, image_size), phrase=name or None) for name, box in cot.objects]
-    pick = Box(*model_box_to_pixels(cot.pick[1], image_size), phrase=cot.pick[0] or None) if cot.pick else None
-    place = Box(*model_box_to_pixels(cot.place, image_size)) if cot.place else None
-    point = Point(*model_to_pixels(cot.affordance, image_size)) if cot.affordance else None
-    path = tuple(model_to_pixels(p, image_size) for p in cot.gripper_path)
-    trace = Trace(path) if len(path) >= 2 else None
-    return objects, Guidance(point=point, pick=pick, place=place, trace=trace)
 
 
 def cot_markdown(state: ReasoningState) -> str:

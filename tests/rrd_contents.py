@@ -41,7 +41,7 @@ def timed(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [row for row in rows if row["time"] is not None]
 
 
-def rgba(color: tuple[int, int, int]) -> int:
-    """A colour as rerun stores it: packed 0xRRGGBBAA, opaque."""
-    r, g, b = color
-    return (r << 24) | (g << 16) | (b << 8) | 0xFF
+def rgba(color: tuple[int, ...]) -> int:
+    """A colour as rerun stores it: packed 0xRRGGBBAA (opaque unless alpha is given)."""
+    r, g, b, a = (*color, 0xFF) if len(color) == 3 else color
+    return (r << 24) | (g << 16) | (b << 8) | a

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import socket
 import subprocess
 import sys
@@ -16,6 +17,7 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
+from gta_app.guidance import describe, parse_line
 from gta_app.messages import (
     STATE_NAMES,
     ActionChunk,
@@ -199,6 +201,31 @@ def test_guidance_is_drawn_in_its_own_colour(logged):
     lines = rows["log/guidance"]
     assert [r["TextLog:text"] for r in lines] == [["> pick cup 90 50 200 160"], ["> pick 9000 1 2 3: x 9000 outside 0..639"]]
     assert [r["TextLog:level"] for r in lines] == [["INFO"], ["WARN"]]
+
+
+def test_guidance_lines_and_flags_redraw_the_guidance_overlay(tmp_path):
+    path = tmp_path / "v.rrd"
+    flags = Guidance(pick=Box(10.0, 20.0, 110.0, 120.0, "red cup"), trace=Trace(((5.0, 5.0), (50.0, 60.0))))
+    with Viewer(str(path)) as viewer:
+        viewer.log_guidance_event(GuidanceEvent(T0 + 1, "--box 10,20,110,120", dataclasses.asdict(flags), True, None, "i"))
+        viewer.log_guidance_event(guidance_line(T0 + 2, "p 320 200 cup"))
+        viewer.log_guidance_event(GuidanceEvent(T0 + 3, "p 9999 1", None, False, "x 9999 outside 0..640", None))
+        viewer.log_guidance_event(guidance_line(T0 + 4, "stop"))
+        viewer.log_guidance_event(guidance_line(T0 + 5, "clear"))
+    rows = read_rrd(path)
+    root = guidance_overlay_path()
+    pick, point, path_rows = rows[f"{root}/pick"], rows[f"{root}/point"], rows[f"{root}/path"]
+    assert [r["time"] for r in pick] == [T0 + 1, T0 + 2, T0 + 5], "redrawn only by lines that change guidance"
+    close(xyxy(pick[0]), [[10.0, 20.0, 110.0, 120.0]])
+    assert pick[0]["Boxes2D:labels"] == ["pick: red cup"]
+    close(path_rows[0]["LineStrips2D:strips"], [[[5.0, 5.0], [50.0, 60.0]]])
+    assert "Clear:is_recursive" in point[0] and point[1]["Points2D:positions"] == [[320.0, 200.0]]
+    assert all(r["Clear:is_recursive"] == [False] for r in (pick[2], point[2], path_rows[2])), "clear removes all"
+
+
+def guidance_line(stamp_ns: int, line: str) -> GuidanceEvent:
+    """A console line as the console reports it: parsed by the real grammar."""
+    return GuidanceEvent(stamp_ns, line, describe(parse_line(line, (W, H))), True, None, None)
 
 
 def test_events_log_with_levels_by_kind(logged):
