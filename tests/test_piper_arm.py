@@ -81,9 +81,9 @@ def faults(arm: PiperArm) -> tuple[str, ...]:
 
 def test_connect_enables_everything_and_holds_where_it_is(rig: Rig) -> None:
     assert isinstance(rig.arm, Arm)
-    state = wait_for(lambda: (s := rig.arm.state()) is not None and s.all_enabled and s.ctrl_mode == 1 and s)
-    assert isinstance(state, ArmState)
-    assert state.ctrl_mode == codec.CTRL_MODE_CAN and state.faults == ()
+    state = wait_for(lambda: (s := rig.arm.state()) is not None and s.all_enabled and s.ctrl_mode == 1
+                     and not s.faults and s)
+    assert isinstance(state, ArmState), rig.arm.state()
     np.testing.assert_allclose(state.q, Q_START, atol=0.02)
     np.testing.assert_allclose(rig.sim.true_state()[0], Q_START, atol=0.02)
     assert set(state.last_seen_ns) >= {0x2A1, 0x2A5, 0x2A8, 0x251, 0x261}
@@ -125,13 +125,29 @@ def test_follows_a_trajectory_within_limits(rig: Rig) -> None:
     assert max(sent_j3) <= JOINT_UPPER_RAD[2]
 
 
-def test_bus_silence_is_reported_within_60_ms(rig: Rig) -> None:
+def test_bus_silence_is_reported_once_feedback_is_50_ms_old(rig: Rig) -> None:
+    """Every state() taken more than 50 ms after the last frame says "bus_silent", none before.
+
+    Judged per call against the clock around it, so a consumer polling at 200 Hz learns of
+    silence within ~55 ms however loaded the machine is.
+    """
     rig.sim.inject("silence")
-    state = wait_for(lambda: "bus_silent" in faults(rig.arm) and rig.arm.state(), timeout=1.0, poll=0.001)
-    assert state
-    noticed_ns = time.time_ns()
-    last_frame_ns = max(state.last_seen_ns.values())
-    assert (noticed_ns - last_frame_ns) / 1e6 <= 60.0
+    seen_silent = 0
+    end = time.monotonic() + 0.5
+    while time.monotonic() < end:
+        before = time.time_ns()
+        state = rig.arm.state()
+        after = time.time_ns()
+        assert state is not None
+        age_ms_low = (before - max(state.last_seen_ns.values())) / 1e6
+        age_ms_high = (after - max(state.last_seen_ns.values())) / 1e6
+        if "bus_silent" in state.faults:
+            seen_silent += 1
+            assert age_ms_high > 50.0
+        else:
+            assert age_ms_low <= 50.0
+        time.sleep(0.001)
+    assert seen_silent > 0
 
 
 def test_joint_comm_error_is_reported(rig: Rig) -> None:
@@ -225,6 +241,20 @@ def test_bad_and_unknown_frames_never_stop_feedback(rig: Rig) -> None:
         assert before is not None and after is not None and after.stamp_ns > before.stamp_ns
     finally:
         intruder.shutdown()
+
+
+@pytest.mark.parametrize(("error_class", "fault"), [(0x40, "bus_off"), (0x20, "no_ack"), (0x08, "bus_error")])
+def test_socketcan_error_frames_are_reported(rig: Rig, error_class: int, fault: str) -> None:
+    controller = can.Bus(interface="virtual", channel=rig.sim.channel)
+    try:
+        controller.send(can.Message(arbitration_id=error_class, is_error_frame=True, is_extended_id=False,
+                                    data=bytes(8)))
+        assert wait_for(lambda: fault in faults(rig.arm))
+        assert rig.arm.error_frames == 1
+        state = rig.arm.state()
+        assert state is not None and error_class not in state.last_seen_ns
+    finally:
+        controller.shutdown()
 
 
 def test_tx_failure_is_counted_and_reported(rig: Rig, monkeypatch: pytest.MonkeyPatch) -> None:
