@@ -361,7 +361,10 @@ class Recorder:
                     self._closing_thread = None
                     atexit.unregister(self._close_at_exit)
         if self._error is not None:
-            raise RecorderError(f"recording {self.path} failed: {self._error}") from self._error
+            raise RecorderError(
+                f"recording {self.path} failed: {self._error}; what reached the disk can be rebuilt "
+                f"with `gta-app recover {self.path} -o FIXED.mcap`"
+            ) from self._error
 
     def _finish(self) -> None:
         self._stop.set()
