@@ -147,8 +147,10 @@ class Viewer:
     both bound to 127.0.0.1; the URL is printed and kept in `url`) or a path ending in
     `.rrd`. `RERUN=off` in the environment turns any sink into `none`.
 
-    `lossless=True` makes full-queue calls wait instead of dropping; it is meant for
-    offline producers such as replay, never for a live run.
+    Images queue apart from everything else (`frame_queue_size`, default about half a
+    second of two 30 FPS cameras), since raw frames are large: a stalled sink costs at most
+    that much memory. `lossless=True` makes full-queue calls wait instead of dropping; it is
+    meant for offline producers such as replay, never for a live run.
     """
 
     def __init__(
@@ -158,13 +160,14 @@ class Viewer:
         application_id: str = "gta-app",
         recording_id: str | None = None,
         queue_size: int = 512,
+        frame_queue_size: int = 30,
         jpeg_quality: int = 80,
         lossless: bool = False,
         grpc_port: int = 9876,
         web_port: int = 9090,
     ) -> None:
-        if queue_size < 1:
-            raise ValueError(f"queue_size must be at least 1, got {queue_size}")
+        if queue_size < 1 or frame_queue_size < 1:
+            raise ValueError(f"queue sizes must be at least 1, got {queue_size} and {frame_queue_size}")
         if not 1 <= jpeg_quality <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
         self.sink = sink
@@ -175,13 +178,16 @@ class Viewer:
         self._failed = 0
         self._drop_lock = threading.Lock()
         self._queue_size = queue_size
+        self._frame_queue_size = frame_queue_size
         self._items: collections.deque[tuple[Callable[[Any], None], Any]] | None = None
+        self._frames: collections.deque[tuple[Callable[[Any], None], Any]] = collections.deque()
         self._stopping = threading.Event()
         self._server: subprocess.Popen[bytes] | None = None
         self._primary_size: tuple[int, int] | None = None
         self._joint_rows: dict[str, list[tuple[int, Sequence[float]]]] = {"measured": [], "commanded": []}
         self._joints_due: float | None = None
         self._guidance = Guidance()
+        self._reported: set[str] = set()  # what already failed once, so a bad stream logs one error
         self._closed = False
 
         kind = _sink_kind(sink)
@@ -218,11 +224,11 @@ class Viewer:
 
     def log_frame(self, frame: Frame) -> None:
         """A camera image under `camera/<name>/image`, JPEG-encoded on the viewer thread."""
-        self._submit(self._draw_frame, frame)
+        self._submit(self._draw_frame, frame, image=True)
 
     def log_jpeg(self, camera: str, stamp_ns: int, jpeg: bytes) -> None:
         """An already JPEG-encoded image (a recorded one), logged as is."""
-        self._submit(self._draw_jpeg, (camera, stamp_ns, jpeg))
+        self._submit(self._draw_jpeg, (camera, stamp_ns, jpeg), image=True)
 
     def log_reasoning(self, state: ReasoningState) -> None:
         """The CoT text, and its objects, pick, place, affordance and path over the primary image."""
@@ -275,7 +281,8 @@ class Viewer:
         self._stopping.set()
         self._thread.join(timeout)
         if self._thread.is_alive():
-            log.error("viewer thread stalled; closing with %d items unlogged", len(self._items))
+            unlogged = len(self._items) + len(self._frames)
+            log.error("viewer thread stalled; closing with %d items unlogged", unlogged)
         try:
             self._recording.flush(timeout_sec=timeout)
         except Exception as exc:  # a stalled gRPC peer must not keep the app from shutting down
@@ -297,15 +304,15 @@ class Viewer:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def _submit(self, draw: Callable[[Any], None], payload: Any) -> None:
+    def _submit(self, draw: Callable[[Any], None], payload: Any, *, image: bool = False) -> None:
         # A deque append under the GIL: no lock, no wake-up of the viewer thread (it polls).
-        items = self._items
-        if items is None or self._closed:
+        if self._items is None or self._closed:
             return
+        items, limit = (self._frames, self._frame_queue_size) if image else (self._items, self._queue_size)
         if self._lossless:
-            while len(items) >= self._queue_size and self._thread.is_alive():
+            while len(items) >= limit and self._thread.is_alive():
                 time.sleep(POLL_S / 10)
-        elif len(items) >= self._queue_size:
+        elif len(items) >= limit:
             with self._drop_lock:
                 self._dropped += 1
             return
@@ -338,30 +345,35 @@ class Viewer:
 
     def _consume(self) -> None:
         assert self._items is not None
-        items = self._items
-        reported: set[str] = set()
+        items, frames = self._items, self._frames
         while True:
+            busy = bool(frames or items)
+            if frames:
+                self._run(*frames.popleft())
             if items:
-                self._run(*items.popleft(), reported)
-            elif self._stopping.is_set():
-                self._run(self._send_joints, None, reported)
-                return
-            else:
+                self._run(*items.popleft())
+            if not busy:
+                if self._stopping.is_set():
+                    self._run(self._send_joints, None)
+                    return
                 self._stopping.wait(POLL_S)
             if self._joints_due is not None and time.monotonic() >= self._joints_due:
-                self._run(self._send_joints, None, reported)
+                self._run(self._send_joints, None)
 
     def _mark(self, logged: threading.Event) -> None:
+        """Reached by the viewer thread once everything queued before a `flush` is logged."""
+        while self._frames:
+            self._run(*self._frames.popleft())
         self._send_joints(None)
         logged.set()
 
-    def _run(self, draw: Callable[[Any], None], payload: Any, reported: set[str]) -> None:
+    def _run(self, draw: Callable[[Any], None], payload: Any) -> None:
         try:
             draw(payload)
         except Exception:
             self._failed += 1
-            if draw.__name__ not in reported:
-                reported.add(draw.__name__)
+            if draw.__name__ not in self._reported:
+                self._reported.add(draw.__name__)
                 log.exception("viewer could not log %s", draw.__name__.removeprefix("_draw_"))
 
     def _at(self, stamp_ns: int) -> None:

@@ -259,7 +259,7 @@ def test_reasoning_before_any_primary_frame_logs_text_but_no_overlay(tmp_path):
     assert not any(entity.startswith(f"{cot_overlay_path()}/") for entity in rows)
 
 
-def test_full_queue_drops_and_never_blocks_the_caller(tmp_path, monkeypatch):
+def test_full_queues_drop_and_never_block_the_caller(tmp_path, monkeypatch):
     entered, release = threading.Event(), threading.Event()
     real_log = rr.RecordingStream.log
 
@@ -271,19 +271,22 @@ def test_full_queue_drops_and_never_blocks_the_caller(tmp_path, monkeypatch):
 
     monkeypatch.setattr(rr.RecordingStream, "log", stalled_log)
     path = tmp_path / "v.rrd"
-    viewer = Viewer(str(path), queue_size=4)
+    viewer = Viewer(str(path), queue_size=8, frame_queue_size=4)
     assert entered.wait(5.0), "the viewer thread should be stuck in its first log call"
-    frames = [frame("primary", i % 5) for i in range(50)]
     durations = []
-    for f in frames:
-        start = time.perf_counter()
-        viewer.log_frame(f)
-        durations.append(time.perf_counter() - start)
+    for i in range(50):
+        f, event = frame("primary", i % 5), Event(T0 + i, "drop", f"event {i}")
+        for call, message in ((viewer.log_frame, f), (viewer.log_event, event)):
+            start = time.perf_counter()
+            call(message)
+            durations.append(time.perf_counter() - start)
     assert max(durations) < 0.05, f"a log call waited {max(durations) * 1e3:.1f} ms on a stalled viewer"
-    assert viewer.dropped == 46, "4 queued, the rest dropped"
+    assert viewer.dropped == (50 - 4) + (50 - 8), "4 frames and 8 events queued, the rest dropped"
     release.set()
     viewer.close()
-    assert len(read_rrd(path)[image_path("primary")]) == 50 - viewer.dropped
+    rows = read_rrd(path)
+    assert len(rows[image_path("primary")]) == 4
+    assert [r["TextLog:text"] for r in rows["log/events"]] == [[f"drop: event {i}"] for i in range(8)]
 
 
 def test_lossless_viewer_waits_for_room_instead_of_dropping(tmp_path):
