@@ -16,7 +16,6 @@ import argparse
 import queue
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
