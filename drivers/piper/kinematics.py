@@ -56,13 +56,6 @@ def flange_pose(q: np.ndarray, variant: str = "2deg") -> np.ndarray:
     return link_frames(q, variant)[-1]
 
 
-# Limits from the vendor's protocol facts; the rest of the application imports these.
-JOINT_LOWER_RAD = np.array([-2.6179939, 0.0, -2.9670597, -1.7453292, -1.2217305, -2.0943951])
-JOINT_UPPER_RAD = np.array([2.6179939, 3.1415926, 0.0, 1.7453292, 1.2217305, 2.0943951])
-GRIPPER_MAX_M = 0.07
-MAX_JOINT_SPEED_RAD_S = 3.0
-
-
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll), the convention of the arm's end-pose feedback."""
     cr, sr = math.cos(roll), math.sin(roll)
