@@ -159,6 +159,7 @@ class Viewer:
         *,
         application_id: str = "gta-app",
         recording_id: str | None = None,
+        recording_name: str | None = None,
         queue_size: int = 512,
         frame_queue_size: int = 30,
         jpeg_quality: int = 80,
@@ -200,6 +201,8 @@ class Viewer:
         recording.set_log_time_enabled(False)
         self._recording = recording
         self._open_sink(kind, sink, grpc_port, web_port)
+        if recording_name is not None:
+            recording.send_recording_name(recording_name)  # how the viewer lists it
         self._items = collections.deque()
         self._thread = threading.Thread(target=self._consume, name="viewer", daemon=True)
         self._thread.start()

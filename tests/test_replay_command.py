@@ -84,6 +84,7 @@ def test_replay_into_an_rrd_shows_everything_on_the_recorded_timeline(episode, t
     assert result.exit_code == 0, result.output
     assert f"replayed {4 * FRAMES + 1 + 1 + 3 + 2} messages" in result.output
     rows = read_rrd(out)
+    assert {"RecordingInfo:name": ["episode.mcap"], "time": None} in rows["__properties"]
 
     for camera in ("primary", "wrist"):
         images = rows[image_path(camera)]
