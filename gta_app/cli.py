@@ -193,7 +193,7 @@ def replay(
             typer.echo(f"warning: {file} is truncated at byte {cut.offset} of {cut.file_size} ({cut.reason}); "
                        "playing what is readable", err=True)
         try:
-            sink = Viewer(viewer, recording_id=recording.metadata.get("episode_id"), lossless=True)
+            sink = Viewer(viewer, recording_name=file.name, lossless=True)
         except ViewerError as exc:
             _usage(str(exc))
         try:
