@@ -200,7 +200,8 @@ def test_status_line_on_request_and_when_it_changes():
         d = holder.current()
         reasoner = WorkerStats("reasoner", True, 10, 2.0, 410.0, 400.0, None)
         actor = WorkerStats("actor", False, 5, 9.5, 80.0, 81.0, "ValueError: bad")
-        reasons = ("chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms)",) if state["holding"] else ()
+        stale = "chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms)"
+        reasons = (stale,) if state["holding"] else ()
         return Status(d.epoch, d.task, describe_guidance(d.guidance), "grasp the red cube", reasoner, actor,
                       state["holding"], reasons, ("actor: ValueError: bad",), chunk_version=7)
 

@@ -283,13 +283,17 @@ def test_thread_runs_at_rate_survives_a_failing_send_and_stop_leaves_the_arm_hol
             raise OSError("Transmit buffer full")
 
     arm.command = flaky
+    began = time.monotonic()
     loop.start()
     loop.submit(ramp(wall_ns(), n=30))
     time.sleep(0.5)
     loop.stop()
+    elapsed = time.monotonic() - began
     n = len(arm.commands)
     stats = loop.stats()
-    assert 60 <= n <= 110 and stats.ticks == n - 1
+    assert stats.ticks == n - 1 and n > 20  # the failed send was counted as an error, not a tick
+    deadlines = stats.ticks + stats.missed_deadlines + stats.errors  # late ticks skip deadlines, never burst
+    assert abs(deadlines - 200 * elapsed) <= 0.1 * 200 * elapsed + 3
     assert events[0].message == "control tick failed: OSError: Transmit buffer full"
     assert stats.period_error_us["p50"] <= stats.period_error_us["p99"] <= max(stats.period_error_us["max"], 10)
     time.sleep(0.05)

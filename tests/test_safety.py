@@ -99,7 +99,8 @@ def test_watchdog_causes_say_which_age_and_limit():
 def test_feedback_watchdog_watches_the_stalest_joint_frame():
     safety = SafetyFilter(LIMITS)
     now = 10_000_000_000
-    state = arm_state(now - 1_000_000, last_seen={0x2A1: now - 1_000_000, 0x2A5: now - 2_000_000, 0x2A6: now - 70_000_000})
+    seen = {0x2A1: now - 1_000_000, 0x2A5: now - 2_000_000, 0x2A6: now - 70_000_000}
+    state = arm_state(now - 1_000_000, last_seen=seen)
     (cause,) = safety.check(now, state, [], None, None)
     assert cause.message == "arm feedback watchdog: arm feedback 0x2A6 is 70.0 ms old (limit 50.0 ms)"
 

@@ -242,5 +242,6 @@ def test_actor_converts_ee6d_chunks_and_reports_an_unreachable_target_once():
     assert np.allclose(loop.chunks[0].actions[:, :6], [np.asarray(arm.q) + k * 0.01 for k in range(4)], atol=1e-3)
     assert loop.chunks[0].actions[:, 6].tolist() == [0.0] * 4  # P(closed) 0.9 -> closed
     assert [(e.kind, e.message) for e in events] == [
-        ("hold", "actor: ee6d pose 0 of 4 (xyz 3.000, 0.000, 0.000 m) is unreachable; holding at the last reachable target")
+        ("hold", "actor: ee6d pose 0 of 4 (xyz 3.000, 0.000, 0.000 m) is unreachable; "
+                 "holding at the last reachable target")
     ]

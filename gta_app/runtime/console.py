@@ -63,9 +63,8 @@ def describe_guidance(guidance: Guidance) -> str:
         parts.append(f"point ({_n(p.x)},{_n(p.y)})" + (f" {p.phrase!r}" if p.phrase else ""))
     for name, box in (("pick", guidance.pick), ("place", guidance.place)):
         if box is not None:
-            parts.append(
-                f"{name} [{_n(box.x1)},{_n(box.y1)},{_n(box.x2)},{_n(box.y2)}]" + (f" {box.phrase!r}" if box.phrase else "")
-            )
+            corners = ",".join(_n(v) for v in (box.x1, box.y1, box.x2, box.y2))
+            parts.append(f"{name} [{corners}]" + (f" {box.phrase!r}" if box.phrase else ""))
     if guidance.trace is not None:
         parts.append(f"trace of {len(guidance.trace.points)} points")
     return "; ".join(parts) or "none"
@@ -315,7 +314,10 @@ class Console:
             self.say("ok: holding position (type go to resume)")
         elif isinstance(command, Resume):
             resumed = self._on_resume() if self._on_resume is not None else True
-            self.say("ok: resuming, easing in from the measured pose" if resumed else "go refused: still held, see above")
+            if resumed:
+                self.say("ok: resuming, easing in from the measured pose")
+            else:
+                self.say("go refused: still held, see above")
         elif isinstance(command, Quit):
             self.say("ok: ending the episode")
             if self._on_quit is not None:
@@ -337,7 +339,9 @@ class Console:
         else:
             self.say(self._status().line())
 
-    def _report(self, line: str, parsed: dict | None, *, applied: bool, error: str | None, instruction: str | None) -> None:
+    def _report(
+        self, line: str, parsed: dict | None, *, applied: bool, error: str | None, instruction: str | None
+    ) -> None:
         if self._on_guidance_event is not None:
             self._on_guidance_event(
                 GuidanceEvent(

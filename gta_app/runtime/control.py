@@ -125,6 +125,7 @@ class ControlLoop:
         self._on_event = on_event
 
         self._pending: ActionChunk | None = None
+        self._pending_lock = threading.Lock()  # take-and-clear must not lose a chunk submitted meanwhile
         self._newest_chunk_ns: int | None = None
         self._operator_hold: str | None = None
         self._resume_requested = False
@@ -158,8 +159,9 @@ class ControlLoop:
 
     def submit(self, chunk: ActionChunk) -> None:
         """Offer a chunk; the newest one wins and is considered at the next tick. Never blocks."""
-        self._newest_chunk_ns = chunk.source_stamp_ns
-        self._pending = chunk
+        with self._pending_lock:
+            self._newest_chunk_ns = chunk.source_stamp_ns
+            self._pending = chunk
 
     def hold(self, reason: str) -> None:
         """Hold position until `resume()` (the operator's stop)."""
@@ -286,10 +288,11 @@ class ControlLoop:
                 self._enter_hold()
         else:
             self._holding = False
-            pending = self._pending
-            if pending is not None:
-                self._pending = None
-                self._consider(pending, now_ns)
+            if self._pending is not None:
+                with self._pending_lock:
+                    pending, self._pending = self._pending, None
+                if pending is not None:
+                    self._consider(pending, now_ns)
             if self._chunk is not None and now_ns > self._chunk.end_ns:
                 self._chunk = None
                 self._active = HoldTrajectory(self._previous)

@@ -57,7 +57,9 @@ def ee6d_chunk_to_joints(
         q = ik(poses[k], seed)
         if q is None:
             xyz = ", ".join(f"{v:.3f}" for v in actions[k, :3])
-            reason = f"ee6d pose {k} of {len(actions)} (xyz {xyz} m) is unreachable; holding at the last reachable target"
+            reason = (
+                f"ee6d pose {k} of {len(actions)} (xyz {xyz} m) is unreachable; holding at the last reachable target"
+            )
             break
         joints[k, :6] = q
         joints[k, 6] = 0.0 if closed[k] > 0.5 else gripper_open_m
