@@ -224,9 +224,11 @@ def test_each_watchdog_trips_within_its_period_plus_a_tick_and_clears_only_with_
     assert np.allclose(cell.arm.command_array()[-5:], held)
     assert cell.loop.stats().holding
     assert cell.loop.resume() is False and "resume refused" in cell.events[-1].message
+    assert cell.loop.stats().hold_reasons == (message.format(age=age),)
     for _ in range(5):
         cell.tick()  # cause gone, but the trip stays latched until go
     assert np.allclose(cell.arm.command_array()[-5:], held)
+    assert cell.loop.stats().hold_reasons == (message.format(age=age) + " (cleared: go resumes)",)
     assert cell.loop.resume() is True
     for _ in range(5):
         cell.tick()

@@ -380,7 +380,10 @@ class ControlLoop:
         if chunk is not None:
             c = chunk.chunk
             info = ChunkInfo(c.reasoning_version, c.epoch, c.source_stamp_ns, len(c.actions), chunk.position(wall_ns()))
-        reasons = tuple(c.message for c in self._latched.values())
+        present = {c.key for c in self._causes}
+        reasons = tuple(
+            c.message if c.key in present else f"{c.message} (cleared: go resumes)" for c in self._latched.values()
+        )
         if self._operator_hold is not None:
             reasons = (f"operator: {self._operator_hold}",) + reasons
         return ControlStats(
