@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import sys
 from pathlib import Path
 
 import typer
@@ -211,3 +213,103 @@ def replay(
             pass
         finally:
             sink.close()
+
+
+@app.command()
+def record(
+    task: str = typer.Option(..., "--task", "-t", help="The task being demonstrated, e.g. \"pick up the red cup\"."),
+    config: Path | None = CONFIG_OPTION,
+    sim: bool = typer.Option(False, "--sim", help="Record in the simulated cell, a scripted expert playing the leader arm."),
+    episodes: int = typer.Option(1, "--episodes", "-n", min=1, help="How many episodes to keep."),
+    duration: float = typer.Option(30.0, "--duration", min=0.5, help="Seconds per episode (Ctrl-C ends one early)."),
+    output_dir: Path | None = typer.Option(None, "--output-dir", "-o", help="Where episodes land (default: the setup's recording.directory)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the simulated cell."),
+) -> None:
+    """Record teleoperated demonstrations: a Piper leader arm drives the follower, the app only listens.
+
+    After each episode type keep, discard, redo or quit (one word per line; `task TEXT` changes the task)."""
+    import sys
+
+    from drivers.piper.arm import PiperConnectionError
+    from drivers.piper.leader import LeaderSilentError
+    from gta_app.config import ConfigError
+    from gta_app.demonstrations import (
+        EpisodeSink,
+        RecordOptions,
+        hardware_demonstration_cell,
+        run_session,
+        sim_demonstration_cell,
+    )
+
+    setup = load_setup(config)
+    if not task.strip():
+        _usage("--task must say what is being demonstrated")
+    sink = EpisodeSink()
+    try:
+        use_sim = sim or setup.arm.driver == "sim"
+        cell = sim_demonstration_cell(setup, sink, seed=seed) if use_sim else hardware_demonstration_cell(setup, sink)
+        cell.check_task(task)
+    except (ConfigError, ValueError) as exc:
+        _usage(str(exc))
+    rec = setup.recording
+    options = RecordOptions(
+        output_dir=output_dir or rec.directory, duration_s=duration, jpeg_quality=rec.jpeg_quality,
+        flush_interval_s=rec.flush_interval_s, queue_size=rec.queue_size,
+        metadata={"config": setup.model_dump(mode="json"), "seed": seed,
+                  "serials": {name: cam.serial for name, cam in setup.cameras.items()}},
+    )
+    try:
+        cell.start()
+    except (PiperConnectionError, LeaderSilentError, ConnectionError, RuntimeError, OSError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    try:
+        run_session(cell, sink, task=task, episodes=episodes, options=options,
+                    lines=iter(sys.stdin.readline, ""), say=typer.echo)
+    except OSError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    finally:
+        cell.stop()
+
+
+@app.command()
+def export(
+    recordings: list[Path] = typer.Argument(..., help="Recordings (.mcap) to export, one episode each."),
+    format: str = typer.Option("gta-hdf5", "--format", "-f", help="gta-hdf5: the GTA-VLA piper_joint HDF5 layout."),
+    output: Path = typer.Option(..., "--output", "-o", help="Directory for the episode files, meta and statistics."),
+) -> None:
+    """Export demonstrations for fine-tuning: 30 Hz HDF5 episodes plus the meta and q01/q99 statistics."""
+    from gta_app.export import FORMATS, ExportError, export_gta_hdf5
+
+    if format not in FORMATS:
+        _usage(f"--format {format!r}: supported formats: {', '.join(FORMATS)}")
+    try:
+        report = export_gta_hdf5(recordings, output)
+    except (ExportError, OSError) as exc:
+        _usage(str(exc))
+    for episode in report.episodes:
+        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}")
+        if episode.warning:
+            typer.echo(f"warning: {episode.warning}", err=True)
+    frames = report.joint_norm_stats["num_frames"]
+    typer.echo(f"wrote {report.meta} and {report.stats}: joint_norm_stats over {frames} frames of {len(report.episodes)} episode(s)")
+
+
+def entry() -> None:
+    """The console script: the command runs, then the process ends without native teardown.
+
+    Every command has closed its recordings and released the arm by the time it returns;
+    what is left is torch's library teardown, which alone takes seconds on a busy machine
+    and would make Ctrl-C feel hung.
+    """
+    try:
+        app(prog_name="gta-app")
+        code = 0
+    except SystemExit as done:
+        code = done.code if isinstance(done.code, int) else 0 if done.code is None else 1
+        if isinstance(done.code, str):
+            print(done.code, file=sys.stderr)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)

@@ -1,0 +1,376 @@
+"""Recording teleoperated demonstrations: a leader arm commands the follower, the app listens.
+
+With a Piper leader/follower pair on one bus, the leader streams the follower's control
+cycle and the follower executes it and streams feedback. The app records what it hears and
+never transmits: the follower driver runs `listen()`, the leader listener has no send path.
+Each episode is one MCAP file (the recorder's default name in the output directory) with
+both cameras, the follower's measured state (/robot/state, and its flange pose on /tf), the
+leader's commands (/robot/command), every raw CAN frame (/can/rx) and the events, under
+episode metadata of kind "demonstration" with that episode's task.
+
+Between episodes the console reads one word per line (it works over a pipe):
+`keep`, `discard` (the file is removed), `redo` (removed, and the same task is recorded
+again), `quit` (keep this one and stop), `task TEXT` (the task of the next episodes).
+End of input counts as `quit`. Typing the decision is also the operator's "ready": the
+next episode starts right after it, so reset the scene first.
+
+In the simulated cell a scripted expert plays the leader (drivers.sim_expert) and picks up
+the scene object the task names, so the whole path runs without hardware.
+"""
+
+from __future__ import annotations
+
+import re
+import threading
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from calibration.camera_model import CameraModel, camera_model_from_table
+from drivers.base import Camera
+from drivers.piper.arm import PiperArm
+from drivers.piper.leader import PiperLeader
+from gta_app.clock import wall_ns
+from gta_app.config import AppConfig, ConfigError
+from gta_app.messages import CanFrame, Event, JointCommand
+from gta_app.recording import topics
+from gta_app.recording.writer import Recorder, default_recording_path
+
+DEMONSTRATION_KIND = "demonstration"
+DECISIONS = ("keep", "discard", "redo", "quit")
+PROMPT = "keep / discard / redo / quit, or task TEXT for the next episodes"
+PUMP_PERIOD_S = 0.005  # follower feedback arrives at 200 Hz
+LEADER_STALE_S = 0.25
+
+
+class DemonstrationError(RuntimeError):
+    """The demonstration session cannot go on; the message says why."""
+
+
+def target_object(task: str, names: Sequence[str]) -> str:
+    """The scene object a task names: the longest object name found in it as whole words
+    ("pick up the second red cup" names "second red cup", not "red cup")."""
+    text = " ".join(task.lower().split())
+    found = [n for n in names if re.search(rf"(?<![\w-]){re.escape(n.lower())}(?![\w-])", text)]
+    if not found:
+        raise ValueError(f"task {task!r} names no object of the simulated scene; objects: {', '.join(names)}")
+    return max(found, key=len)
+
+
+class EpisodeSink:
+    """Routes what the cell hears (CAN frames, leader commands, events) into the recorder of
+    the episode being recorded, and drops it between episodes. Called from driver threads."""
+
+    def __init__(self) -> None:
+        self.recorder: Recorder | None = None
+        self.events: list[Event] = []
+
+    def can(self, frame: CanFrame) -> None:
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.record_can(frame)
+
+    def command(self, command: JointCommand) -> None:
+        recorder = self.recorder
+        if recorder is not None:
+            recorder.record_command(command)
+
+    def event(self, event: Event) -> None:
+        recorder = self.recorder
+        if recorder is not None:
+            self.events.append(event)
+            recorder.record_event(event)
+
+
+@dataclass
+class DemonstrationCell:
+    """A follower to listen to, the leader's command stream, the cameras and their models."""
+
+    follower: PiperArm
+    leader: PiperLeader
+    cameras: dict[str, Camera]
+    models: dict[str, CameraModel]
+    kind: str  # "sim" or "hardware"
+    where: str  # interface:channel
+    start: Callable[[], None]
+    stop: Callable[[], None]
+    check_task: Callable[[str], None] = lambda task: None  # raises ValueError for a task the cell cannot do
+    begin_episode: Callable[[str], None] = lambda task: None  # sim: reset the scene, the expert starts
+    still_demonstrating: Callable[[], bool] = lambda: False
+
+
+def _camera_models(config: AppConfig) -> dict[str, CameraModel]:
+    return {name: camera_model_from_table(name, cam.model_dump()) for name, cam in config.cameras.items()}
+
+
+def _with_teardown(steps: Sequence[tuple[Callable[[], None], Callable[[], None]]]) -> tuple[Callable[[], None], Callable[[], None]]:
+    """start/stop from (start, stop) pairs: started in order, stopped in reverse, and a failed
+    start stops whatever already started before the error propagates."""
+    started: list[Callable[[], None]] = []
+
+    def stop() -> None:
+        while started:
+            started.pop()()
+
+    def start() -> None:
+        try:
+            for begin, end in steps:
+                begin()
+                started.append(end)
+        except BaseException:
+            stop()
+            raise
+
+    return start, stop
+
+
+def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 0) -> DemonstrationCell:
+    """The simulated cell with the scripted expert as the leader arm on its virtual bus."""
+    from drivers.sim_cell import SimCell
+    from drivers.sim_expert import SimExpert
+    from drivers.sim_scene import SceneObject
+
+    if config.scene is None or not config.scene.objects:
+        raise ConfigError("recording in the simulated cell needs a [scene] section with [[scene.objects]] to pick")
+    objects = [SceneObject(o.name, o.shape, tuple(o.color_rgb), tuple(o.position_m), tuple(o.size_m)) for o in config.scene.objects]
+    models = _camera_models(config)
+    sim = SimCell(
+        models, objects, table_height_m=config.scene.table_height_m, on_event=sink.event, seed=seed,
+        fps={name: float(cam.fps) for name, cam in config.cameras.items()},
+        speed_percent=config.arm.speed_percent, gripper_effort_nm=config.arm.gripper_effort_nm,
+        fk_variant=config.arm.fk_variant,
+    )
+    expert = SimExpert(
+        sim.channel, sim.scene, sim.firmware.true_state, speed_percent=config.arm.speed_percent,
+        gripper_effort_nm=config.arm.gripper_effort_nm, fk_variant=config.arm.fk_variant,
+    )
+    leader = PiperLeader("virtual", sim.channel, tap=sink.can, on_command=sink.command)
+    timeout = config.arm.connect_timeout_s
+    start, stop = _with_teardown([
+        (lambda: sim.start(connect_timeout=timeout, listen_only=True), sim.stop),
+        (expert.start, expert.stop),
+        (lambda: leader.start(timeout=timeout), leader.close),
+    ])
+    names = list(sim.scene.objects)
+
+    def check_task(task: str) -> None:
+        target_object(task, names)
+
+    def begin_episode(task: str) -> None:
+        sim.scene.reset()
+        expert.demonstrate(target_object(task, names))
+
+    return DemonstrationCell(
+        follower=sim.arm, leader=leader, cameras=dict(sim.cameras), models=models, kind="sim",
+        where=f"virtual:{sim.channel}", start=start, stop=stop,
+        check_task=check_task,
+        begin_episode=begin_episode, still_demonstrating=expert.busy,
+    )
+
+
+def hardware_demonstration_cell(config: AppConfig, sink: EpisodeSink) -> DemonstrationCell:
+    """The follower Piper and the leader arm on the setup's CAN bus, and the RealSense cameras."""
+    from drivers.realsense import realsense_camera
+
+    if config.arm.driver != "piper":
+        raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim the setup must use driver = \"piper\"")
+    arm = config.arm
+    follower = PiperArm(interface=arm.interface, channel=arm.channel, speed_percent=arm.speed_percent,
+                        gripper_effort_nm=arm.gripper_effort_nm)
+    leader = PiperLeader(arm.interface, arm.channel, tap=sink.can, on_command=sink.command)
+    cameras: dict[str, Camera] = {}
+    for name, cam in config.cameras.items():
+        if cam.driver != "realsense" or not cam.serial:
+            raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to record on hardware")
+        cameras[name] = realsense_camera(name, cam.serial, width=cam.width, height=cam.height, fps=cam.fps,
+                                         stale_after_s=config.watchdog.frame_s, on_event=sink.event)
+    start, stop = _with_teardown([
+        (lambda: follower.listen(timeout=arm.connect_timeout_s), follower.close),
+        (lambda: leader.start(timeout=arm.connect_timeout_s), leader.close),
+        *((camera.start, camera.stop) for camera in cameras.values()),
+    ])
+    return DemonstrationCell(follower, leader, cameras, _camera_models(config), "hardware",
+                             f"{arm.interface}:{arm.channel}", start, stop)
+
+
+class _Pump(threading.Thread):
+    """Feeds one episode's recorder: new camera frames, new follower states (with the flange
+    pose), and an event whenever the follower's faults change or the leader falls silent."""
+
+    def __init__(self, cell: DemonstrationCell, recorder: Recorder, sink: EpisodeSink) -> None:
+        super().__init__(name="demonstration-pump", daemon=True)
+        self.cell, self.recorder, self.sink = cell, recorder, sink
+        self.halt = threading.Event()
+        self.states = 0
+        self.frames = 0
+
+    def run(self) -> None:
+        seqs = {name: 0 for name in self.cell.cameras}
+        last_state_ns = 0
+        faults: tuple[str, ...] = ()
+        leader_silent = False
+        while not self.halt.wait(PUMP_PERIOD_S):
+            for name, camera in self.cell.cameras.items():
+                frame = camera.latest()
+                if frame is not None and frame.seq != seqs[name]:
+                    seqs[name] = frame.seq
+                    self.frames += self.recorder.record_frame(frame)
+            state = self.cell.follower.state()
+            if state is not None and state.stamp_ns != last_state_ns:
+                last_state_ns = state.stamp_ns
+                self.states += self.recorder.record_state(state)
+                if state.flange_pose is not None:
+                    self.recorder.record_transform(topics.BASE_FRAME, topics.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
+            if state is not None and state.faults != faults:
+                faults = state.faults
+                self.sink.event(Event(wall_ns(), "fault" if faults else "resume",
+                                      f"follower faults: {', '.join(faults)}" if faults else "follower faults cleared"))
+            command = self.cell.leader.latest()
+            silent = command is None or wall_ns() - command.stamp_ns > LEADER_STALE_S * 1e9
+            if silent != leader_silent:
+                leader_silent = silent
+                self.sink.event(Event(wall_ns(), "fault" if silent else "resume",
+                                      f"leader arm silent for over {LEADER_STALE_S:g} s" if silent else "leader arm streaming again"))
+
+
+@dataclass
+class Episode:
+    """One recorded episode, before the operator's decision."""
+
+    path: Path
+    task: str
+    duration_s: float
+    states: int
+    frames: int
+    events: list[Event] = field(default_factory=list)
+
+    @property
+    def succeeded(self) -> bool:
+        return any(e.kind == "success" for e in self.events)
+
+
+@dataclass(frozen=True)
+class RecordOptions:
+    """What every episode of a session shares."""
+
+    output_dir: Path
+    duration_s: float
+    jpeg_quality: int = 85
+    flush_interval_s: float = 1.0
+    queue_size: int = 50_000
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index: int, options: RecordOptions) -> Episode:
+    """Record one episode of `task` for `options.duration_s` (Ctrl-C ends it early)."""
+    path = default_recording_path(options.output_dir, task)
+    metadata = {
+        **options.metadata, "task": task, "kind": DEMONSTRATION_KIND, "episode": index, "source": cell.kind,
+        "bus": cell.where, "duration_s": options.duration_s,
+    }
+    recorder = Recorder(path, metadata, jpeg_quality=options.jpeg_quality, flush_interval_s=options.flush_interval_s,
+                        queue_size=options.queue_size, cameras=tuple(cell.cameras))
+    for model in cell.models.values():
+        recorder.record_calibration(model)
+    pump = _Pump(cell, recorder, sink)
+    sink.events = []
+    sink.recorder = recorder
+    started = time.monotonic()
+    reason = f"duration of {options.duration_s:g} s reached"
+    try:
+        sink.event(Event(wall_ns(), "episode_start", f"demonstration {index}: {task!r} on the {cell.kind} cell"))
+        pump.start()
+        cell.begin_episode(task)
+        try:
+            while (left := options.duration_s - (time.monotonic() - started)) > 0:
+                time.sleep(min(left, 0.1))
+        except KeyboardInterrupt:
+            reason = "ended early (Ctrl-C)"
+        if cell.still_demonstrating():
+            reason += "; the scripted demonstration was still running"
+        sink.event(Event(wall_ns(), "episode_end", reason))
+    finally:
+        pump.halt.set()
+        pump.join()
+        sink.recorder = None
+        recorder.close()
+    return Episode(path, task, time.monotonic() - started, pump.states, pump.frames, list(sink.events))
+
+
+def remove_episode(episode: Episode) -> None:
+    """A discarded episode leaves no trace."""
+    episode.path.unlink(missing_ok=True)
+
+
+def run_session(
+    cell: DemonstrationCell,
+    sink: EpisodeSink,
+    *,
+    task: str,
+    episodes: int,
+    options: RecordOptions,
+    lines: Iterator[str],
+    say: Callable[[str], None],
+) -> list[Path]:
+    """Record until `episodes` are kept or the operator quits; returns the kept files.
+    `lines` are the operator's console lines (a closed console counts as quit)."""
+    cell.check_task(task)
+    kept: list[Path] = []
+    attempt = 0
+    next_task = task
+    episode_task = task
+    while len(kept) < episodes:
+        attempt += 1
+        say(f"episode {len(kept) + 1}/{episodes} (take {attempt}): {episode_task!r}, recording {options.duration_s:g} s ...")
+        episode = record_episode(cell, sink, episode_task, attempt, options)
+        outcome = "lifted the object" if episode.succeeded else "no success event" if cell.kind == "sim" else ""
+        say(f"recorded {episode.path.name}: {episode.duration_s:.1f} s, {episode.states} states, {episode.frames} frames"
+            + (f", {outcome}" if outcome else ""))
+        decision, next_task = _decide(cell, next_task, lines, say)
+        if decision == "redo":
+            remove_episode(episode)
+            say(f"removed {episode.path.name}; recording {episode_task!r} again")
+            continue
+        if decision == "discard":
+            remove_episode(episode)
+            say(f"removed {episode.path.name}")
+        else:
+            kept.append(episode.path)
+            say(f"kept {episode.path}")
+        if decision == "quit":
+            break
+        episode_task = next_task
+    say(f"{len(kept)} demonstration(s) kept in {options.output_dir}")
+    return kept
+
+
+def _decide(cell: DemonstrationCell, next_task: str, lines: Iterator[str], say: Callable[[str], None]) -> tuple[str, str]:
+    """Read console lines until a decision; `task TEXT` lines change the next task."""
+    while True:
+        say(PROMPT)
+        try:
+            line = next(lines)
+        except (StopIteration, KeyboardInterrupt):
+            say("console closed: keeping this episode and stopping")
+            return "quit", next_task
+        word, _, rest = line.strip().partition(" ")
+        word = word.lower()
+        if word in DECISIONS and not rest.strip():
+            return word, next_task
+        if word == "task":
+            text = rest.strip()
+            if not text:
+                say("task needs the new task text, e.g. task pick up the blue cup")
+                continue
+            try:
+                cell.check_task(text)
+            except ValueError as exc:
+                say(f"task unchanged: {exc}")
+                continue
+            next_task = text
+            say(f"next episodes: {next_task!r}")
+            continue
+        if word:
+            say(f"unknown command {line.strip()!r}; type keep, discard, redo, quit or task TEXT")

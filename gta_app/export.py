@@ -1,0 +1,271 @@
+"""Recordings -> the HDF5 layout the public GTA-VLA training code reads for Piper joint data.
+
+The layout is that of `datasets/domain_handler/piper_joint.py` (`PiperJointHandler`, dataset
+name "piper_joint") in FutianLabs/GTA-VLA, one file per episode:
+
+    /joint_states                  [T, 7] float64: joint1..joint6 in DEGREES, gripper in METRES
+    /observation/agentview_rgb     [T, 480, 640, 3] uint8 (the primary, eye-to-hand camera)
+    /observation/eye_in_hand_rgb   [T, 480, 640, 3] uint8 (the wrist camera)
+    attrs["instruction"]           the episode's task
+
+The handler converts joints to radians (x pi/180), normalises all seven dimensions with
+q01/q99 and treats row k as the state at k / 30 s (`build_left_right`: freq 30 Hz). Its
+meta file (read by `datasets/dataset.py`) names the dataset, the image keys, the instruction
+key and the episode files; `train.py` takes `joint_norm_stats` from it, or computes them with
+`ensure_norm_stats` and caches them in `<meta stem>_norm_stats.json` next to the meta. Both
+are written here, with the statistics computed the way `ensure_norm_stats` does (radians and
+metres, `np.percentile` 1 and 99 over every frame of every episode), so training starts from
+exactly these numbers. Also written, beyond what the handler reads: `/timestamps` (seconds
+of each row since the first) and provenance attributes.
+
+Resampling to 30 Hz: rows are the ticks t_k = t0 + k / 30 s from the latest first message to
+the earliest last message of the three streams (follower state, both cameras). The joint
+state at t_k is linearly interpolated between the two recorded follower states around it (they
+arrive at ~200 Hz; the follower's measured state, /robot/state, is what the robot did); each
+image is the recorded frame whose capture stamp is nearest to t_k (images are never blended).
+
+Refused, with a message and nothing written: a truncated recording (a demonstration cut off
+mid-motion teaches the end of a motion that never happened; `gta-app recover` makes a readable
+copy to export deliberately), a recording missing a needed topic or its task, images that are
+not 640x480, and output files that already exist.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import h5py
+import numpy as np
+
+from gta_app.recording import topics
+from gta_app.recording.reader import Recording, RecordingError, open_recording
+
+FORMATS = ("gta-hdf5",)
+DATASET_NAME = "piper_joint"
+JOINT_STATES = "joint_states"
+CAMERA_KEYS = {"primary": "observation/agentview_rgb", "wrist": "observation/eye_in_hand_rgb"}
+INSTRUCTION_ATTR = "instruction"
+TIMESTAMPS = "timestamps"
+RATE_HZ = 30.0
+IMAGE_SHAPE = (480, 640, 3)
+META_FILE = f"{DATASET_NAME}_meta.json"
+STATS_FILE = f"{DATASET_NAME}_meta_norm_stats.json"  # ensure_norm_stats' cache name for META_FILE
+DEG_PER_RAD = 180.0 / math.pi
+RAD_PER_DEG = math.pi / 180.0  # what the handler multiplies by
+REQUIRED_TOPICS = (topics.ROBOT_STATE, *(topics.image_topic(camera) for camera in CAMERA_KEYS))
+TRAINING_HORIZON = 100  # the handler samples frames 0 .. T - 101: each needs 100 future frames
+_TICK_NS = 1e9 / RATE_HZ
+
+
+class ExportError(ValueError):
+    """A recording cannot be exported as asked; the message names the file and the reason."""
+
+
+@dataclass(frozen=True)
+class ExportedEpisode:
+    source: Path
+    output: Path
+    frames: int
+    instruction: str
+
+    @property
+    def warning(self) -> str | None:
+        """Why training would draw nothing from this episode, if it would not."""
+        if self.frames > TRAINING_HORIZON:
+            return None
+        return (f"{self.output.name} has {self.frames} frames ({self.frames / RATE_HZ:.1f} s): the {DATASET_NAME} "
+                f"handler samples only frames with {TRAINING_HORIZON} after them, so it yields no training samples")
+
+
+@dataclass(frozen=True)
+class ExportReport:
+    episodes: tuple[ExportedEpisode, ...]
+    meta: Path
+    stats: Path
+    joint_norm_stats: dict
+
+
+def output_path(recording: Path, output_dir: Path) -> Path:
+    return output_dir / f"{recording.stem}.hdf5"
+
+
+def tick_stamps(first_ns: int, last_ns: int) -> np.ndarray:
+    """The 30 Hz sample times (int ns) from `first_ns` up to and including `last_ns`."""
+    count = int(math.floor((last_ns - first_ns) / _TICK_NS + 1e-9)) + 1
+    return first_ns + np.round(np.arange(count) * _TICK_NS).astype(np.int64)
+
+
+def nearest(stamps: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """For each time in `at`, the index of the nearest of the sorted `stamps` (earlier on a tie)."""
+    right = np.clip(np.searchsorted(stamps, at), 1, len(stamps) - 1)
+    left = right - 1
+    return np.where(at - stamps[left] <= stamps[right] - at, left, right)
+
+
+def joint_norm_stats(joint_states: Sequence[np.ndarray]) -> dict:
+    """`joint_norm_stats` as training computes it from exported `/joint_states`: joints back
+    to radians, gripper in metres, per-dimension 1st and 99th percentiles over every frame."""
+    data = np.concatenate([np.asarray(js, dtype=np.float64) for js in joint_states], axis=0)
+    physical = data.copy()
+    physical[:, :6] = data[:, :6] * RAD_PER_DEG
+    return {
+        "q01": np.percentile(physical, 1, axis=0).tolist(),
+        "q99": np.percentile(physical, 99, axis=0).tolist(),
+        "joint_indices": list(range(7)),
+        "num_frames": int(len(physical)),
+        "num_episodes": len(joint_states),
+    }
+
+
+def _decode_jpeg(data: bytes, where: str) -> np.ndarray:
+    bgr = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ExportError(f"{where}: an image could not be decoded")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def check_recording(path: Path) -> None:
+    """Everything that would make `path` unexportable, raised before anything is written."""
+    try:
+        recording = open_recording(path)
+    except (OSError, RecordingError) as exc:
+        raise ExportError(f"{path}: {exc}") from None
+    with recording:
+        cut = recording.truncation
+        if cut is not None:
+            raise ExportError(
+                f"{path} is truncated at byte {cut.offset} of {cut.file_size} ({cut.reason}); a demonstration cut "
+                f"short is not exported: run `gta-app recover {path} -o FIXED.mcap` and export FIXED.mcap to keep "
+                "what was recorded before the cut"
+            )
+        if not recording.metadata.get("task", "").strip():
+            raise ExportError(f"{path}: the episode metadata has no task, so there is no instruction to export")
+        spans = _spans(recording)
+        missing = [topic for topic in REQUIRED_TOPICS if topic not in spans]
+        if missing:
+            raise ExportError(f"{path} cannot be exported: no messages on {', '.join(missing)} "
+                              f"(the {DATASET_NAME} layout needs {', '.join(REQUIRED_TOPICS)})")
+        first = max(span[0] for span in spans.values())
+        last = min(span[1] for span in spans.values())
+        if last - first < _TICK_NS:
+            raise ExportError(f"{path}: the state and both cameras overlap for {(last - first) / 1e9:.3f} s, "
+                              f"less than one {RATE_HZ:g} Hz step")
+        for camera in CAMERA_KEYS:
+            topic = topics.image_topic(camera)
+            message = next(recording.messages(topic))
+            shape = _decode_jpeg(message.data.data, f"{path} {topic}").shape
+            if shape != IMAGE_SHAPE:
+                raise ExportError(f"{path}: {topic} images are {shape[1]}x{shape[0]}; the {DATASET_NAME} layout "
+                                  f"needs {IMAGE_SHAPE[1]}x{IMAGE_SHAPE[0]} (record at that size, it is not resized here)")
+
+
+def _spans(recording: Recording) -> dict[str, tuple[int, int]]:
+    """(first, last) log time of each required topic that has messages."""
+    spans: dict[str, tuple[int, int]] = {}
+    for message in recording.messages(REQUIRED_TOPICS, decode=False):
+        first, _ = spans.get(message.topic, (message.log_time_ns, 0))
+        spans[message.topic] = (first, message.log_time_ns)
+    return spans
+
+
+def _write_episode(source: Path, output: Path) -> tuple[ExportedEpisode, np.ndarray]:
+    with open_recording(source) as recording:
+        instruction = recording.metadata["task"].strip()
+        state_ns, values = [], []
+        images: dict[str, tuple[list[int], list[bytes]]] = {camera: ([], []) for camera in CAMERA_KEYS}
+        image_topics = {topics.image_topic(camera): camera for camera in CAMERA_KEYS}
+        for message in recording.messages(REQUIRED_TOPICS):
+            if message.topic == topics.ROBOT_STATE:
+                state = topics.arm_state_from_message(message.data)
+                state_ns.append(message.log_time_ns)
+                values.append([*state.q, state.gripper_m])
+            else:
+                stamps, jpegs = images[image_topics[message.topic]]
+                stamps.append(message.log_time_ns)
+                jpegs.append(message.data.data)
+    stamps_of = {camera: np.asarray(s, dtype=np.int64) for camera, (s, _) in images.items()}
+    state_stamps = np.asarray(state_ns, dtype=np.int64)
+    first = max(int(state_stamps[0]), *(int(s[0]) for s in stamps_of.values()))
+    last = min(int(state_stamps[-1]), *(int(s[-1]) for s in stamps_of.values()))
+    ticks = tick_stamps(first, last)
+    order = np.argsort(state_stamps, kind="stable")
+    state_stamps, state_values = state_stamps[order], np.asarray(values, dtype=np.float64)[order]
+    at = (ticks - ticks[0]).astype(np.float64)
+    rel = (state_stamps - ticks[0]).astype(np.float64)
+    joint_states = np.column_stack([np.interp(at, rel, state_values[:, i]) for i in range(7)])
+    joint_states[:, :6] *= DEG_PER_RAD
+
+    partial = output.with_name(output.name + ".partial")
+    try:
+        with h5py.File(partial, "w") as f:
+            f.create_dataset(JOINT_STATES, data=joint_states, dtype=np.float64)
+            f.create_dataset(TIMESTAMPS, data=at / 1e9, dtype=np.float64)
+            for camera, key in CAMERA_KEYS.items():
+                dataset = f.create_dataset(key, shape=(len(ticks), *IMAGE_SHAPE), dtype=np.uint8,
+                                           chunks=(1, *IMAGE_SHAPE), compression="gzip", compression_opts=1)
+                jpegs = images[camera][1]
+                decoded_index, decoded = -1, None
+                for row, index in enumerate(nearest(stamps_of[camera], ticks)):
+                    if index != decoded_index:  # a frame nearest to several ticks is decoded once
+                        decoded_index, decoded = index, _decode_jpeg(jpegs[index], f"{source} {camera}")
+                    dataset[row] = decoded
+            f.attrs[INSTRUCTION_ATTR] = instruction
+            f.attrs["source_recording"] = str(source)
+            f.attrs["rate_hz"] = RATE_HZ
+            f.attrs["start_ns"] = int(ticks[0])
+            f.attrs["joint_units"] = "deg"
+            f.attrs["gripper_units"] = "m"
+            f.attrs["joint_states_source"] = topics.ROBOT_STATE
+        os.replace(partial, output)
+    finally:
+        partial.unlink(missing_ok=True)
+    return ExportedEpisode(source, output, len(ticks), instruction), joint_states
+
+
+def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path) -> ExportReport:
+    """Export every recording (one HDF5 each) plus the meta and statistics files into
+    `output_dir`. Every recording is checked first; on any failure nothing is left behind."""
+    if not recordings:
+        raise ExportError("no recordings given")
+    sources = [Path(r) for r in recordings]
+    names = [output_path(s, output_dir).name for s in sources]
+    clashes = sorted({n for n in names if names.count(n) > 1})
+    if clashes:
+        raise ExportError(f"two recordings would both be exported as {', '.join(clashes)}; export them separately")
+    meta_path, stats_path = output_dir / META_FILE, output_dir / STATS_FILE
+    existing = [p for p in (*(output_path(s, output_dir) for s in sources), meta_path, stats_path) if p.exists()]
+    if existing:
+        raise ExportError(f"{', '.join(map(str, existing))} already exist(s); exports never overwrite: choose another -o")
+    for source in sources:
+        check_recording(source)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    try:
+        episodes, arrays = [], []
+        for source in sources:
+            episode, joint_states = _write_episode(source, output_path(source, output_dir))
+            written.append(episode.output)
+            episodes.append(episode)
+            arrays.append(joint_states)
+        stats = joint_norm_stats(arrays)
+        meta = {
+            "dataset_name": DATASET_NAME,
+            "observation_key": list(CAMERA_KEYS.values()),
+            "language_instruction_key": INSTRUCTION_ATTR,
+            "datalist": [str(e.output.resolve()) for e in episodes],
+            "joint_norm_stats": stats,
+        }
+        for path, value in ((stats_path, stats), (meta_path, meta)):
+            path.write_text(json.dumps(value, indent=2) + "\n")
+            written.append(path)
+    except BaseException:
+        for path in written:
+            path.unlink(missing_ok=True)
+        raise
+    return ExportReport(tuple(episodes), meta_path, stats_path, stats)

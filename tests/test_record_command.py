@@ -1,0 +1,167 @@
+"""`gta-app record --sim` end to end: the scripted expert leads, the app listens, the operator
+discards, redoes and keeps over a pipe, and the kept demonstration exports for training."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+import uuid
+from pathlib import Path
+
+import can
+import cv2
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import drivers.sim_cell
+from drivers.piper.sim import SimPiper
+from drivers.sim_expert import SimExpert
+from gta_app.cli import app
+from gta_app.demonstrations import target_object
+from gta_app.recording import topics
+from gta_app.recording.reader import open_recording
+
+DURATION_S = "4.2"  # the expert's pick lifts the cup about 3.6 s in
+
+
+def spy(monkeypatch: pytest.MonkeyPatch, cls: type) -> list:
+    """Instances of `cls` created during the test."""
+    made: list = []
+    original = cls.__init__
+
+    def init(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        original(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(cls, "__init__", init)
+    return made
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory: pytest.TempPathFactory):
+    """One recorded session: discard, change the next task, redo (same task), keep."""
+    monkeypatch = pytest.MonkeyPatch()
+    out = tmp_path_factory.mktemp("demos")
+    channel = f"record-{uuid.uuid4().hex}"
+    monkeypatch.setattr(drivers.sim_cell, "unique_channel", lambda: channel)
+    experts, firmwares = spy(monkeypatch, SimExpert), spy(monkeypatch, SimPiper)
+    witness = can.Bus(interface="virtual", channel=channel)
+    heard: list[can.Message] = []
+    notifier = can.Notifier(witness, [heard.append], timeout=0.05)
+    try:
+        result = CliRunner().invoke(
+            app, ["record", "--sim", "--task", "pick up the red cup", "--duration", DURATION_S, "--output-dir", str(out)],
+            input="discard\nfly away\ntask pick up the purple hat\ntask pick up the blue cup\nredo\nkeep\n",
+        )
+        time.sleep(0.2)
+    finally:
+        notifier.stop()
+        witness.shutdown()
+        monkeypatch.undo()
+    return result, out, experts, firmwares, heard
+
+
+def test_discard_and_redo_leave_no_trace_and_keep_keeps_one_file(session) -> None:
+    result, out, *_ = session
+    assert result.exit_code == 0, result.output
+    files = sorted(out.iterdir())
+    assert len(files) == 1 and files[0].suffix == ".mcap", files
+    assert result.output.count("removed ") == 2
+    assert f"kept {files[0]}" in result.output
+    assert "unknown command 'fly away'" in result.output
+    assert "task unchanged: task 'pick up the purple hat' names no object" in result.output
+    assert "next episodes: 'pick up the blue cup'" in result.output
+    assert result.output.count("recording 4.2 s") == 3
+
+
+def test_the_app_never_transmits_in_record_mode(session) -> None:
+    _, _, experts, firmwares, heard = session
+    (expert,), (firmware,) = experts, firmwares
+    # Every frame on the bus came from the leader's stand-in or the follower firmware.
+    assert expert.frames_sent > 1000 and firmware.frames_sent > 10_000
+    assert len(heard) == expert.frames_sent + firmware.frames_sent
+    assert firmware.frames_received == expert.frames_sent
+
+
+def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> None:
+    _, out, *_ = session
+    (path,) = out.iterdir()
+    with open_recording(path) as recording:
+        assert not recording.truncated
+        meta = recording.metadata
+        assert meta["kind"] == "demonstration"
+        assert meta["task"] == "pick up the red cup"  # redo re-records the same task
+        assert meta["source"] == "sim" and meta["episode"] == "3"
+        counts: dict[str, int] = {}
+        for message in recording.messages(decode=False):
+            counts[message.topic] = counts.get(message.topic, 0) + 1
+        span_s = (recording.end_ns - recording.start_ns) / 1e9
+        events = [m.data for m in recording.messages(topics.EVENTS)]
+        commands = list(recording.commands())
+        states = list(recording.states())
+    assert 3.9 < span_s < 4.6
+    for camera in ("primary", "wrist"):
+        assert counts[topics.image_topic(camera)] > 20 * span_s
+        assert counts[topics.calibration_topic(camera)] == 1
+    assert counts[topics.ROBOT_STATE] > 100 * span_s and counts[topics.TF] >= counts[topics.ROBOT_STATE]
+    assert counts[topics.ROBOT_COMMAND] > 150 * span_s
+    assert counts[topics.CAN_RX] > 3000 * span_s  # leader commands and follower feedback, raw
+    assert topics.CAN_TX not in counts
+    kinds = [e["kind"] for e in events]
+    assert kinds[0] == "episode_start" and kinds[-1] == "episode_end"
+    assert "grasp" in kinds and "success" in kinds
+    assert any("red cup" in e["message"] for e in events if e["kind"] == "success")
+    # The follower followed the leader: its final state is the leader's final command.
+    np.testing.assert_allclose(states[-1].q, commands[-1].q, atol=0.02)
+
+
+def test_the_kept_demonstration_exports_in_degrees_at_30_hz_with_matching_statistics(session, tmp_path: Path) -> None:
+    _, out, *_ = session
+    (path,) = out.iterdir()
+    dataset = tmp_path / "dataset"
+    result = CliRunner().invoke(app, ["export", str(path), "--format", "gta-hdf5", "-o", str(dataset)])
+    assert result.exit_code == 0, result.output
+    with open_recording(path) as recording:
+        stamps = np.array([m.log_time_ns for m in recording.messages(topics.ROBOT_STATE, decode=False)])
+        recorded = np.array([[*s.q, s.gripper_m] for s in recording.states()])
+        primary = [(m.log_time_ns, m.data.data) for m in recording.messages(topics.image_topic("primary"))]
+    with h5py.File(dataset / f"{path.stem}.hdf5", "r") as f:
+        js = f["joint_states"][()]
+        t_s = f["timestamps"][()]
+        start_ns = int(f.attrs["start_ns"])
+        assert f.attrs["instruction"] == "pick up the red cup"
+        T = len(js)
+        assert f["observation/agentview_rgb"].shape == (T, 480, 640, 3) == f["observation/eye_in_hand_rgb"].shape
+        assert f["observation/agentview_rgb"].dtype == np.uint8
+        middle = f["observation/agentview_rgb"][T // 2]
+    assert js.shape == (T, 7) and 3.5 * 30 < T < 4.6 * 30
+    np.testing.assert_allclose(np.diff(t_s), 1 / 30, atol=1e-9)
+    # Degrees in the file, radians in the recording; metres for the gripper in both.
+    ticks = start_ns + np.round(t_s * 1e9).astype(np.int64)
+    rad = np.column_stack([np.interp(ticks - stamps[0], stamps - stamps[0], recorded[:, i]) for i in range(7)])
+    np.testing.assert_allclose(js[:, :6], rad[:, :6] * 180.0 / math.pi, atol=1e-9)
+    np.testing.assert_allclose(js[:, 6], rad[:, 6], atol=1e-12)
+    assert js[:, 6].max() > 0.06 and js[-1, 6] < 0.06  # opened, then closed on the cup
+    best = int(np.argmin(np.abs(np.array([s for s, _ in primary]) - ticks[T // 2])))
+    expected = cv2.imdecode(np.frombuffer(primary[best][1], np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+    np.testing.assert_array_equal(middle, expected)
+    stats = json.loads((dataset / "piper_joint_meta_norm_stats.json").read_text())
+    physical = np.column_stack([js[:, :6] * math.pi / 180.0, js[:, 6]])
+    np.testing.assert_allclose(stats["q01"], np.percentile(physical, 1, axis=0), atol=1e-12)
+    np.testing.assert_allclose(stats["q99"], np.percentile(physical, 99, axis=0), atol=1e-12)
+    assert stats["num_frames"] == T and stats["num_episodes"] == 1
+    assert json.loads((dataset / "piper_joint_meta.json").read_text())["joint_norm_stats"] == stats
+
+
+def test_a_task_must_name_a_scene_object_in_the_simulated_cell(tmp_path: Path) -> None:
+    assert target_object("Pick up the second red cup, please", ["red cup", "second red cup"]) == "second red cup"
+    assert target_object("grab the RED  cup", ["red cup", "second red cup"]) == "red cup"
+    with pytest.raises(ValueError, match="names no object"):
+        target_object("pick up the red cupboard", ["red cup"])
+    result = CliRunner().invoke(app, ["record", "--sim", "--task", "juggle", "--output-dir", str(tmp_path / "o")])
+    assert result.exit_code == 2
+    assert "task 'juggle' names no object of the simulated scene; objects: red cup, blue cup" in result.output
+    assert not (tmp_path / "o").exists()
