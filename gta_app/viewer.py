@@ -18,6 +18,7 @@ import dataclasses
 import logging
 import math
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -102,6 +103,7 @@ SERIES_COLORS = {"measured": (80, 160, 255), "commanded": (255, 140, 0), "planne
 WARN_KINDS = frozenset({"watchdog", "fault", "drop"})
 POLL_S = 0.01  # how often the viewer thread looks for new items: a view 10 ms late is not noticed
 JOINT_BATCH_S = 0.1
+STARTUP_GRACE_S = 1.0  # a rerun process still up this long after listening has started for good
 
 
 class ViewerError(RuntimeError):
@@ -336,9 +338,18 @@ class Viewer:
                     "viewer 'spawn' needs a display (DISPLAY / WAYLAND_DISPLAY is not set); "
                     "use --viewer web or --viewer PATH.rrd instead"
                 )
-            self._recording.spawn(port=grpc_port, default_blueprint=blueprint, hide_welcome_screen=True)
+            if not _port_in_use(grpc_port):  # a viewer already open there is reused, as rr.spawn does
+                _start_rerun(["--port", str(grpc_port), "--hide-welcome-screen"], (grpc_port,), "viewer", detach=True)
+            self._recording.connect_grpc(f"rerun+http://127.0.0.1:{grpc_port}/proxy", default_blueprint=blueprint)
         else:
-            self._server = _start_web_server(grpc_port, web_port)
+            for port in (grpc_port, web_port):
+                if _port_in_use(port):
+                    raise ViewerError(f"viewer 'web': port {port} on 127.0.0.1 is in use; pick other ports")
+            self._server = _start_rerun(
+                ["--serve-web", "--port", str(grpc_port), "--web-viewer-port", str(web_port)],
+                (grpc_port, web_port),
+                "web server",
+            )
             grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
             self._recording.connect_grpc(grpc_url, default_blueprint=blueprint)
             self.url = f"http://127.0.0.1:{web_port}/?url={quote(grpc_url, safe='')}"
@@ -689,7 +700,7 @@ def cot_markdown(state: ReasoningState) -> str:
 
 
 def _rerun_executable() -> str:
-    """The rerun CLI shipped with rerun-sdk (the one the SDK itself spawns), else the one on PATH."""
+    """The rerun CLI shipped with rerun-sdk (found even when the venv is not on PATH)."""
     import rerun_cli
 
     bundled = Path(rerun_cli.__file__).parent / "rerun"
@@ -697,37 +708,46 @@ def _rerun_executable() -> str:
         return str(bundled)
     found = shutil.which("rerun")
     if found is None:
-        raise ViewerError("viewer 'web' needs the rerun CLI (from rerun-sdk), which is not installed")
+        raise ViewerError("the rerun viewer executable (from rerun-sdk) is not installed")
     return found
 
 
-def _start_web_server(grpc_port: int, web_port: int, startup_s: float = 15.0) -> subprocess.Popen[bytes]:
-    """A rerun gRPC server plus web viewer, both bound to 127.0.0.1 (the SDK's own web viewer binds all interfaces)."""
-    for port in (grpc_port, web_port):
-        if _port_in_use(port):
-            raise ViewerError(f"viewer 'web': port {port} on 127.0.0.1 is in use; pick other ports")
-    command = [
-        _rerun_executable(),
-        "--serve-web",
-        "--bind", "127.0.0.1",
-        "--port", str(grpc_port),
-        "--web-viewer-port", str(web_port),
-    ]  # fmt: skip
-    # The server's log goes to a file: an unread pipe would fill up and stall the server.
+def _start_rerun(
+    args: list[str], ports: tuple[int, ...], what: str, *, detach: bool = False, startup_s: float = 15.0
+) -> subprocess.Popen[bytes]:
+    """Start the rerun CLI bound to 127.0.0.1 only (the SDK's own spawn and web viewer bind
+    every interface) and wait until it listens on `ports` and stays up.
+
+    A detached viewer window outlives the app, so an episode can be looked at afterwards.
+    """
+    # Its log goes to a file: an unread pipe would fill up and stall it.
     errors = tempfile.TemporaryFile()
-    server = subprocess.Popen(command, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errors, env=_quiet_env())
+    process = subprocess.Popen(
+        [_rerun_executable(), "--bind", "127.0.0.1", *args],
+        stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errors, env=_quiet_env(),
+        start_new_session=detach,
+    )  # fmt: skip
+
+    def exited() -> ViewerError:
+        errors.seek(0)
+        lines = re.sub(r"\x1b\[[0-9;]*m", "", errors.read().decode(errors="replace")).strip().splitlines()
+        return ViewerError(f"rerun {what} exited with code {process.returncode}: {lines[-1] if lines else 'no output'}")
+
     deadline = time.monotonic() + startup_s
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            errors.seek(0)
-            tail = errors.read().decode(errors="replace").strip()[-500:]
-            raise ViewerError(f"rerun web server exited with code {server.returncode}: {tail}")
-        if _port_in_use(grpc_port) and _port_in_use(web_port):
-            return server
+    while not all(_port_in_use(port) for port in ports):
+        if process.poll() is not None:
+            raise exited()
+        if time.monotonic() > deadline:
+            process.kill()
+            process.wait()
+            raise ViewerError(f"rerun {what} did not listen on port(s) {ports} within {startup_s:.0f} s")
         time.sleep(0.05)
-    server.kill()
-    server.wait()
-    raise ViewerError(f"rerun web server did not listen on ports {grpc_port}/{web_port} within {startup_s:.0f} s")
+    try:
+        # The native viewer listens before it opens its window; a display it cannot use ends it here.
+        process.wait(STARTUP_GRACE_S)
+    except subprocess.TimeoutExpired:
+        return process
+    raise exited()
 
 
 def _port_in_use(port: int) -> bool:

@@ -353,6 +353,14 @@ def test_spawn_without_a_display_says_what_to_use(monkeypatch):
         Viewer("spawn")
 
 
+def test_spawn_with_an_unusable_display_says_so(monkeypatch):
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setenv("DISPLAY", ":97")  # no X server there
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(ViewerError, match=r"rerun viewer exited with code 1: Error: .*Failed to open connection to X server$"):
+        Viewer("spawn", grpc_port=free_port())
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
