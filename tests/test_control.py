@@ -297,7 +297,9 @@ def test_thread_runs_at_rate_survives_a_failing_send_and_stop_leaves_the_arm_hol
     deadlines = stats.ticks + stats.missed_deadlines + stats.errors  # late ticks skip deadlines, never burst
     assert abs(deadlines - 200 * elapsed) <= 0.1 * 200 * elapsed + 3
     assert events[0].message == "control tick failed: OSError: Transmit buffer full"
-    assert stats.period_error_us["p50"] <= stats.period_error_us["p99"] <= max(stats.period_error_us["max"], 10)
+    errors_us = stats.period_error_us
+    assert list(errors_us) == ["p50", "p90", "p99", "max"]
+    assert errors_us["p50"] <= errors_us["p90"] <= errors_us["p99"] <= errors_us["max"]
     time.sleep(0.05)
     assert len(arm.commands) == n  # thread ended
     loop.start()

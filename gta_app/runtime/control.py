@@ -375,6 +375,7 @@ class ControlLoop:
 
     def stats(self) -> ControlStats:
         histogram = tuple(self._histogram)
+        worst_us = self._max_late_ns / 1000.0  # bins give upper edges; never report above the true worst
         chunk = self._chunk
         info = None
         if chunk is not None:
@@ -390,10 +391,8 @@ class ControlLoop:
             ticks=self.ticks,
             missed_deadlines=self._missed,
             period_error_us={
-                "p50": histogram_percentile(histogram, 0.50),
-                "p90": histogram_percentile(histogram, 0.90),
-                "p99": histogram_percentile(histogram, 0.99),
-                "max": self._max_late_ns / 1000.0,
+                **{f"p{round(q * 100)}": min(histogram_percentile(histogram, q), worst_us) for q in (0.5, 0.9, 0.99)},
+                "max": worst_us,
             },
             holding=self._holding,
             hold_reasons=reasons,
