@@ -234,6 +234,7 @@ def record(
     from drivers.piper.leader import LeaderSilentError
     from gta_app.config import ConfigError
     from gta_app.demonstrations import (
+        DemonstrationError,
         EpisodeSink,
         RecordOptions,
         hardware_demonstration_cell,
@@ -266,7 +267,7 @@ def record(
     try:
         run_session(cell, sink, task=task, episodes=episodes, options=options,
                     lines=iter(sys.stdin.readline, ""), say=typer.echo)
-    except OSError as exc:
+    except (DemonstrationError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     finally:

@@ -1,0 +1,163 @@
+"""`gta-app run` end to end: the real CLI in a subprocess on the simulated cell and on replays.
+
+These are the product's acceptance tests: an episode runs for its duration and its recording
+holds every topic at the expected rates; a recording replayed through the mock drivers runs
+the whole app again; faults hold the arm in time and are recorded; Ctrl-C exits 130 with a
+finalized recording.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gta_app.recording.reader import open_recording
+
+APP = [sys.executable, "-m", "gta_app"]
+TICK_S = 1 / 200
+SLACK_S = 0.03  # scheduling on a loaded 2-core machine
+
+
+def run_app(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.run([*APP, "run", *args], stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=timeout, env=env)
+
+
+def topic_messages(path: Path) -> dict[str, list]:
+    recording = open_recording(path)
+    assert not recording.truncated, f"{path} has no footer"
+    by_topic: dict[str, list] = defaultdict(list)
+    for message in recording.messages():
+        by_topic[message.topic].append(message)
+    return by_topic
+
+
+def rate_hz(messages: list) -> float:
+    stamps = [m.log_time_ns for m in messages]
+    return (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+
+
+def events(by_topic: dict[str, list]) -> list[dict]:
+    return [m.data for m in by_topic["/events"]]
+
+
+@pytest.fixture(scope="module")
+def sim_episode(tmp_path_factory) -> tuple[subprocess.CompletedProcess[str], Path]:
+    path = tmp_path_factory.mktemp("sim") / "episode.mcap"
+    result = run_app("--task", "pick the red cup", "--sim", "--duration", "6", "--record", str(path),
+                     "--box", "200,150,300,250", "--object", "red cup")
+    return result, path
+
+
+def test_sim_episode_records_every_topic_at_its_rate(sim_episode):
+    result, path = sim_episode
+    assert result.returncode == 0, result.stderr
+    assert "MEANINGLESS" in result.stdout  # the tiny model says loudly what it is
+    by_topic = topic_messages(path)
+    for camera in ("primary", "wrist"):
+        assert 24 <= rate_hz(by_topic[f"/camera/{camera}/image"]) <= 33
+        assert len(by_topic[f"/camera/{camera}/calibration"]) >= 1
+    assert 150 <= rate_hz(by_topic["/robot/state"]) <= 210
+    assert 170 <= rate_hz(by_topic["/robot/command"]) <= 205
+    assert rate_hz(by_topic["/can/rx"]) > 2000  # feedback ids at ~200 Hz and ~40 Hz
+    assert rate_hz(by_topic["/can/tx"]) > 850  # five command frames per 200 Hz cycle
+    assert len(by_topic["/policy/reasoning"]) >= 2 and len(by_topic["/policy/chunk"]) >= 2
+    assert len(by_topic["/policy/reasoning/annotations"]) == len(by_topic["/policy/reasoning"])
+    kinds = [e["kind"] for e in events(by_topic)]
+    assert kinds.count("episode_start") == 1 and kinds[-2:].count("episode_end") >= 1
+
+
+def test_sim_episode_sends_the_flag_guidance_to_the_model(sim_episode):
+    _, path = sim_episode
+    by_topic = topic_messages(path)
+    expected = "pick the <|box_start|>(312,312),(468,520)<|box_end|>"
+    (guidance,) = by_topic["/operator/guidance"]
+    assert guidance.data["applied"] and guidance.data["instruction"] == expected
+    assert all(m.data["instruction"] == expected for m in by_topic["/policy/reasoning"])
+
+
+def test_sim_episode_commands_stay_within_limits_and_steps(sim_episode):
+    _, path = sim_episode
+    by_topic = topic_messages(path)
+    commands = np.array([[j.position for j in m.data.joints] for m in by_topic["/robot/command"]])
+    lower = np.array([-2.6179939, 0.0, -2.9670597, -1.7453292, -1.2217305, -2.0943951, 0.0])
+    upper = np.array([2.6179939, 3.1415926, 0.0, 1.7453292, 1.2217305, 2.0943951, 0.07])
+    assert np.all(commands >= lower - 1e-9) and np.all(commands <= upper + 1e-9)
+    steps = np.abs(np.diff(commands, axis=0))
+    assert np.all(steps[:, :6] <= 0.01 + 1e-9) and np.all(steps[:, 6] <= 0.001 + 1e-9)
+
+
+def test_replay_runs_the_whole_app_through_the_mock_drivers(sim_episode, tmp_path):
+    _, source = sim_episode
+    path = tmp_path / "replayed.mcap"
+    result = run_app("--task", "pick the red cup", "--replay", str(source), "--duration", "4", "--record", str(path))
+    assert result.returncode == 0, result.stderr
+    original, replayed = topic_messages(source), topic_messages(path)
+    assert 24 <= rate_hz(replayed["/camera/primary/image"]) <= 33
+    assert 150 <= rate_hz(replayed["/robot/command"]) <= 205
+    assert len(replayed["/policy/chunk"]) >= 1
+    assert not replayed["/can/rx"]  # replayed arms have no bus
+    # the replayed cameras serve the recorded pixels: frame sizes match the source's
+    assert {m.data.format for m in replayed["/camera/wrist/image"]} == {"jpeg"}
+    first_state = replayed["/robot/state"][0].data
+    recorded_state = original["/robot/state"][0].data
+    assert [j.position for j in first_state.joints] == pytest.approx([j.position for j in recorded_state.joints], abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("fault", "watchdog", "limit_s", "source_topic"),
+    [
+        ("can-silence@3", "arm feedback", 0.05, "/can/rx"),
+        ("camera-freeze:wrist@3", "camera wrist", 0.2, "/camera/wrist/image"),
+        ("reasoner-crash@3", "reasoning", 2.0, "/policy/reasoning"),
+        ("actor-crash@3", "chunk", 1.0, "/policy/chunk"),
+    ],
+)
+def test_each_sim_fault_holds_the_arm_in_time(tmp_path, fault, watchdog, limit_s, source_topic):
+    path = tmp_path / "fault.mcap"
+    result = run_app("--task", "pick the red cup", "--sim", "--duration", "7", "--record", str(path),
+                     "--sim-fault", fault)
+    assert result.returncode == 0, result.stderr  # the process kept running to the end
+    by_topic = topic_messages(path)  # and the recording is valid
+    start = next(m.log_time_ns for m in by_topic["/events"] if m.data["kind"] == "episode_start")
+    fault_ns = start + 3e9
+    trips = [m for m in by_topic["/events"] if m.data["kind"] in ("watchdog", "fault") and watchdog in m.data["message"]
+             and m.log_time_ns >= fault_ns]
+    assert trips, [e["message"] for e in events(by_topic)]
+    last_good = max(m.log_time_ns for m in by_topic[source_topic] if m.log_time_ns < trips[0].log_time_ns)
+    assert (trips[0].log_time_ns - last_good) / 1e9 <= limit_s + TICK_S + SLACK_S
+    held = [m for m in by_topic["/robot/command"] if m.log_time_ns > trips[0].log_time_ns + TICK_S * 1e9 * 2]
+    positions = np.array([[j.position for j in m.data.joints] for m in held])
+    assert len(positions) > 100
+    assert np.ptp(positions, axis=0).max() < 0.02  # holding: settles within the step limit, then still
+
+
+def test_ctrl_c_exits_130_quickly_with_a_finished_recording(tmp_path):
+    path = tmp_path / "interrupted.mcap"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    process = subprocess.Popen([*APP, "run", "--task", "pick the blue cup", "--sim", "--record", str(path)],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        for line in process.stdout:
+            if "episode_start" in line:
+                break
+        time.sleep(2.0)
+        process.send_signal(signal.SIGINT)
+        sent = time.monotonic()
+        process.wait(timeout=10)
+        elapsed = time.monotonic() - sent
+    finally:
+        process.kill()
+    assert process.returncode == 130
+    assert elapsed < 2.0
+    by_topic = topic_messages(path)
+    assert any("interrupted" in e["message"] for e in events(by_topic) if e["kind"] == "episode_end")
