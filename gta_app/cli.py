@@ -294,7 +294,8 @@ def export(
         if episode.warning:
             typer.echo(f"warning: {episode.warning}", err=True)
     frames = report.joint_norm_stats["num_frames"]
-    typer.echo(f"wrote {report.meta} and {report.stats}: joint_norm_stats over {frames} frames of {len(report.episodes)} episode(s)")
+    typer.echo(f"wrote {report.meta} and {report.stats}: joint_norm_stats over {frames} frames of {len(report.episodes)} episode(s); "
+               f"train with --train_metas_path {report.meta}")
 
 
 def entry() -> None:

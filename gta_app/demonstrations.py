@@ -282,7 +282,10 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
     try:
         sink.event(Event(wall_ns(), "episode_start", f"demonstration {index}: {task!r} on the {cell.kind} cell"))
         pump.start()
-        cell.begin_episode(task)
+        try:
+            cell.begin_episode(task)
+        except ValueError as exc:
+            raise DemonstrationError(f"cannot record {task!r}: {exc}") from None
         try:
             while (left := options.duration_s - (time.monotonic() - started)) > 0:
                 time.sleep(min(left, 0.1))
@@ -291,12 +294,22 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
         if cell.still_demonstrating():
             reason += "; the scripted demonstration was still running"
         sink.event(Event(wall_ns(), "episode_end", reason))
+    except DemonstrationError:
+        _close(pump, sink, recorder)
+        path.unlink(missing_ok=True)
+        raise
     finally:
-        pump.halt.set()
-        pump.join()
-        sink.recorder = None
-        recorder.close()
+        _close(pump, sink, recorder)
     return Episode(path, task, time.monotonic() - started, pump.states, pump.frames, list(sink.events))
+
+
+def _close(pump: _Pump, sink: EpisodeSink, recorder: Recorder) -> None:
+    """Stop feeding the recorder and finish its file; idempotent."""
+    pump.halt.set()
+    if pump.is_alive():
+        pump.join()
+    sink.recorder = None
+    recorder.close()
 
 
 def remove_episode(episode: Episode) -> None:

@@ -15,8 +15,10 @@ key and the episode files; `train.py` takes `joint_norm_stats` from it, or compu
 `ensure_norm_stats` and caches them in `<meta stem>_norm_stats.json` next to the meta. Both
 are written here, with the statistics computed the way `ensure_norm_stats` does (radians and
 metres, `np.percentile` 1 and 99 over every frame of every episode), so training starts from
-exactly these numbers. Also written, beyond what the handler reads: `/timestamps` (seconds
-of each row since the first) and provenance attributes.
+exactly these numbers. Pass the meta file itself as `--train_metas_path` (given a directory,
+`dataset.py` would read every JSON in it as a meta, the statistics file included). Also
+written, beyond what the handler reads: `/timestamps` (seconds of each row since the first)
+and provenance attributes.
 
 Resampling to 30 Hz: rows are the ticks t_k = t0 + k / 30 s from the latest first message to
 the earliest last message of the three streams (follower state, both cameras). The joint

@@ -165,3 +165,16 @@ def test_a_task_must_name_a_scene_object_in_the_simulated_cell(tmp_path: Path) -
     assert result.exit_code == 2
     assert "task 'juggle' names no object of the simulated scene; objects: red cup, blue cup" in result.output
     assert not (tmp_path / "o").exists()
+
+
+def test_an_object_out_of_reach_ends_the_session_with_no_file_left(tmp_path: Path) -> None:
+    setup = tmp_path / "far.toml"
+    sim_toml = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+    setup.write_text(sim_toml.read_text() + '\n[[scene.objects]]\nname = "far cup"\nshape = "cup"\n'
+                     'color_rgb = [10, 10, 10]\nposition_m = [1.5, 0.0]\nsize_m = [0.055, 0.08]\n')
+    out = tmp_path / "o"
+    result = CliRunner().invoke(app, ["record", "--sim", "-c", str(setup), "--task", "pick up the far cup",
+                                      "--duration", "1", "--output-dir", str(out)])
+    assert result.exit_code == 1
+    assert "cannot record 'pick up the far cup': 'far cup' at (1.500, 0.000) m: no joint solution" in result.output
+    assert list(out.iterdir()) == []
