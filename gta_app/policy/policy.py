@@ -21,7 +21,7 @@ from drivers.piper.kinematics import flange_pose
 from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint
-from gta_app.policy.cot import parse_cot
+from gta_app.policy.cot import CoT, parse_cot
 from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
@@ -101,7 +101,7 @@ class Policy:
         instruction = build_instruction(task, guidance, (width, height))
         prompt = build_prompt(instruction, self.image_tokens)
         thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget)
-        cot = parse_cot(thought.text) if self.reasoner.use_cot else parse_cot("")
+        cot = parse_cot(thought.text) if self.reasoner.use_cot else CoT()  # no CoT was trained
         if self.reasoner.use_cot and not thought.finished:
             cot = dataclasses.replace(cot, problems=cot.problems + (
                 f"stopped at cot_max_length ({self.reasoner.cot_max_length} tokens) without <|cot_end|>",))
@@ -159,9 +159,14 @@ class Policy:
         """The reasoning features on the actor's device, copied once per reasoning state."""
         key = (reasoning.version, reasoning.epoch)
         if self._features is None or self._features[:2] != key:
-            self._features = (*key, reasoning.features.to(self.actor_device, non_blocking=True))
+            features = reasoning.features.to(self.actor_device, non_blocking=True)
+            if features.is_cuda:
+                # Made on the reasoner's stream, read on this one: keep the allocator from reusing it early.
+                features.record_stream(torch.cuda.current_stream(self.actor_device))
+            self._features = (*key, features)
         return self._features[2]
 
     def _sync(self) -> None:
+        """Wait for this thread's stream only: the reasoner may share the GPU on another stream."""
         if self.actor_device.type == "cuda":
-            torch.cuda.synchronize(self.actor_device)
+            torch.cuda.current_stream(self.actor_device).synchronize()

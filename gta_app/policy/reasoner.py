@@ -229,7 +229,10 @@ class Reasoner:
 
 
 class _Clock:
-    """Wall-clock laps in milliseconds, synchronising the GPU so a lap is its real work."""
+    """Wall-clock laps in milliseconds; waits for this thread's CUDA stream so a lap is its real work.
+
+    Only the current stream is waited on, so a worker on another stream keeps running.
+    """
 
     def __init__(self, device: torch.device) -> None:
         self.cuda = device.type == "cuda"
@@ -239,7 +242,7 @@ class _Clock:
 
     def lap(self, name: str) -> None:
         if self.cuda:
-            torch.cuda.synchronize(self.device)
+            torch.cuda.current_stream(self.device).synchronize()
         now = time.perf_counter()
         self.timings[name] = (now - self.last) * 1000.0
         self.last = now
