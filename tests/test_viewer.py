@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import socket
 import subprocess
 import sys
@@ -359,6 +360,43 @@ def test_spawn_with_an_unusable_display_says_so(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(ViewerError, match=r"rerun viewer exited with code 1: Error: .*Failed to open connection to X server$"):
         Viewer("spawn", grpc_port=free_port())
+
+
+@pytest.fixture
+def virtual_display(monkeypatch):
+    """An Xvfb display for the native viewer, where Xvfb is installed."""
+    xvfb = shutil.which("Xvfb")
+    if xvfb is None:
+        pytest.skip("Xvfb is not installed")
+    number = 90 + free_port() % 900
+    server = subprocess.Popen([xvfb, f":{number}", "-screen", "0", "1280x800x24"], stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 10.0
+    while not Path(f"/tmp/.X11-unix/X{number}").exists():
+        assert server.poll() is None and time.monotonic() < deadline, "Xvfb did not start"
+        time.sleep(0.05)
+    monkeypatch.setattr(sys, "platform", "linux")
+    monkeypatch.setenv("DISPLAY", f":{number}")
+    yield
+    server.terminate()
+    server.wait(10)
+
+
+def test_spawn_opens_a_viewer_listening_on_localhost_only(virtual_display):
+    port = free_port()
+    viewer = Viewer("spawn", grpc_port=port)
+    window = next(p for p in psutil.process_iter(["name"]) if p.info["name"] == "rerun" and any(
+        c.laddr.port == port for c in p.net_connections() if c.status == psutil.CONN_LISTEN))
+    try:
+        listening = {(c.laddr.ip, c.laddr.port) for c in window.net_connections() if c.status == psutil.CONN_LISTEN}
+        assert listening == {("127.0.0.1", port)}
+        viewer.log_frame(frame("primary", 0))
+        assert viewer.flush(timeout=30.0), "the spawned viewer should take the data"
+        viewer.close()
+        assert window.is_running() and window.status() != psutil.STATUS_ZOMBIE, "the window outlives the app"
+    finally:
+        viewer.close()
+        window.kill()
+        window.wait(10)
 
 
 def free_port() -> int:
