@@ -244,6 +244,7 @@ class Episode:
     duration_s: float
     states: int
     frames: int
+    dropped: int
     events: list[Event] = field(default_factory=list)
 
     @property
@@ -300,7 +301,8 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
         raise
     finally:
         _close(pump, sink, recorder)
-    return Episode(path, task, time.monotonic() - started, pump.states, pump.frames, list(sink.events))
+    dropped = recorder.stats().total_dropped
+    return Episode(path, task, time.monotonic() - started, pump.states, pump.frames, dropped, list(sink.events))
 
 
 def _close(pump: _Pump, sink: EpisodeSink, recorder: Recorder) -> None:
@@ -340,7 +342,8 @@ def run_session(
         episode = record_episode(cell, sink, episode_task, attempt, options)
         outcome = "lifted the object" if episode.succeeded else "no success event" if cell.kind == "sim" else ""
         say(f"recorded {episode.path.name}: {episode.duration_s:.1f} s, {episode.states} states, {episode.frames} frames"
-            + (f", {outcome}" if outcome else ""))
+            + (f", {outcome}" if outcome else "")
+            + (f"; WARNING: the recorder dropped {episode.dropped} messages (see its /events)" if episode.dropped else ""))
         decision, next_task = _decide(cell, next_task, lines, say)
         if decision == "redo":
             remove_episode(episode)

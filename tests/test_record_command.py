@@ -95,6 +95,7 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
         assert meta["kind"] == "demonstration"
         assert meta["task"] == "pick up the red cup"  # redo re-records the same task
         assert meta["source"] == "sim" and meta["episode"] == "3"
+        assert json.loads(recording.summary_metadata["dropped"]) == {}
         counts: dict[str, int] = {}
         for message in recording.messages(decode=False):
             counts[message.topic] = counts.get(message.topic, 0) + 1
