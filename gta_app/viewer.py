@@ -454,7 +454,7 @@ class Viewer:
         self._at(stamp_ns)
         self._draw_spatial(guidance_overlay_path(), GUIDANCE_COLOR, self._guidance)
 
-    def _draw_spatial(self, root: str, color: tuple[int, int, int], layer: Guidance) -> None:
+    def _draw_spatial(self, root: str, color: tuple[int, ...], layer: Guidance) -> None:
         """Pick and place boxes, an affordance point and a path; whatever is absent is cleared."""
         point, trace = layer.point, layer.trace
         self._log_or_clear(f"{root}/pick", layer.pick and _box(layer.pick, "pick", color))
@@ -676,7 +676,7 @@ def _sink_kind(sink: str) -> str:
     raise ViewerError(f"unknown viewer sink {sink!r}: use {SINKS}")
 
 
-def _box(box: Box, role: str, color: tuple[int, int, int]) -> rr.Boxes2D:
+def _box(box: Box, role: str, color: tuple[int, ...]) -> rr.Boxes2D:
     label = f"{role}: {box.phrase}" if box.phrase else role
     return rr.Boxes2D(
         array=[[box.x1, box.y1, box.x2, box.y2]], array_format=rr.Box2DFormat.XYXY, labels=[label], colors=[color]
