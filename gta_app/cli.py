@@ -252,6 +252,9 @@ def record(
         cell.check_task(task)
     except (ConfigError, ValueError) as exc:
         _usage(str(exc))
+    except RuntimeError as exc:  # a camera library that cannot load
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
     rec = setup.recording
     options = RecordOptions(
         output_dir=output_dir or rec.directory, duration_s=duration, jpeg_quality=rec.jpeg_quality,

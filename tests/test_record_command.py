@@ -179,3 +179,20 @@ def test_an_object_out_of_reach_ends_the_session_with_no_file_left(tmp_path: Pat
     assert result.exit_code == 1
     assert "cannot record 'pick up the far cup': 'far cup' at (1.500, 0.000) m: no joint solution" in result.output
     assert list(out.iterdir()) == []
+
+
+def test_hardware_recording_without_a_follower_on_the_bus_says_what_to_check(tmp_path: Path) -> None:
+    sim_toml = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+    channel = f"bench-{uuid.uuid4().hex}"
+    text = sim_toml.read_text().replace('driver = "sim"\ninterface = "virtual"\nchannel = "gta-sim"',
+                                        f'driver = "piper"\ninterface = "virtual"\nchannel = "{channel}"')
+    text = text.replace("connect_timeout_s = 5.0", "connect_timeout_s = 0.3")
+    text = text.replace('driver = "sim"\nserial = ""', 'driver = "realsense"\nserial = "123456789012"')
+    setup = tmp_path / "bench.toml"
+    setup.write_text(text)
+    out = tmp_path / "o"
+    result = CliRunner().invoke(app, ["record", "-c", str(setup), "--task", "pick up the red cup", "--output-dir", str(out)])
+    assert result.exit_code == 1, result.output
+    assert f"no joint feedback (0x2A5-0x2A7) from a follower Piper on virtual:{channel}" in result.output
+    assert "a leader arm, 0x470 0xFA, streams no feedback" in result.output
+    assert not out.exists()
