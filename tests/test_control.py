@@ -2,6 +2,9 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 from runtime_fakes import FakeArm, FakeCamera
 
 from gta_app.clock import wall_ns
@@ -160,6 +163,18 @@ def test_non_finite_chunk_is_rejected_with_an_event_and_the_arm_holds():
     run_ticks(loop, t0 + TICK_NS, 10)
     assert np.allclose(arm.command_array(), HOME)
     assert [(e.kind, e.message) for e in events] == [("fault", "chunk from reasoning v4 rejected: non-finite actions")]
+
+
+def test_a_chunk_of_the_wrong_shape_is_rejected_with_an_event():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    events = []
+    loop = make_loop(arm, events=events)
+    t0 = 1_000_000_000_000
+    loop.step(t0)
+    loop.submit(ActionChunk(t0, 9, 0, DT, frozen_array(np.zeros((20, 10)))))  # ee6d, not converted
+    run_ticks(loop, t0 + TICK_NS, 5)
+    assert np.allclose(arm.command_array(), HOME) and loop.stats().chunks_rejected == 1
+    assert events[0].message == "chunk from reasoning v9 rejected: chunk actions must be N x 7 with N >= 1, got shape (20, 10)"
 
 
 class Cell:
@@ -330,3 +345,41 @@ def test_refused_real_time_priority_is_reported_and_the_loop_runs_on(monkeypatch
     assert events[0].kind == "control" and events[0].message.startswith(
         "real-time priority 20 refused (Operation not permitted); running at normal priority"
     )
+
+
+chunk_actions = arrays(np.float64, st.tuples(st.integers(1, 12), st.just(7)),
+                       elements=st.floats(-4.0, 4.0) | st.sampled_from([np.nan, np.inf]))
+operations = st.lists(
+    st.one_of(
+        st.tuples(st.just("chunk"), chunk_actions, st.integers(-3, 3), st.integers(-400, 100)),
+        st.tuples(st.just("hold")),
+        st.tuples(st.just("go")),
+        st.tuples(st.just("ticks"), st.integers(1, 40)),
+    ),
+    max_size=25,
+)
+
+
+@settings(max_examples=60, deadline=None)
+@given(ops=operations, start=arrays(np.float64, 7, elements=st.floats(0.0, 1.0)))
+def test_every_command_is_within_limits_and_one_step_of_the_last_whatever_arrives(ops, start):
+    limits = piper_limits([1.5] * 6, 0.1)
+    pose = limits.lower + start * (limits.upper - limits.lower)
+    arm = FakeArm(q=pose[:6], gripper_m=pose[6])
+    arm.follow = True  # resume eases in from the measured pose: here, where the commands took it
+    loop = make_loop(arm, limits=limits, blend_s=0.1, ease_in_s=0.2)
+    bound = np.minimum(limits.max_step, limits.max_velocity * 0.005) + 1e-12
+    t = 1_000_000_000_000
+    for op in [*ops, ("ticks", 40)]:
+        if op[0] == "chunk":
+            _, actions, epoch, offset_ms = op
+            loop.submit(ActionChunk(t + offset_ms * 1_000_000, 1, epoch, DT, frozen_array(actions)))
+        elif op[0] == "hold":
+            loop.hold("operator typed stop")
+        elif op[0] == "go":
+            loop.resume()
+        t = run_ticks(loop, t, op[1] if op[0] == "ticks" else 1)
+    cmds = arm.command_array()
+    assert np.all(np.isfinite(cmds))
+    assert np.all(cmds >= limits.lower - 1e-12) and np.all(cmds <= limits.upper + 1e-12)
+    assert np.all(np.abs(np.diff(np.vstack([pose, cmds]), axis=0)) <= bound)

@@ -172,6 +172,7 @@ class ControlLoop:
         """Clear operator holds and watchdog trips if no cause is still present.
 
         Returns False (and says why in an event) while a watchdog or fault condition persists.
+        When the loop is not holding there is nothing to resume and nothing changes.
         """
         causes = self._causes
         if causes:
@@ -269,7 +270,7 @@ class ControlLoop:
             self._ease_from(state)
         if self._resume_requested:
             self._resume_requested = False
-            if not self._causes:
+            if self._holding and not self._causes:
                 self._latched.clear()
                 self._operator_hold = None
                 if state is not None:
@@ -336,15 +337,15 @@ class ControlLoop:
         if chunk.due_ns(len(chunk.actions) - 1) <= now_ns:
             self._skipped_past += 1
             return
+        if not np.isfinite(chunk.actions).all():
+            self._rejected += 1
+            self._emit("fault", f"chunk from reasoning v{chunk.reasoning_version} rejected: non-finite actions")
+            return
         try:
             trajectory = ChunkTrajectory(chunk)
         except ValueError as error:
             self._rejected += 1
             self._emit("fault", f"chunk from reasoning v{chunk.reasoning_version} rejected: {error}")
-            return
-        if not np.isfinite(chunk.actions).all():
-            self._rejected += 1
-            self._emit("fault", f"chunk from reasoning v{chunk.reasoning_version} rejected: non-finite actions")
             return
         duration = self.ease_in_s if self._ease_next else self.blend_s
         self._active = Blend(self._active, trajectory, now_ns, duration)
