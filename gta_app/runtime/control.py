@@ -178,6 +178,7 @@ class ControlLoop:
         if causes:
             self._emit("watchdog", "resume refused: " + "; ".join(c.message for c in causes))
             return False
+        self._operator_hold = None
         self._resume_requested = True
         return True
 
@@ -272,7 +273,6 @@ class ControlLoop:
             self._resume_requested = False
             if self._holding and not self._causes:
                 self._latched.clear()
-                self._operator_hold = None
                 if state is not None:
                     self._ease_from(state)
                 self._emit("resume", f"resumed; easing in from the measured pose over {self.ease_in_s:g} s")
