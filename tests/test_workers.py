@@ -245,3 +245,12 @@ def test_actor_converts_ee6d_chunks_and_reports_an_unreachable_target_once():
         ("hold", "actor: ee6d pose 0 of 4 (xyz 3.000, 0.000, 0.000 m) is unreachable; "
                  "holding at the last reachable target")
     ]
+
+
+def test_a_worker_that_cannot_set_up_its_device_reports_a_fault():
+    events = []
+    worker = ReasonerWorker(FakePolicy(), FakeCamera("primary"), DirectiveHolder("pick"), ReasoningCache(),
+                            on_event=events.append, device="cuda:7")
+    worker.start()
+    assert wait_until(lambda: not worker.alive)
+    assert len(events) == 1 and events[0].kind == "fault" and events[0].message.startswith("reasoner stopped: ")

@@ -111,11 +111,14 @@ class Worker:
         *,
         on_event: Callable[[Event], None] | None,
         num_threads: int | None,
+        device: str | None,
         crash_at_s: float | None,
         stop_event: threading.Event | None,
     ) -> None:
         self._on_event = on_event
         self._num_threads = num_threads
+        self._device = device
+        self._stream: Any = None  # this thread's CUDA stream when `device` is a GPU
         self._crash_at_s = crash_at_s
         self._stop = stop_event or threading.Event()
         self._thread: threading.Thread | None = None
@@ -148,12 +151,9 @@ class Worker:
         )
 
     def _run(self) -> None:
-        if self._num_threads is not None:
-            import torch
-
-            torch.set_num_threads(self._num_threads)
         started = time.monotonic()
         try:
+            self._set_up_thread()
             while not self._stop.is_set():
                 if self._crash_at_s is not None and time.monotonic() - started >= self._crash_at_s:
                     raise InjectedFault(f"injected {self.name} crash at {self._crash_at_s:g} s")
@@ -161,6 +161,19 @@ class Worker:
         except Exception as error:
             self.error = f"{type(error).__name__}: {error}"
             self._emit("fault", f"{self.name} stopped: {self.error}")
+
+    def _set_up_thread(self) -> None:
+        """Thread-local torch settings: the intra-op thread budget and this worker's CUDA stream."""
+        if self._num_threads is None and not (self._device or "").startswith("cuda"):
+            return
+        import torch
+
+        if self._num_threads is not None:
+            torch.set_num_threads(self._num_threads)
+        if (self._device or "").startswith("cuda"):
+            # The current stream is per thread: one of its own lets the two workers overlap on one GPU.
+            self._stream = torch.cuda.Stream(self._device)
+            torch.cuda.set_stream(self._stream)
 
     def _timed(self, call: Callable[[], Any]) -> Any:
         begin = time.perf_counter()
@@ -199,11 +212,12 @@ class ReasonerWorker(Worker):
         on_reasoning: Callable[[ReasoningState], None] | None = None,
         on_event: Callable[[Event], None] | None = None,
         num_threads: int | None = None,
+        device: str | None = None,
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
     ) -> None:
         super().__init__(
-            on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event
+            on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event
         )
         self._policy = policy
         self._camera = camera
@@ -224,6 +238,8 @@ class ReasonerWorker(Worker):
                 frame, directive.task, directive.guidance, version=version, epoch=directive.epoch
             )
         )
+        if self._stream is not None:
+            self._stream.synchronize()  # the features are complete before another stream reads them
         self._cache.publish(state)
         if self._on_reasoning is not None:
             self._on_reasoning(state)
@@ -254,11 +270,12 @@ class ActorWorker(Worker):
         on_chunk: Callable[[ActionChunk], None] | None = None,
         on_event: Callable[[Event], None] | None = None,
         num_threads: int | None = None,
+        device: str | None = None,
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
     ) -> None:
         super().__init__(
-            on_event=on_event, num_threads=num_threads, crash_at_s=crash_at_s, stop_event=stop_event
+            on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event
         )
         self._policy = policy
         self._camera = wrist_camera
