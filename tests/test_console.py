@@ -232,3 +232,21 @@ def test_collect_status_reads_the_live_parts():
     status = collect_status(holder, cache, lambda: control, None, lambda: actor)
     assert (status.epoch, status.subtask, status.chunk_version) == (1, "grasp the red cube", 3)
     assert status.guidance == "pick [1,2,30,40] 'cube'" and status.faults == ("actor: ValueError: bad",)
+
+
+def test_a_failing_status_source_is_reported_not_fatal():
+    out = io.StringIO()
+
+    def broken():
+        raise AttributeError("'Session' object has no attribute 'actor'")
+
+    console = Console(io.BytesIO(b"status\np 5 5\n"), out, DirectiveHolder(TASK), image_size=SIZE, status=broken,
+                      status_check_s=0.02)
+    console.start()
+    deadline = time.monotonic() + 2
+    while console.reading and time.monotonic() < deadline:
+        time.sleep(0.01)
+    console.stop()
+    text = out.getvalue()
+    assert "[status] unavailable: AttributeError: 'Session' object has no attribute 'actor'" in text
+    assert "instruction: " in text and "console input closed" in text

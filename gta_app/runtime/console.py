@@ -240,14 +240,23 @@ class Console:
         except (OSError, ValueError):  # terminal gone: the episode goes on without it
             pass
 
+    def _status_line(self) -> tuple[tuple[object, ...], str]:
+        """(change key, text) of the status; a part still starting or already gone is said, not raised."""
+        assert self._status is not None
+        try:
+            status = self._status()
+        except Exception as error:
+            text = f"[status] unavailable: {type(error).__name__}: {error}"
+            return (text,), text
+        return status.key(), status.line()
+
     def _status_if_changed(self) -> None:
         if self._status is None:
             return
-        status = self._status()
-        key = status.key()
+        key, text = self._status_line()
         if key != self._status_key:
             self._status_key = key
-            self._write(status.line())
+            self._write(text)
 
     # ---- input --------------------------------------------------------------------------
 
@@ -257,9 +266,10 @@ class Console:
         except (AttributeError, OSError, ValueError):
             fd = None
         if fd is None:
-            for line in iter(self._input.readline, ""):
-                if self._stop.is_set():
-                    return
+            while not self._stop.is_set():
+                line = self._input.readline()
+                if not line:
+                    break
                 self.handle_line(line if isinstance(line, str) else line.decode("utf-8", "replace"))
         else:
             self._read_fd(fd)
@@ -337,7 +347,7 @@ class Console:
             directive = self._directives.current()
             self.say(f"[status] epoch {directive.epoch} | guidance {describe_guidance(directive.guidance)}")
         else:
-            self.say(self._status().line())
+            self.say(self._status_line()[1])
 
     def _report(
         self, line: str, parsed: dict | None, *, applied: bool, error: str | None, instruction: str | None
