@@ -89,6 +89,7 @@ def test_connect_enables_everything_and_holds_where_it_is(rig: Rig) -> None:
     assert set(state.last_seen_ns) >= {0x2A1, 0x2A5, 0x2A8, 0x251, 0x261}
     assert state.flange_pose is not None and state.joint_velocity is not None
     # Bring-up order on the wire: enable all, gripper clear-error, gripper enable, then a hold cycle.
+    assert wait_for(lambda: sum(m.arbitration_id == codec.GRIPPER_COMMAND for m in rig.witness.sent_by_host()) >= 3)
     sent = [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host()]
     assert sent[0] == (codec.MOTOR_ENABLE, codec.encode_motor_enable(7, True))
     codes = [data[6] for can_id, data in sent if can_id == codec.GRIPPER_COMMAND]
@@ -110,13 +111,14 @@ def test_follows_a_trajectory_within_limits(rig: Rig) -> None:
         tick += 1
         time.sleep(max(0.0, start + tick * period - time.monotonic()))
     goal = Q_START + np.array([0.2, 0.1, 0.0, -0.2, 0.1, 0.3])
-    for _ in range(100):
+
+    def converged() -> ArmState | None:
         rig.arm.command(goal, 0.03)
-        time.sleep(period)
-    final = rig.arm.state()
-    assert final is not None
-    np.testing.assert_allclose(final.q, np.clip(goal, JOINT_LOWER_RAD, JOINT_UPPER_RAD), atol=2e-3)
-    assert final.gripper_m == pytest.approx(0.03, abs=1e-3)
+        state = rig.arm.state()
+        done = state is not None and np.max(np.abs(state.q - goal)) < 2e-3 and abs(state.gripper_m - 0.03) < 1e-3
+        return state if done else None
+
+    assert wait_for(converged, timeout=3.0, poll=period), rig.arm.state()
     for state in states:
         assert np.all(state.q >= JOINT_LOWER_RAD - 1e-6) and np.all(state.q <= JOINT_UPPER_RAD + 1e-6)
         assert not any(f.startswith("angle_limit") for f in state.faults)
@@ -170,15 +172,18 @@ def test_tap_sees_tx_and_rx_frames_as_on_the_wire(rig: Rig) -> None:
     t0 = time.time()
     rig.arm.command(Q_START, 0.01)
     time.sleep(0.05)
-    tx = [(f.arbitration_id, f.data) for f in rig.tapped if f.direction == "tx"]
+    tapped = list(rig.tapped)
+    tx = [(f.arbitration_id, f.data) for f in tapped if f.direction == "tx"]
     assert [i for i, _ in tx] == [0x151, 0x155, 0x156, 0x157, 0x159]
-    wire = [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host(since=t0)]
-    assert wire == tx
-    rx = [f for f in rig.tapped if f.direction == "rx"]
+    assert wait_for(lambda: [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host(since=t0)] == tx)
+    rx = [f for f in tapped if f.direction == "rx"]
     assert {0x2A1, 0x2A5, 0x2A6, 0x2A7, 0x2A8, 0x251} <= {f.arbitration_id for f in rx}
-    by_stamp = {(m.arbitration_id, int(m.timestamp * 1e9)): bytes(m.data) for m in rig.witness.frames}
-    matched = [f for f in rx if by_stamp.get((f.arbitration_id, f.stamp_ns)) == f.data]
-    assert len(matched) >= 0.9 * len(rx)
+
+    def unmatched() -> list[CanFrame]:
+        on_wire = {(m.arbitration_id, int(m.timestamp * 1e9)): bytes(m.data) for m in list(rig.witness.frames)}
+        return [f for f in rx if on_wire.get((f.arbitration_id, f.stamp_ns)) != f.data]
+
+    assert wait_for(lambda: not unmatched(), timeout=2.0, poll=0.02), unmatched()[:3]
 
 
 def test_a_failing_tap_costs_a_count_not_feedback_or_commands(rig: Rig) -> None:

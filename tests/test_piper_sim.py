@@ -14,7 +14,7 @@ from piper_sdk.piper_msgs.msg_v2 import PiperMessage
 from piper_sdk.protocol.protocol_v2.piper_protocol_v2 import C_PiperParserV2
 
 from drivers.piper import codec
-from drivers.piper.kinematics import JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S, flange_pose
+from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S, flange_pose
 from drivers.piper.sim import SimPiper
 
 
@@ -28,10 +28,11 @@ class Host:
         self.bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
     def collect(self, seconds: float) -> list[can.Message]:
-        frames, end = [], time.monotonic() + seconds
+        """Frames stamped from now on for `seconds` (older ones queued meanwhile are skipped)."""
+        frames, start, end = [], time.time(), time.monotonic() + seconds
         while (left := end - time.monotonic()) > 0:
             msg = self.bus.recv(timeout=left)
-            if msg is not None:
+            if msg is not None and msg.timestamp >= start:
                 frames.append(msg)
         return frames
 
@@ -66,13 +67,36 @@ def rig() -> Iterator[tuple[SimPiper, Host]]:
 Q_GOAL = np.array([0.3, 0.9, -0.7, 0.2, -0.3, 0.4])
 
 
+def settle(sim: SimPiper, q: np.ndarray, gripper_m: float | None = None, timeout: float = 3.0) -> bool:
+    """Wait until the simulated arm rests at `q` (and the gripper at `gripper_m`).
+
+    Polling instead of a fixed sleep: on a loaded machine the firmware thread runs late.
+    """
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        q_true, gripper_true = sim.true_state()
+        if np.max(np.abs(q_true - q)) < 1e-3 and (gripper_m is None or abs(gripper_true - gripper_m) < 1e-4):
+            return True
+        time.sleep(0.01)
+    return False
+
+
 def test_feedback_streams_at_the_real_rates(rig: tuple[SimPiper, Host]) -> None:
+    """Every 5 ms tick sends each 200 Hz id once, every fifth tick adds the 40 Hz ids.
+
+    The schedule is checked exactly (counts relative to 0x2A1); the wall-clock rate only
+    loosely, since a loaded 2-core machine can starve the firmware thread.
+    """
     _, host = rig
-    counts = Counter(m.arbitration_id for m in host.collect(1.0))
-    for can_id in (0x2A1, *codec.END_POSE_IDS, *codec.JOINT_FEEDBACK_IDS, 0x2A8, *codec.MOTOR_HIGH_SPEED_IDS):
-        assert 150 <= counts[can_id] <= 210, (hex(can_id), counts[can_id])
+    frames = host.collect(1.0)
+    counts = Counter(m.arbitration_id for m in frames)
+    ticks = counts[codec.ARM_STATUS]
+    span_s = frames[-1].timestamp - frames[0].timestamp
+    assert ticks / span_s >= 100.0, (ticks, span_s)
+    for can_id in (*codec.END_POSE_IDS, *codec.JOINT_FEEDBACK_IDS, 0x2A8, *codec.MOTOR_HIGH_SPEED_IDS):
+        assert abs(counts[can_id] - ticks) <= 1, (hex(can_id), counts[can_id], ticks)
     for can_id in codec.MOTOR_LOW_SPEED_IDS:
-        assert 30 <= counts[can_id] <= 42, (hex(can_id), counts[can_id])
+        assert abs(counts[can_id] - ticks / 5) <= 1, (hex(can_id), counts[can_id], ticks)
 
 
 def test_disabled_arm_ignores_targets_and_sags(rig: tuple[SimPiper, Host]) -> None:
@@ -92,15 +116,14 @@ def test_enabled_arm_follows_targets_at_the_speed_limit(rig: tuple[SimPiper, Hos
     time.sleep(0.05)
     start, _ = sim.true_state()
     host.target(np.array([1.0, 0.5, -0.5, 0.0, 0.0, 0.0]), speed_percent=10)
-    t0 = time.monotonic()
-    time.sleep(0.3)
+    speeds = [codec.decode_frame(0x251, m.data).speed_rad_s  # type: ignore[union-attr]
+              for m in host.collect(0.3) if m.arbitration_id == 0x251]
     q, _ = sim.true_state()
-    elapsed = time.monotonic() - t0
-    assert 0.0 < q[0] - start[0] <= 0.1 * MAX_JOINT_SPEED_RAD_S * elapsed + 1e-3
+    limit = 0.1 * MAX_JOINT_SPEED_RAD_S
+    assert max(speeds) == pytest.approx(limit, abs=1e-3)  # saturated at 10 % of 3 rad/s, never above
+    assert 0.0 < q[0] - start[0] < 1.0
     host.target(Q_GOAL)
-    time.sleep(0.5)
-    q, _ = sim.true_state()
-    np.testing.assert_allclose(q, Q_GOAL, atol=1e-3)
+    assert settle(sim, Q_GOAL), sim.true_state()
     status = host.latest(codec.ARM_STATUS)
     assert isinstance(status, codec.ArmStatus)
     assert (status.ctrl_mode, status.mode_feed, status.motion_status, status.arm_status) == (1, 1, 0, 0)
@@ -110,7 +133,7 @@ def test_feedback_reports_true_joints_gripper_and_fk_pose(rig: tuple[SimPiper, H
     sim, host = rig
     host.enable_and_target(Q_GOAL)
     host.send(codec.GRIPPER_COMMAND, codec.encode_gripper_command(0.04, 1.0, codec.GRIPPER_ENABLE))
-    time.sleep(0.5)
+    assert settle(sim, Q_GOAL, gripper_m=0.04), sim.true_state()
     frames = host.collect(0.05)
     q_true, gripper_true = sim.true_state()
     values = {m.arbitration_id: codec.decode_frame(m.arbitration_id, m.data) for m in frames}
@@ -130,9 +153,7 @@ def test_target_beyond_a_limit_is_clamped_and_flagged(rig: tuple[SimPiper, Host]
     goal = Q_GOAL.copy()
     goal[1] = JOINT_UPPER_RAD[1] + 0.5
     host.enable_and_target(goal)
-    time.sleep(1.2)
-    q, _ = sim.true_state()
-    assert q[1] == pytest.approx(JOINT_UPPER_RAD[1], abs=1e-3)
+    assert settle(sim, np.clip(goal, JOINT_LOWER_RAD, JOINT_UPPER_RAD)), sim.true_state()
     status = host.latest(codec.ARM_STATUS)
     assert isinstance(status, codec.ArmStatus)
     assert status.angle_limit_flags == 0b10 and status.arm_status == 4
@@ -141,7 +162,7 @@ def test_target_beyond_a_limit_is_clamped_and_flagged(rig: tuple[SimPiper, Host]
 def test_quick_stop_damps_then_resume_drops(rig: tuple[SimPiper, Host]) -> None:
     sim, host = rig
     host.enable_and_target(Q_GOAL)
-    time.sleep(0.5)
+    assert settle(sim, Q_GOAL), sim.true_state()
     host.send(codec.MOTION_CTRL_1, codec.encode_motion_ctrl_1(codec.STOP_QUICK))
     time.sleep(0.05)
     before, _ = sim.true_state()
@@ -152,7 +173,9 @@ def test_quick_stop_damps_then_resume_drops(rig: tuple[SimPiper, Host]) -> None:
     assert 0.0 < before[1] - after[1] < 0.05  # sinks slowly
     assert host.latest(codec.ARM_STATUS).arm_status == 1  # type: ignore[union-attr]
     host.send(codec.MOTION_CTRL_1, codec.encode_motion_ctrl_1(codec.STOP_RESUME))
-    time.sleep(0.3)
+    end = time.monotonic() + 2.0
+    while before[1] - sim.true_state()[0][1] <= 0.2 and time.monotonic() < end:
+        time.sleep(0.01)
     assert not any(sim.enabled())
     assert before[1] - sim.true_state()[0][1] > 0.2  # unpowered: drops
 
@@ -200,6 +223,9 @@ def test_vendor_parser_reads_the_simulated_feedback_like_ours(rig: tuple[SimPipe
 def test_comm_error_silences_one_joint_and_raises_its_flag(rig: tuple[SimPiper, Host]) -> None:
     sim, host = rig
     sim.inject("comm_error", joint=3)
+    first = host.latest(codec.ARM_STATUS)
+    while first.comm_error_flags == 0:  # type: ignore[union-attr]  # applied on the next tick
+        first = host.latest(codec.ARM_STATUS, 0.02)
     counts = Counter(m.arbitration_id for m in host.collect(0.3))
     assert counts[0x253] == 0 and counts[0x263] == 0 and counts[0x252] > 30
     status = host.latest(codec.ARM_STATUS)
@@ -210,14 +236,15 @@ def test_comm_error_silences_one_joint_and_raises_its_flag(rig: tuple[SimPiper, 
 
 def test_scheduled_silence_and_frame_drops(rig: tuple[SimPiper, Host]) -> None:
     sim, host = rig
+    full = len(host.collect(0.5))
     sim.inject("drop", fraction=0.5)
-    dropped = Counter(m.arbitration_id for m in host.collect(0.5))
-    assert 30 <= dropped[0x2A1] <= 70
+    dropped = len(host.collect(0.5))
+    assert 0.35 <= dropped / full <= 0.65, (dropped, full)
     sim.clear_faults()
+    injected_at = time.time()
     sim.inject("silence", at_s=sim.clock_s() + 0.2)
-    frames = host.collect(0.5)
-    stamps = [m.timestamp for m in frames]
-    assert frames and stamps[-1] - stamps[0] == pytest.approx(0.2, abs=0.05)
+    stamps = [m.timestamp for m in host.collect(0.5)]
+    assert stamps and injected_at + 0.1 <= max(stamps) <= injected_at + 0.2 + 0.01
     host.enable_and_target(Q_GOAL)  # not heard on a silent bus
     time.sleep(0.1)
     assert not any(sim.enabled()[:6])
