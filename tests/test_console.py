@@ -227,7 +227,7 @@ def test_collect_status_reads_the_live_parts():
     holder.update(guidance=Guidance(pick=Box(1, 2, 30, 40, "cube")))
     cot = parse_cot("<CURRENT>grasp the red cube</CURRENT>")
     cache.publish(ReasoningState(3, 1, 5, TASK, "", cot, None))
-    control = ControlStats(10, 0, {}, False, (), 0, 1, 0, 0, 0, 0, ChunkInfo(3, 1, 5, 30, 2.5), False)
+    control = ControlStats(10, 0, {}, False, (), 0, 1, 0, 0, 0, 0, ChunkInfo(3, 1, 5, 30, 2.5, 120.0), False)
     actor = WorkerStats("actor", False, 5, 9.5, 80.0, 81.0, "ValueError: bad")
     status = collect_status(holder, cache, lambda: control, None, lambda: actor)
     assert (status.epoch, status.subtask, status.chunk_version) == (1, "grasp the red cube", 3)

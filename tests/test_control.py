@@ -59,6 +59,7 @@ def test_executes_the_chunk_by_time_with_linear_interpolation():
         assert np.allclose(cmds[i], expected(chunk, t0 + i * TICK_NS), atol=1e-12), i
     stats = loop.stats()
     assert stats.chunks_started == 1 and stats.active_chunk.reasoning_version == 1
+    assert stats.active_chunk.start_delay_ms == pytest.approx(55.0)  # observed 50 ms before t0, started a tick later
 
 
 def test_hand_over_blends_without_a_jump_and_ends_on_the_new_chunk():

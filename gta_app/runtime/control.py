@@ -45,6 +45,7 @@ class ChunkInfo:
     source_stamp_ns: int
     length: int
     position: float  # fractional action index now
+    start_delay_ms: float  # observation to start of execution: the latency the chunk absorbed
 
 
 @dataclass(frozen=True)
@@ -134,6 +135,7 @@ class ControlLoop:
 
         self._active: Trajectory | None = None
         self._chunk: ChunkTrajectory | None = None
+        self._chunk_started_ns = 0
         self._ease_next = True
         self._max_epoch = 0
         self._latched: dict[str, Cause] = {}
@@ -350,6 +352,7 @@ class ControlLoop:
         duration = self.ease_in_s if self._ease_next else self.blend_s
         self._active = Blend(self._active, trajectory, now_ns, duration)
         self._chunk = trajectory
+        self._chunk_started_ns = now_ns
         self._ease_next = False
         self._max_epoch = max(self._max_epoch, chunk.epoch)
         self._started += 1
@@ -381,7 +384,10 @@ class ControlLoop:
         info = None
         if chunk is not None:
             c = chunk.chunk
-            info = ChunkInfo(c.reasoning_version, c.epoch, c.source_stamp_ns, len(c.actions), chunk.position(wall_ns()))
+            info = ChunkInfo(
+                c.reasoning_version, c.epoch, c.source_stamp_ns, len(c.actions), chunk.position(wall_ns()),
+                (self._chunk_started_ns - c.source_stamp_ns) / 1e6,
+            )
         present = {c.key for c in self._causes}
         reasons = tuple(
             c.message if c.key in present else f"{c.message} (cleared: go resumes)" for c in self._latched.values()
