@@ -282,6 +282,7 @@ def export(
     recordings: list[Path] = typer.Argument(..., help="Recordings (.mcap) to export, one episode each."),
     format: str = typer.Option("gta-hdf5", "--format", "-f", help="gta-hdf5: the GTA-VLA piper_joint HDF5 layout."),
     output: Path = typer.Option(..., "--output", "-o", help="Directory for the episode files, meta and statistics."),
+    compression: str = typer.Option("gzip", "--compression", help="Image storage: gzip (any HDF5 reader), lzf (faster, h5py), none."),
 ) -> None:
     """Export demonstrations for fine-tuning: 30 Hz HDF5 episodes plus the meta and q01/q99 statistics."""
     from gta_app.export import FORMATS, ExportError, export_gta_hdf5
@@ -289,7 +290,7 @@ def export(
     if format not in FORMATS:
         _usage(f"--format {format!r}: supported formats: {', '.join(FORMATS)}")
     try:
-        report = export_gta_hdf5(recordings, output)
+        report = export_gta_hdf5(recordings, output, compression=compression)
     except (ExportError, OSError) as exc:
         _usage(str(exc))
     for episode in report.episodes:
@@ -318,3 +319,80 @@ def entry() -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(code)
+
+
+@app.command()
+def calibrate(
+    camera: str = typer.Option(..., "--camera", help="primary (eye-to-hand: board on the flange) or wrist (eye-in-hand: board on the table)."),
+    config: Path | None = CONFIG_OPTION,
+    output: Path | None = typer.Option(None, "--output", "-o", help="Write a calibrated copy of the setup here (a new file) instead of updating --config."),
+    sim: bool = typer.Option(False, "--sim", help="Calibrate in the simulated cell; the board is drawn into its camera views."),
+    views: int = typer.Option(12, "--views", "-n", min=5, max=40, help="How many views to capture."),
+    poses: str = typer.Option("auto", "--poses", help="auto: the arm drives itself through planned poses; teach: you move it by hand."),
+    yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before each automatic move."),
+    max_speed: float = typer.Option(0.3, "--max-speed", min=0.05, max=1.0, help="Joint speed limit of automatic moves, rad/s."),
+    squares: str = typer.Option("7x5", "--squares", help="Board squares, across x down."),
+    square_mm: float = typer.Option(35.0, "--square-mm", help="Measured side of a printed square, mm."),
+    marker_mm: float = typer.Option(26.0, "--marker-mm", help="Measured side of a printed marker, mm."),
+    dictionary: str = typer.Option("DICT_4X4_50", "--dictionary", help="ArUco dictionary of the markers."),
+    legacy_pattern: bool = typer.Option(False, "--legacy-pattern", help="The board was made by OpenCV < 4.6 (or a generator that follows it)."),
+) -> None:
+    """Find a camera's pose by hand-eye calibration from views of a ChArUco board, and write it to
+    the setup's [cameras.<name>.calibration] with the date and residuals."""
+    import click
+
+    from calibration.capture import CalibrationRequest, MotionError, run_calibration
+    from calibration.charuco import BoardSpec
+    from calibration.handeye import CalibrationError
+    from drivers.piper.arm import PiperConnectionError
+    from gta_app.config import SIM_SETUP
+
+    setup = load_setup(config)
+    if camera not in setup.cameras:
+        _usage(f"--camera {camera!r}: the setup has cameras {', '.join(setup.cameras)}")
+    if poses not in ("auto", "teach"):
+        _usage(f"--poses {poses!r}: use auto or teach")
+    use_sim = sim or setup.arm.driver == "sim"
+    if use_sim and poses == "teach":
+        _usage("--poses teach needs a person moving the real arm; the simulated cell calibrates with --poses auto")
+    if max_speed > min(setup.limits.max_velocity_rad_s):
+        _usage(f"--max-speed {max_speed} rad/s is above the setup's joint velocity limit {min(setup.limits.max_velocity_rad_s)} rad/s")
+    source = config or SIM_SETUP
+    if output is not None and output.exists():
+        _usage(f"--output {output} exists; pass --config {output} to update it in place")
+    if output is None and source.resolve() == SIM_SETUP.resolve():
+        _usage(f"the shipped setup {SIM_SETUP} is not overwritten: pass --output PATH for the calibrated copy")
+    try:
+        across, down = (int(n) for n in squares.lower().split("x"))
+        spec = BoardSpec(across, down, square_mm / 1000.0, marker_mm / 1000.0, dictionary, legacy_pattern)
+    except ValueError as exc:
+        _usage(f"board: {exc}" if "x" in squares else f"--squares {squares!r}: expected e.g. 7x5")
+
+    class Console:
+        def say(self, text: str) -> None:
+            typer.echo(text)
+
+        def confirm(self, question: str) -> bool:
+            return yes or typer.confirm(question, default=True)
+
+        def ready(self, prompt: str) -> bool:
+            try:
+                answer = typer.prompt(prompt, default="", show_default=False)
+            except click.exceptions.Abort:
+                return False
+            return answer.strip().lower() not in ("q", "quit", "done")
+
+    request = CalibrationRequest(camera, source, output or source, use_sim, views, poses, max_speed, spec)  # type: ignore[arg-type]
+    try:
+        result, model = run_calibration(request, setup, Console())
+    except (CalibrationError, MotionError, PiperConnectionError, RuntimeError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
+    typer.echo(f"{'view':>8} {'board mm':>9} {'board deg':>9} {'reproj px':>9}")
+    for view in result.views:
+        typer.echo(f"{view.label:>8} {view.board_mm:9.2f} {view.board_deg:9.3f} {view.reprojection_px:9.2f}")
+    t = model.T_parent_camera[:3, 3]
+    typer.echo(f"{camera} camera in the {model.parent} frame: translation [{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m")
+    typer.echo(f"residuals over {len(result.views)} views: {result.residual_mm:.2f} mm, {result.residual_deg:.3f} deg "
+               f"(board pose consistency), reprojection {result.reprojection_rms_px:.2f} px")
+    typer.echo(f"wrote [cameras.{camera}.calibration] to {request.target}")

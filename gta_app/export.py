@@ -61,6 +61,11 @@ STATS_FILE = f"{DATASET_NAME}_meta_norm_stats.json"  # ensure_norm_stats' cache 
 DEG_PER_RAD = 180.0 / math.pi
 RAD_PER_DEG = math.pi / 180.0  # what the handler multiplies by
 REQUIRED_TOPICS = (topics.ROBOT_STATE, *(topics.image_topic(camera) for camera in CAMERA_KEYS))
+COMPRESSIONS: dict[str, dict] = {
+    "gzip": {"compression": "gzip", "compression_opts": 1},  # any HDF5 reader; ~6x on rendered images
+    "lzf": {"compression": "lzf"},  # faster both ways, h5py only (what the training code uses)
+    "none": {},  # fastest; camera noise makes real images compress little anyway
+}
 TRAINING_HORIZON = 100  # the handler samples frames 0 .. T - 101: each needs 100 future frames
 _TICK_NS = 1e9 / RATE_HZ
 
@@ -176,7 +181,7 @@ def _spans(recording: Recording) -> dict[str, tuple[int, int]]:
     return spans
 
 
-def _write_episode(source: Path, output: Path) -> tuple[ExportedEpisode, np.ndarray]:
+def _write_episode(source: Path, output: Path, compression: str) -> tuple[ExportedEpisode, np.ndarray]:
     with open_recording(source) as recording:
         instruction = recording.metadata["task"].strip()
         state_ns, values = [], []
@@ -210,7 +215,7 @@ def _write_episode(source: Path, output: Path) -> tuple[ExportedEpisode, np.ndar
             f.create_dataset(TIMESTAMPS, data=at / 1e9, dtype=np.float64)
             for camera, key in CAMERA_KEYS.items():
                 dataset = f.create_dataset(key, shape=(len(ticks), *IMAGE_SHAPE), dtype=np.uint8,
-                                           chunks=(1, *IMAGE_SHAPE), compression="gzip", compression_opts=1)
+                                           chunks=(1, *IMAGE_SHAPE), **COMPRESSIONS[compression])
                 jpegs = images[camera][1]
                 decoded_index, decoded = -1, None
                 for row, index in enumerate(nearest(stamps_of[camera], ticks)):
@@ -230,11 +235,14 @@ def _write_episode(source: Path, output: Path) -> tuple[ExportedEpisode, np.ndar
     return ExportedEpisode(source, output, len(ticks), instruction), joint_states
 
 
-def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path) -> ExportReport:
+def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression: str = "gzip") -> ExportReport:
     """Export every recording (one HDF5 each) plus the meta and statistics files into
-    `output_dir`. Every recording is checked first; on any failure nothing is left behind."""
+    `output_dir`, images stored with `compression` (a COMPRESSIONS key, one frame per chunk).
+    Every recording is checked first; on any failure nothing is left behind."""
     if not recordings:
         raise ExportError("no recordings given")
+    if compression not in COMPRESSIONS:
+        raise ExportError(f"image compression {compression!r}: choose one of {', '.join(COMPRESSIONS)}")
     sources = [Path(r) for r in recordings]
     names = [output_path(s, output_dir).name for s in sources]
     clashes = sorted({n for n in names if names.count(n) > 1})
@@ -251,7 +259,7 @@ def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path) -> ExportRepor
     try:
         episodes, arrays = [], []
         for source in sources:
-            episode, joint_states = _write_episode(source, output_path(source, output_dir))
+            episode, joint_states = _write_episode(source, output_path(source, output_dir), compression)
             written.append(episode.output)
             episodes.append(episode)
             arrays.append(joint_states)

@@ -182,3 +182,18 @@ def test_existing_outputs_and_unknown_formats_are_refused(tmp_path: Path) -> Non
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
     result = CliRunner().invoke(app, ["export", str(tmp_path / "ep.mcap"), "--format", "lerobot", "-o", str(tmp_path / "o2")])
     assert result.exit_code == 2 and "supported formats: gta-hdf5" in result.output
+
+
+def test_every_image_compression_stores_the_same_pixels(tmp_path: Path) -> None:
+    write_recording(tmp_path / "ep.mcap", seconds=0.2)
+    images = {}
+    for compression, filter_name in (("gzip", "gzip"), ("lzf", "lzf"), ("none", None)):
+        report = export_gta_hdf5([tmp_path / "ep.mcap"], tmp_path / compression, compression=compression)
+        with h5py.File(report.episodes[0].output, "r") as f:
+            assert f["observation/agentview_rgb"].compression == filter_name
+            images[compression] = f["observation/eye_in_hand_rgb"][()]
+    np.testing.assert_array_equal(images["gzip"], images["lzf"])
+    np.testing.assert_array_equal(images["gzip"], images["none"])
+    with pytest.raises(ExportError, match="image compression 'zip': choose one of gzip, lzf, none"):
+        export_gta_hdf5([tmp_path / "ep.mcap"], tmp_path / "zip", compression="zip")
+    assert not (tmp_path / "zip").exists()
