@@ -200,3 +200,12 @@ def flange_board(spec: BoardSpec, standoff_m: float = 0.16) -> MountedBoard:
     fingertips), printed face away from the arm (eye-to-hand calibration of the primary camera)."""
     away = np.diag([1.0, -1.0, -1.0])  # Rx(pi): board z points back at the flange
     return MountedBoard(spec, "flange", board_frame(spec, np.array([0.0, 0.0, standoff_m]), away))
+
+
+def sim_board_mount(camera_parent: Parent, spec: BoardSpec, table_height_m: float) -> MountedBoard:
+    """Where the simulated cell puts the board to calibrate a camera with this parent: on the
+    flange for a base camera (eye-to-hand), on the table in front of the arm, long side across,
+    for a flange camera (eye-in-hand)."""
+    if camera_parent == "base":
+        return flange_board(spec)
+    return table_board(spec, table_height_m, (0.35, 0.0), math.pi / 2)

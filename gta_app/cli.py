@@ -330,7 +330,7 @@ def calibrate(
     views: int = typer.Option(12, "--views", "-n", min=5, max=40, help="How many views to capture."),
     poses: str = typer.Option("auto", "--poses", help="auto: the arm drives itself through planned poses; teach: you move it by hand."),
     yes: bool = typer.Option(False, "--yes", "-y", help="Do not ask before each automatic move."),
-    max_speed: float = typer.Option(0.3, "--max-speed", min=0.05, max=1.0, help="Joint speed limit of automatic moves, rad/s."),
+    max_speed: float = typer.Option(0.3, "--max-speed", min=0.05, max=1.5, help="Joint speed limit of automatic moves, rad/s."),
     squares: str = typer.Option("7x5", "--squares", help="Board squares, across x down."),
     square_mm: float = typer.Option(35.0, "--square-mm", help="Measured side of a printed square, mm."),
     marker_mm: float = typer.Option(26.0, "--marker-mm", help="Measured side of a printed marker, mm."),

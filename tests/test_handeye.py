@@ -19,6 +19,7 @@ from calibration.capture import (
     plan_views,
     start_candidates,
     view_is_readable,
+    viewing_distances,
 )
 from calibration.charuco import BoardSpec, observe_board
 from calibration.handeye import (
@@ -30,7 +31,7 @@ from calibration.handeye import (
     setup_for,
     solve_hand_eye,
 )
-from calibration.synthetic import MountedBoard, flange_board, render_board, table_board
+from calibration.synthetic import MountedBoard, render_board, sim_board_mount
 from drivers.piper.kinematics import flange_pose
 from gta_app.config import load_config
 
@@ -38,11 +39,6 @@ SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / 
 SPEC = BoardSpec()
 GEOMETRY = CellGeometry()
 VIEWS = 9
-
-
-def sim_mount(camera: str) -> MountedBoard:
-    """Where the simulated cell puts the board for each camera's calibration."""
-    return flange_board(SPEC) if camera == "primary" else table_board(SPEC, 0.0, (0.35, 0.0), math.pi / 2)
 
 
 def observe(model, mount: MountedBoard, flange_poses, noise_std: float = 1.0) -> list[HandEyeView]:
@@ -63,12 +59,10 @@ def models():
 def planned(request, models):
     """(model, mount, joint targets, views) for one camera, planned as `--poses auto` plans."""
     model = models[request.param]
-    mount = sim_mount(request.param)
+    mount = sim_board_mount(model.parent, SPEC, GEOMETRY.table_height_m)
     setup = setup_for(model)
-    distances = (0.5, 0.55) if setup == "eye_to_hand" else (0.28, 0.32)
-    q0, reference = find_start(
-        setup, model, SPEC, mount.T_parent_board, start_candidates(SPEC, distances), np.zeros(6), GEOMETRY
-    )
+    candidates = start_candidates(SPEC, viewing_distances(model, SPEC))
+    q0, reference = find_start(setup, model, SPEC, mount.T_parent_board, candidates, np.zeros(6), GEOMETRY)
     plan = [q0, *plan_views(setup, model, SPEC, mount.T_parent_board, reference, q0, VIEWS - 1, GEOMETRY)]
     return model, mount, plan, observe(model, mount, [flange_pose(q) for q in plan])
 
@@ -132,7 +126,7 @@ def test_too_few_views(planned) -> None:
 
 def test_pure_translation_is_refused(models) -> None:
     model = models["wrist"]
-    mount = sim_mount("wrist")
+    mount = sim_board_mount("flange", SPEC, 0.0)
     centre = mount.T_base_board(np.eye(4)) @ np.append(SPEC.center, 1.0)
     flanges = []
     for dx, dy in ((0, 0), (0.03, 0), (-0.03, 0.02), (0, -0.04), (0.02, 0.03), (-0.02, -0.02)):
@@ -145,7 +139,7 @@ def test_pure_translation_is_refused(models) -> None:
 
 def test_rotation_about_one_axis_is_refused(models) -> None:
     model = models["wrist"]
-    mount = sim_mount("wrist")
+    mount = sim_board_mount("flange", SPEC, 0.0)
     centre = (mount.T_base_board(np.eye(4)) @ np.append(SPEC.center, 1.0))[:3]
     start = look_at(centre + (-0.14, 0.0, 0.25), centre, up=(1.0, 0.0, 0.0))
     flanges = []
