@@ -74,8 +74,8 @@ class ControlConfig(Section):
     rate_hz: Annotated[float, Field(ge=10.0, le=1000.0)] = 200.0
     blend_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.25
     ease_in_s: Annotated[float, Field(ge=0.0, le=10.0)] = 2.0
-    on_quit: Literal["hold", "rest"] = "hold"
-    rest_pose_rad: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    gil_switch_interval_s: Annotated[float, Field(gt=0.0, le=0.005)] = 0.0005
+    realtime_priority: Annotated[int, Field(ge=1, le=99)] | None = None  # SCHED_FIFO; needs CAP_SYS_NICE
 
 
 class WatchdogConfig(Section):

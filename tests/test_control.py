@@ -40,7 +40,7 @@ def run_ticks(loop, start_ns, n):
 
 
 def expected(chunk, t_ns):
-    x = (t_ns - chunk.source_stamp_ns) / (chunk.dt * 1e9)
+    x = (t_ns - chunk.due_ns(0)) / (chunk.dt * 1e9)
     k = min(int(x), len(chunk.actions) - 2)
     return chunk.actions[k] + (x - k) * (chunk.actions[k + 1] - chunk.actions[k])
 

@@ -155,7 +155,7 @@ JSON_SCHEMAS: dict[str, dict[str, Any]] = {
             },
             "timings": _TIMINGS,
         },
-        "A chunk of absolute future targets; action k is due at source_stamp_ns + k * dt",
+        "A chunk of absolute future targets; action k is due at source_stamp_ns + (k + 1) * dt",
     ),
     "gta_app.Guidance": _object(
         {

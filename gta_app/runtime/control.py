@@ -297,8 +297,8 @@ class ControlLoop:
                 if pending is not None:
                     self._consider(pending, now_ns)
             if self._chunk is not None and now_ns > self._chunk.end_ns:
-                self._chunk = None
-                self._active = HoldTrajectory(self._previous)
+                self._chunk = None  # exhausted: hold where the trajectory ends (its final target)
+                self._active = HoldTrajectory(self._active.settled(now_ns).sample(now_ns))
 
         active = self._active.settled(now_ns)
         self._active = active

@@ -1,7 +1,7 @@
 """Time-indexed trajectories the control loop samples at its own rate.
 
-A chunk's action k is due at `source_stamp_ns + k * dt`; between actions the target is
-interpolated linearly. Switching from one trajectory to another goes through a `Blend`
+A chunk's action k is due at `source_stamp_ns + (k + 1) * dt` (ActionChunk.due_ns); between
+actions the target is interpolated linearly. Switching from one trajectory to another goes through a `Blend`
 whose weight rises as a smoothstep (zero slope at both ends), so the commanded position
 never jumps and the velocity changes by at most 1.5 * |difference| / duration.
 Each trajectory samples into its own preallocated buffer, so a control tick allocates
@@ -54,7 +54,7 @@ class ChunkTrajectory(Trajectory):
         self.chunk = chunk
         self._actions = actions
         self._deltas = np.diff(actions, axis=0) if len(actions) > 1 else np.zeros((0, 7))
-        self._source_ns = chunk.source_stamp_ns
+        self._first_ns = chunk.due_ns(0)
         self._dt_ns = chunk.dt * 1e9
         self._last = len(actions) - 1
         self.end_ns = chunk.due_ns(self._last)
@@ -62,7 +62,7 @@ class ChunkTrajectory(Trajectory):
 
     def position(self, t_ns: int) -> float:
         """Fractional action index at `t_ns`."""
-        return (t_ns - self._source_ns) / self._dt_ns
+        return (t_ns - self._first_ns) / self._dt_ns
 
     def sample(self, t_ns: int) -> np.ndarray:
         x = self.position(t_ns)
