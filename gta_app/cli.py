@@ -341,7 +341,8 @@ def calibrate(
     the setup's [cameras.<name>.calibration] with the date and residuals."""
     import click
 
-    from calibration.capture import CalibrationRequest, MotionError, run_calibration
+    from calibration.capture import MotionError
+    from calibration.procedure import CalibrationRequest, run_calibration
     from calibration.charuco import BoardSpec
     from calibration.handeye import CalibrationError
     from drivers.piper.arm import PiperConnectionError

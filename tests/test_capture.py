@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 
 from calibration.camera_model import load_camera_model
-from calibration.capture import CaptureSession, MotionError, firmware_speed_percent, move_to, still_frame
+from calibration.capture import CaptureSession, MotionError, move_to, still_frame
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError
+from calibration.procedure import firmware_speed_percent
 from gta_app.messages import ArmState, Frame
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"

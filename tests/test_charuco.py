@@ -10,7 +10,12 @@ import numpy as np
 import pytest
 
 from calibration.camera_model import load_camera_models, look_at
-from calibration.charuco import BoardNotFoundError, BoardSpec, detect_corners, observe_board
+from calibration.charuco import (
+    BoardNotFoundError,
+    BoardSpec,
+    detect_corners,
+    observe_board,
+)
 from calibration.handeye import rotation_angle_deg
 from calibration.synthetic import draw_board, flange_board, render_board, table_board
 

@@ -10,16 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.camera_model import look_at, load_camera_model, load_camera_models, save_camera_model
-from calibration.capture import (
-    LIMIT_MARGIN_RAD,
-    CellGeometry,
-    find_start,
-    path_is_clear,
-    plan_views,
-    start_candidates,
-    view_is_readable,
-    viewing_distances,
+from calibration.camera_model import (
+    load_camera_model,
+    load_camera_models,
+    look_at,
+    save_camera_model,
 )
 from calibration.charuco import BoardSpec, observe_board
 from calibration.handeye import (
@@ -30,6 +25,16 @@ from calibration.handeye import (
     rotation_angle_deg,
     setup_for,
     solve_hand_eye,
+)
+from calibration.poses import (
+    LIMIT_MARGIN_RAD,
+    CellGeometry,
+    find_start,
+    path_is_clear,
+    plan_views,
+    start_candidates,
+    view_is_readable,
+    viewing_distances,
 )
 from calibration.synthetic import MountedBoard, render_board, sim_board_mount
 from drivers.piper.kinematics import flange_pose
