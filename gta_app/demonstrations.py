@@ -30,18 +30,19 @@ from typing import Any
 
 from calibration.camera_model import CameraModel, camera_model_from_table
 from drivers.base import Camera
+from drivers.piper import codec
 from drivers.piper.arm import PiperArm
 from drivers.piper.leader import PiperLeader
 from gta_app.clock import wall_ns
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import CanFrame, Event, JointCommand
+from gta_app.messages import ArmState, CanFrame, Event, JointCommand
 from gta_app.recording import topics
 from gta_app.recording.writer import Recorder, default_recording_path
 
 DEMONSTRATION_KIND = "demonstration"
 DECISIONS = ("keep", "discard", "redo", "quit")
 PROMPT = "keep / discard / redo / quit, or task TEXT for the next episodes"
-PUMP_PERIOD_S = 0.005  # follower feedback arrives at 200 Hz
+HEALTH_PERIOD_S = 0.1
 LEADER_STALE_S = 0.25
 
 
@@ -60,12 +61,33 @@ def target_object(task: str, names: Sequence[str]) -> str:
 
 
 class EpisodeSink:
-    """Routes what the cell hears (CAN frames, leader commands, events) into the recorder of
-    the episode being recorded, and drops it between episodes. Called from driver threads."""
+    """Routes what the cell hears (CAN frames, follower states, leader commands, events) into
+    the recorder of the episode being recorded, and drops it between episodes. Called from
+    driver threads."""
 
     def __init__(self) -> None:
         self.recorder: Recorder | None = None
         self.events: list[Event] = []
+        self.states = 0
+
+    def follower_tap(self, follower: Callable[[], PiperArm]) -> Callable[[CanFrame], None]:
+        """A PiperArm tap recording the follower's state once per feedback cycle: at each
+        arm-status frame (0x2A1, 200 Hz), before it is decoded, so the state is the last
+        cycle's, whole. Driven by the frames, not a poller, it misses none under load."""
+
+        def tap(frame: CanFrame) -> None:
+            if frame.arbitration_id == codec.ARM_STATUS and self.recorder is not None:
+                self.state(follower().state())
+
+        return tap
+
+    def state(self, state: ArmState | None) -> None:
+        recorder = self.recorder
+        if recorder is None or state is None:
+            return
+        self.states += recorder.record_state(state)
+        if state.flange_pose is not None:
+            recorder.record_transform(topics.BASE_FRAME, topics.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
 
     def can(self, frame: CanFrame) -> None:
         recorder = self.recorder
@@ -138,6 +160,7 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
     models = _camera_models(config)
     sim = SimCell(
         models, objects, table_height_m=config.scene.table_height_m, on_event=sink.event, seed=seed,
+        tap=sink.follower_tap(lambda: sim.arm),
         fps={name: float(cam.fps) for name, cam in config.cameras.items()},
         speed_percent=config.arm.speed_percent, gripper_effort_nm=config.arm.gripper_effort_nm,
         fk_variant=config.arm.fk_variant,
@@ -178,7 +201,7 @@ def hardware_demonstration_cell(config: AppConfig, sink: EpisodeSink) -> Demonst
         raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim the setup must use driver = \"piper\"")
     arm = config.arm
     follower = PiperArm(interface=arm.interface, channel=arm.channel, speed_percent=arm.speed_percent,
-                        gripper_effort_nm=arm.gripper_effort_nm)
+                        gripper_effort_nm=arm.gripper_effort_nm, tap=sink.follower_tap(lambda: follower))
     leader = PiperLeader(arm.interface, arm.channel, tap=sink.can, on_command=sink.command)
     cameras: dict[str, Camera] = {}
     for name, cam in config.cameras.items():
@@ -195,44 +218,46 @@ def hardware_demonstration_cell(config: AppConfig, sink: EpisodeSink) -> Demonst
                              f"{arm.interface}:{arm.channel}", start, stop)
 
 
-class _Pump(threading.Thread):
-    """Feeds one episode's recorder: new camera frames, new follower states (with the flange
-    pose), and an event whenever the follower's faults change or the leader falls silent."""
+class _CameraPump(threading.Thread):
+    """Every new frame of one camera into the episode's recorder."""
 
-    def __init__(self, cell: DemonstrationCell, recorder: Recorder, sink: EpisodeSink) -> None:
-        super().__init__(name="demonstration-pump", daemon=True)
-        self.cell, self.recorder, self.sink = cell, recorder, sink
+    def __init__(self, camera: Camera, recorder: Recorder) -> None:
+        super().__init__(name=f"demonstration-{camera.name}", daemon=True)
+        self.camera, self.recorder = camera, recorder
         self.halt = threading.Event()
-        self.states = 0
         self.frames = 0
 
     def run(self) -> None:
-        seqs = {name: 0 for name in self.cell.cameras}
-        last_state_ns = 0
-        faults: tuple[str, ...] = ()
-        leader_silent = False
-        while not self.halt.wait(PUMP_PERIOD_S):
-            for name, camera in self.cell.cameras.items():
-                frame = camera.latest()
-                if frame is not None and frame.seq != seqs[name]:
-                    seqs[name] = frame.seq
-                    self.frames += self.recorder.record_frame(frame)
-            state = self.cell.follower.state()
-            if state is not None and state.stamp_ns != last_state_ns:
-                last_state_ns = state.stamp_ns
-                self.states += self.recorder.record_state(state)
-                if state.flange_pose is not None:
-                    self.recorder.record_transform(topics.BASE_FRAME, topics.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
-            if state is not None and state.faults != faults:
-                faults = state.faults
-                self.sink.event(Event(wall_ns(), "fault" if faults else "resume",
-                                      f"follower faults: {', '.join(faults)}" if faults else "follower faults cleared"))
-            command = self.cell.leader.latest()
-            silent = command is None or wall_ns() - command.stamp_ns > LEADER_STALE_S * 1e9
-            if silent != leader_silent:
-                leader_silent = silent
-                self.sink.event(Event(wall_ns(), "fault" if silent else "resume",
-                                      f"leader arm silent for over {LEADER_STALE_S:g} s" if silent else "leader arm streaming again"))
+        frame = self.camera.latest()
+        seq = 0 if frame is None else frame.seq
+        while not self.halt.is_set():
+            frame = self.camera.wait_newer(seq, 0.1)
+            if frame is not None:
+                seq = frame.seq
+                self.frames += self.recorder.record_frame(frame)
+
+
+class _HealthWatch:
+    """Events when the follower's faults change or the leader falls silent or comes back."""
+
+    def __init__(self, cell: DemonstrationCell, sink: EpisodeSink) -> None:
+        self.cell, self.sink = cell, sink
+        self.faults: tuple[str, ...] = ()
+        self.leader_silent = False
+
+    def check(self) -> None:
+        state = self.cell.follower.state()
+        faults = () if state is None else state.faults
+        if faults != self.faults:
+            self.faults = faults
+            self.sink.event(Event(wall_ns(), "fault" if faults else "resume",
+                                  f"follower faults: {', '.join(faults)}" if faults else "follower faults cleared"))
+        command = self.cell.leader.latest()
+        silent = command is None or wall_ns() - command.stamp_ns > LEADER_STALE_S * 1e9
+        if silent != self.leader_silent:
+            self.leader_silent = silent
+            self.sink.event(Event(wall_ns(), "fault" if silent else "resume",
+                                  f"leader arm silent for over {LEADER_STALE_S:g} s" if silent else "leader arm streaming again"))
 
 
 @dataclass
@@ -275,42 +300,47 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
                         queue_size=options.queue_size, cameras=tuple(cell.cameras))
     for model in cell.models.values():
         recorder.record_calibration(model)
-    pump = _Pump(cell, recorder, sink)
+    pumps = [_CameraPump(camera, recorder) for camera in cell.cameras.values()]
+    health = _HealthWatch(cell, sink)
     sink.events = []
+    sink.states = 0
     sink.recorder = recorder
     started = time.monotonic()
     reason = f"duration of {options.duration_s:g} s reached"
     try:
         sink.event(Event(wall_ns(), "episode_start", f"demonstration {index}: {task!r} on the {cell.kind} cell"))
-        pump.start()
+        for pump in pumps:
+            pump.start()
         try:
             cell.begin_episode(task)
         except ValueError as exc:
             raise DemonstrationError(f"cannot record {task!r}: {exc}") from None
         try:
             while (left := options.duration_s - (time.monotonic() - started)) > 0:
-                time.sleep(min(left, 0.1))
+                time.sleep(min(left, HEALTH_PERIOD_S))
+                health.check()
         except KeyboardInterrupt:
             reason = "ended early (Ctrl-C)"
         if cell.still_demonstrating():
             reason += "; the scripted demonstration was still running"
         sink.event(Event(wall_ns(), "episode_end", reason))
     except DemonstrationError:
-        _close(pump, sink, recorder)
+        _close(pumps, sink, recorder)
         path.unlink(missing_ok=True)
         raise
     finally:
-        _close(pump, sink, recorder)
-    dropped = recorder.stats().total_dropped
-    return Episode(path, task, time.monotonic() - started, pump.states, pump.frames, dropped, list(sink.events))
+        _close(pumps, sink, recorder)
+    return Episode(path, task, time.monotonic() - started, sink.states, sum(p.frames for p in pumps),
+                   recorder.stats().total_dropped, list(sink.events))
 
 
-def _close(pump: _Pump, sink: EpisodeSink, recorder: Recorder) -> None:
+def _close(pumps: Sequence[_CameraPump], sink: EpisodeSink, recorder: Recorder) -> None:
     """Stop feeding the recorder and finish its file; idempotent."""
-    pump.halt.set()
-    if pump.is_alive():
-        pump.join()
     sink.recorder = None
+    for pump in pumps:
+        pump.halt.set()
+        if pump.is_alive():
+            pump.join()
     recorder.close()
 
 

@@ -99,6 +99,7 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
         counts: dict[str, int] = {}
         for message in recording.messages(decode=False):
             counts[message.topic] = counts.get(message.topic, 0) + 1
+        status_frames = sum(m.data["id"] == 0x2A1 for m in recording.messages(topics.CAN_RX))
         span_s = (recording.end_ns - recording.start_ns) / 1e9
         events = [m.data for m in recording.messages(topics.EVENTS)]
         commands = list(recording.commands())
@@ -107,7 +108,10 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
     for camera in ("primary", "wrist"):
         assert counts[topics.image_topic(camera)] > 20 * span_s
         assert counts[topics.calibration_topic(camera)] == 1
-    assert counts[topics.ROBOT_STATE] > 100 * span_s and counts[topics.TF] >= counts[topics.ROBOT_STATE]
+    # One follower state per feedback cycle (each 0x2A1 heard), whatever the machine's load.
+    assert abs(counts[topics.ROBOT_STATE] - status_frames) <= 3 and status_frames > 150 * span_s
+    assert counts[topics.TF] >= counts[topics.ROBOT_STATE]
+    assert all(a.stamp_ns < b.stamp_ns for a, b in zip(states, states[1:]))
     assert counts[topics.ROBOT_COMMAND] > 150 * span_s
     assert counts[topics.CAN_RX] > 3000 * span_s  # leader commands and follower feedback, raw
     assert topics.CAN_TX not in counts
