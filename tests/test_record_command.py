@@ -200,3 +200,27 @@ def test_hardware_recording_without_a_follower_on_the_bus_says_what_to_check(tmp
     assert f"no joint feedback (0x2A5-0x2A7) from a follower Piper on virtual:{channel}" in result.output
     assert "a leader arm, 0x470 0xFA, streams no feedback" in result.output
     assert not out.exists()
+
+
+def test_a_leader_that_falls_silent_mid_episode_is_recorded_as_a_fault(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import threading
+
+    from gta_app.config import load_config
+    from gta_app.demonstrations import EpisodeSink, RecordOptions, record_episode, sim_demonstration_cell
+
+    experts = spy(monkeypatch, SimExpert)
+    sink = EpisodeSink()
+    cell = sim_demonstration_cell(load_config(None), sink)
+    cell.start()
+    try:
+        threading.Timer(0.8, experts[0].stop).start()  # the leader arm loses power
+        episode = record_episode(cell, sink, "pick up the red cup", 1, RecordOptions(tmp_path, duration_s=1.6))
+    finally:
+        cell.stop()
+    faults = [e for e in episode.events if e.kind == "fault"]
+    assert [e.message for e in faults] == ["leader arm silent for over 0.25 s"]
+    with open_recording(episode.path) as recording:
+        recorded = [m.data for m in recording.messages(topics.EVENTS)]
+        last_command_ns = list(recording.commands())[-1].stamp_ns
+    assert {"kind": "fault", "message": "leader arm silent for over 0.25 s"} in recorded
+    assert faults[0].stamp_ns - last_command_ns > 0.25e9
