@@ -202,14 +202,14 @@ def bench_actor(policy: Policy, wrist: Frame, arm: ArmState, state, args, device
     def head_only() -> None:
         sample_actions(policy.head, features, wrist_features, proprio, generator=policy.generator)
 
-    head_eager = line("head only (sample_actions) eager", timed(head_only, args.repeats, args.warmup, device), act)
+    head_eager = line("head only (sample_actions) eager", timed(head_only, args.repeats, args.warmup, device))
     best = min(act, head_eager)
     eager_denoise = policy.head.denoise
     try:
         policy.head.denoise = (torch.compile(eager_denoise, mode="reduce-overhead", dynamic=False)
                                if device.type == "cuda" else torch.compile(eager_denoise, backend="eager"))
         label = "CUDA graphs" if device.type == "cuda" else "dynamo, eager backend"
-        head_graph = line(f"head only, compiled step ({label})", timed(head_only, args.repeats, args.warmup, device), act)
+        head_graph = line(f"head only, compiled step ({label})", timed(head_only, args.repeats, args.warmup, device), head_eager)
         act_graph = line("act() with the compiled step", timed(lambda: policy.act(wrist, arm, state), args.repeats,
                                                                 args.warmup, device), act)
         best = min(best, head_graph, act_graph)
@@ -300,6 +300,8 @@ def main() -> None:
         bench_together(policy, policy.reasoner, primary, wrist, arm, state, args.tokens, args.together_seconds, device)
 
     cot_hz, head_hz = 1000.0 / cot_ms, 1000.0 / head_ms
+    if args.tiny:
+        return  # the targets are for the real sizes
     print(f"Target CoT >= 4 Hz ({args.tokens} tokens): {cot_hz:.2f} Hz {'PASS' if cot_hz >= 4 else 'MISS'}")
     print(f"Target head >= 30 Hz: {head_hz:.2f} Hz {'PASS' if head_hz >= 30 else 'MISS'}")
     if device.type == "cuda":

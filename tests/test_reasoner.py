@@ -144,6 +144,9 @@ def test_static_cache_and_compiled_step_decode_the_same(loaded, reasoner, frame,
     thought = static.think(frame, prompt_text, decode_tokens=12)
     assert thought.token_ids == expected.token_ids
     torch.testing.assert_close(thought.features, expected.features, rtol=1e-4, atol=1e-4)
+    cache = static._static
+    again = static.think(frame, prompt_text, decode_tokens=12)  # the one cache, reset, not reallocated
+    assert static._static is cache and again.token_ids == expected.token_ids
 
 
 def test_multi_token_verification_pass_and_rollback(reasoner, frame, prompt_text):

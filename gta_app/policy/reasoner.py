@@ -31,6 +31,7 @@ from transformers import Cache, DynamicCache, PreTrainedTokenizerBase, Qwen3VLFo
 
 from gta_app.policy.vision import ImagePreprocessor, Patches
 
+STATIC_CACHE_TOKENS = 1536  # one preallocated cache covers a long prompt plus a 768-token CoT
 COT_START = "<|cot_start|>"
 COT_END = "<|cot_end|>"
 DEFAULT_LAYERS = (-4, -3, -2, -1)
@@ -97,6 +98,7 @@ class Reasoner:
         self.layers = list(layers)
         self.static_cache = static_cache
         self._compiled_step: Callable[..., Step] | None = None
+        self._static: StaticCache | None = None
         self.device = vlm.device
         self.image_token_id = vlm.config.image_token_id
         if use_cot:
@@ -147,16 +149,26 @@ class Reasoner:
         image = self.vlm.model.get_image_features(pixel_values, grid, return_dict=True)
         token_types = (prompt.input_ids == self.image_token_id).to(torch.int32)
         positions, delta = self.vlm.model.get_rope_index(prompt.input_ids, token_types, image_grid_thw=grid)
-        text_config = self.vlm.config.text_config
-        if self.static_cache:
-            length = prompt.input_ids.shape[1] + (max_new_tokens or self.cot_max_length)
-            cache: Cache = StaticCache(config=text_config, max_cache_len=length)
-        else:
-            cache = DynamicCache(config=text_config)
+        cache = self._new_cache(prompt.input_ids.shape[1] + (max_new_tokens or self.cot_max_length))
         step = self._forward(prompt.input_ids, positions, cache, mm_encoder_outputs={"image": image})
         start = [self.cot_start_id] if self.use_cot else []
         decoding = Decoding(cache=cache, rope_delta=int(delta[0, 0]), token_ids=start, features=[step.features])
         return decoding, step
+
+    def _new_cache(self, length: int) -> Cache:
+        """A fresh cache for `length` tokens; the static one is allocated once and reset.
+
+        Reusing one static cache keeps its tensors at fixed addresses, so a captured
+        decode step (CUDA graph) is recorded once, not once per thought.
+        """
+        if not self.static_cache:
+            return DynamicCache(config=self.vlm.config.text_config)
+        if self._static is None or self._static.get_max_length() < length:
+            size = max(length, STATIC_CACHE_TOKENS)
+            self._static = StaticCache(config=self.vlm.config.text_config, max_cache_len=size)
+        else:
+            self._static.reset()
+        return self._static
 
     @torch.inference_mode()
     def forward_tokens(self, token_ids: torch.Tensor, decoding: Decoding) -> Step:
