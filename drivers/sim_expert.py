@@ -12,9 +12,9 @@ kinematics' IK along the Cartesian path, fingers closing across the radial direc
 the gripper leaning 30 degrees away from the base (the Piper's wrist cannot point straight
 down close to the table). Between demonstrations the leader stays where it last was.
 
-A follower in linkage mode is powered by the linkage itself; the simulated firmware has no
-linkage mode, so `start()` sends the enable (0x471) a follower needs, twice as the vendor
-advises, before streaming.
+On the bench the follower is enabled before teleoperation starts; the simulated firmware
+starts unpowered and has no leader/follower linkage, so `start()` sends the enable (0x471) a
+follower needs, twice as the vendor advises, before streaming. The app never sends it.
 """
 
 from __future__ import annotations
