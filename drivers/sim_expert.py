@@ -169,11 +169,6 @@ class SimExpert:
         with self._lock:
             return bool(self._segments) and time.monotonic() - self._t0 < self._segments[-1].end_s
 
-    def target(self) -> tuple[np.ndarray, float] | None:
-        """The leader's current command: joint angles (rad) and gripper opening (m)."""
-        with self._lock:
-            return None if self._target is None else (self._target[0].copy(), self._target[1])
-
     def _plan(self, target: str, q_now: np.ndarray, gripper_now: float) -> list[_Segment]:
         obj = self.scene.objects[target]
         x, y = obj.position_m
