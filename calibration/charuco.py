@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -110,6 +111,18 @@ class BoardSpec:
             raise ValueError(f"pixels_per_square must be >= 1 and margin_px >= 0, got {pixels_per_square}, {margin_px}")
         size = (self.squares_x * pixels_per_square + 2 * margin_px, self.squares_y * pixels_per_square + 2 * margin_px)
         return self.board.generateImage(size, marginSize=margin_px, borderBits=1)
+
+
+def write_printable(path: str | Path, spec: BoardSpec, dpi: int = 300) -> tuple[float, float]:
+    """Save the board as a PNG that prints at its true size (the DPI is stored in the file)
+    with a quarter-square white margin; returns the printed size in mm."""
+    from PIL import Image
+
+    pixels_per_square = int(round(spec.square_m / 0.0254 * dpi))
+    image = spec.image(pixels_per_square, margin_px=pixels_per_square // 4)
+    Image.fromarray(image).save(path, dpi=(dpi, dpi))
+    height, width = image.shape
+    return width / dpi * 25.4, height / dpi * 25.4
 
 
 @dataclass(frozen=True)

@@ -323,7 +323,7 @@ def entry() -> None:
 
 @app.command()
 def calibrate(
-    camera: str = typer.Option(..., "--camera", help="primary (eye-to-hand: board on the flange) or wrist (eye-in-hand: board on the table)."),
+    camera: str | None = typer.Option(None, "--camera", help="primary (eye-to-hand: board on the flange) or wrist (eye-in-hand: board on the table)."),
     config: Path | None = CONFIG_OPTION,
     output: Path | None = typer.Option(None, "--output", "-o", help="Write a calibrated copy of the setup here (a new file) instead of updating --config."),
     sim: bool = typer.Option(False, "--sim", help="Calibrate in the simulated cell; the board is drawn into its camera views."),
@@ -336,19 +336,35 @@ def calibrate(
     marker_mm: float = typer.Option(26.0, "--marker-mm", help="Measured side of a printed marker, mm."),
     dictionary: str = typer.Option("DICT_4X4_50", "--dictionary", help="ArUco dictionary of the markers."),
     legacy_pattern: bool = typer.Option(False, "--legacy-pattern", help="The board was made by OpenCV < 4.6 (or a generator that follows it)."),
+    board_image: Path | None = typer.Option(None, "--board-image", help="Only write the board as a PNG that prints at true size (300 dpi), then exit."),
 ) -> None:
     """Find a camera's pose by hand-eye calibration from views of a ChArUco board, and write it to
     the setup's [cameras.<name>.calibration] with the date and residuals."""
     import click
 
     from calibration.capture import MotionError
-    from calibration.procedure import CalibrationRequest, run_calibration
-    from calibration.charuco import BoardSpec
+    from calibration.charuco import BoardSpec, write_printable
     from calibration.handeye import CalibrationError
+    from calibration.procedure import CalibrationRequest, run_calibration
     from drivers.piper.arm import PiperConnectionError
     from gta_app.config import SIM_SETUP
 
+    try:
+        across, down = (int(n) for n in squares.lower().split("x"))
+        spec = BoardSpec(across, down, square_mm / 1000.0, marker_mm / 1000.0, dictionary, legacy_pattern)
+    except ValueError as exc:
+        _usage(f"board: {exc}" if "x" in squares else f"--squares {squares!r}: expected e.g. 7x5")
+    if board_image is not None:
+        try:
+            width_mm, height_mm = write_printable(board_image, spec)
+        except (OSError, ValueError) as exc:
+            _usage(f"--board-image {board_image}: {exc}")
+        typer.echo(f"wrote {board_image}: {spec.describe()}; it prints "
+                   f"{width_mm:.0f} x {height_mm:.0f} mm at 100 %: measure a printed square and pass --square-mm")
+        return
     setup = load_setup(config)
+    if camera is None:
+        _usage("--camera is required: primary or wrist")
     if camera not in setup.cameras:
         _usage(f"--camera {camera!r}: the setup has cameras {', '.join(setup.cameras)}")
     if poses not in ("auto", "teach"):
@@ -363,11 +379,6 @@ def calibrate(
         _usage(f"--output {output} exists; pass --config {output} to update it in place")
     if output is None and source.resolve() == SIM_SETUP.resolve():
         _usage(f"the shipped setup {SIM_SETUP} is not overwritten: pass --output PATH for the calibrated copy")
-    try:
-        across, down = (int(n) for n in squares.lower().split("x"))
-        spec = BoardSpec(across, down, square_mm / 1000.0, marker_mm / 1000.0, dictionary, legacy_pattern)
-    except ValueError as exc:
-        _usage(f"board: {exc}" if "x" in squares else f"--squares {squares!r}: expected e.g. 7x5")
 
     class Console:
         def say(self, text: str) -> None:

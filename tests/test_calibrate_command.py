@@ -85,3 +85,31 @@ def test_bad_options_exit_2_with_the_reason(args, message, tmp_path) -> None:
     assert result.exit_code == 2, result.output
     assert message in result.output
     assert not output.exists()
+
+
+def test_board_image_is_written_without_a_setup(tmp_path) -> None:
+    image = tmp_path / "board.png"
+    result = run("--board-image", str(image), "--squares", "6x4", "--square-mm", "40", "--marker-mm", "30")
+    assert result.exit_code == 0, result.output
+    assert f"wrote {image}: 6 x 4 squares of 40 mm, 30 mm DICT_4X4_50 markers" in result.output
+    assert image.stat().st_size > 0
+
+
+def test_hardware_setup_with_a_silent_arm_exits_1_and_writes_nothing(tmp_path) -> None:
+    import tomlkit
+
+    document = tomlkit.parse(SIM_SETUP.read_text())
+    document["arm"]["driver"] = "piper"
+    document["arm"]["interface"] = "virtual"
+    document["arm"]["channel"] = f"calibrate-silent-{id(tmp_path)}"
+    document["arm"]["connect_timeout_s"] = 0.3
+    for camera in ("primary", "wrist"):
+        document["cameras"][camera]["driver"] = "realsense"
+        document["cameras"][camera]["serial"] = "000000000000"
+    setup = tmp_path / "hardware.toml"
+    setup.write_text(tomlkit.dumps(document))
+    before = setup.read_text()
+    result = run("--camera", "wrist", "--config", str(setup), "--yes")
+    assert result.exit_code == 1, result.output
+    assert "no feedback from the Piper on virtual:calibrate-silent-" in result.output
+    assert setup.read_text() == before

@@ -15,6 +15,7 @@ from calibration.charuco import (
     BoardSpec,
     detect_corners,
     observe_board,
+    write_printable,
 )
 from calibration.handeye import rotation_angle_deg
 from calibration.synthetic import draw_board, flange_board, render_board, table_board
@@ -154,3 +155,18 @@ def test_mounted_boards_in_the_sim_frames(models) -> None:
 def test_draw_board_checks_the_image_size(models) -> None:
     with pytest.raises(ValueError, match="image is 320x240 but camera 'primary' is 640x480"):
         draw_board(np.zeros((240, 320, 3), np.uint8), models["primary"], camera_board(0.5), SPEC)
+
+
+def test_printable_board_keeps_its_true_size_and_is_detectable(tmp_path) -> None:
+    from PIL import Image
+
+    path = tmp_path / "board.png"
+    width_mm, height_mm = write_printable(path, SPEC, dpi=150)
+    assert width_mm <= 297 - 20 and height_mm <= 210 - 10  # A4 landscape with printer margins
+    with Image.open(path) as image:
+        assert image.info["dpi"] == pytest.approx((150, 150), abs=0.05)  # PNG stores dots per metre
+        pixels = np.asarray(image)
+    # 35 mm at 150 dpi is 207 px per square; the quarter-square margin is white.
+    assert pixels.shape == (5 * 207 + 2 * 51, 7 * 207 + 2 * 51)
+    ids, _, _ = detect_corners(pixels, SPEC)
+    assert len(ids) == SPEC.corner_count
