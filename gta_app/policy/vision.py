@@ -41,7 +41,7 @@ class ImagePreprocessor:
     def __call__(self, rgb: np.ndarray) -> Patches:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an HxWx3 uint8 image, got shape {rgb.shape} dtype {rgb.dtype}")
-        image = Image.fromarray(rgb, mode="RGB").resize(MODEL_IMAGE_SIZE, Image.LANCZOS)
+        image = Image.fromarray(rgb).resize(MODEL_IMAGE_SIZE, Image.LANCZOS)
         out = self.processor(images=[image], return_tensors="pt")
         grid = out["image_grid_thw"].to(torch.long)
         return Patches(pixel_values=out["pixel_values"], grid_thw=grid)
