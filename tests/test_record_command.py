@@ -224,3 +224,52 @@ def test_a_leader_that_falls_silent_mid_episode_is_recorded_as_a_fault(tmp_path:
         last_command_ns = list(recording.commands())[-1].stamp_ns
     assert {"kind": "fault", "message": "leader arm silent for over 0.25 s"} in recorded
     assert faults[0].stamp_ns - last_command_ns > 0.25e9
+
+
+class _Silent:
+    """A follower and a leader that report nothing (the session logic needs no hardware)."""
+
+    def state(self) -> None:
+        return None
+
+    def latest(self) -> None:
+        return None
+
+
+def _session_words(tmp_path: Path, words: str, episodes: int) -> tuple[list[Path], list[str], list[str]]:
+    from gta_app.demonstrations import DemonstrationCell, EpisodeSink, RecordOptions, run_session
+
+    def check(task: str) -> None:
+        if "hat" in task:
+            raise ValueError("no hats here")
+
+    cell = DemonstrationCell(_Silent(), _Silent(), {}, {}, "test", "none", lambda: None, lambda: None, check_task=check)
+    said: list[str] = []
+    kept = run_session(cell, EpisodeSink(), task="pick up the red cup", episodes=episodes,
+                       options=RecordOptions(tmp_path, duration_s=0.05), lines=iter(words.splitlines(keepends=True)),
+                       say=said.append)
+    tasks = []
+    for path in kept:
+        with open_recording(path) as recording:
+            tasks.append(recording.metadata["task"])
+    return kept, tasks, said
+
+
+def test_quit_keeps_the_last_episode_and_stops(tmp_path: Path) -> None:
+    kept, tasks, said = _session_words(tmp_path, "keep\nquit\n", episodes=5)
+    assert len(kept) == 2 and sorted(tmp_path.iterdir()) == sorted(kept)
+    assert said[-1] == f"2 demonstration(s) kept in {tmp_path}"
+
+
+def test_end_of_input_keeps_the_episode_and_stops(tmp_path: Path) -> None:
+    kept, _, said = _session_words(tmp_path, "discard\n", episodes=3)
+    assert len(kept) == 1 and list(tmp_path.iterdir()) == kept
+    assert "console closed: keeping this episode and stopping" in said
+
+
+def test_a_task_change_applies_to_the_next_episode_and_redo_keeps_the_task(tmp_path: Path) -> None:
+    words = "task pick up the blue cup\nredo\nKEEP\ntask pick up the hat\n\nkeep\n"
+    kept, tasks, said = _session_words(tmp_path, words, episodes=2)
+    assert tasks == ["pick up the red cup", "pick up the blue cup"]
+    assert "task unchanged: no hats here" in said
+    assert len(list(tmp_path.iterdir())) == 2
