@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -115,3 +117,11 @@ def test_tiny_policy_comes_from_the_user_cache(tmp_path):
     assert entry.name.startswith("tiny-") and policy.checkpoint_id.startswith("ckpt-0@")
     assert Policy.tiny(cache_root=tmp_path).checkpoint_id == policy.checkpoint_id
     assert len(list(tmp_path.iterdir())) == 1
+
+
+def test_checkpoint_with_more_views_than_the_app_feeds_is_refused(tmp_path):
+    checkpoint_dir, base_dir = write_tiny_checkpoint(tmp_path)
+    config = json.loads((checkpoint_dir / "config.json").read_text())
+    (checkpoint_dir / "config.json").write_text(json.dumps(config | {"num_views": 3}))
+    with pytest.raises(ValueError, match="trained with num_views 3"):
+        Policy.load(checkpoint_dir, base_dir)

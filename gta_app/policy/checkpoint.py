@@ -68,6 +68,13 @@ class LoadedCheckpoint:
     def cot_max_length(self) -> int:
         return int(self.config.get("cot_max_length", 768))
 
+    @property
+    def feature_layers(self) -> list[int]:
+        """Decoder layers averaged into the head's features, as the checkpoint was trained."""
+        if self.config.get("vlm_use_multi_layer", False):
+            return list(self.config.get("vlm_multi_layer_indices", [-1]))
+        return [int(self.config.get("vlm_hidden_layer", -1))]
+
 
 def default_dtype(device: torch.device) -> torch.dtype:
     """bf16 on GPUs (what the checkpoints are trained in), fp32 on the CPU."""

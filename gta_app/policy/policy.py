@@ -28,19 +28,24 @@ from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
 
+VIEWS = 2  # the primary view (into the VLM) and one wrist view (into the head)
+
+
 class Policy:
     """A loaded GTA-VLA checkpoint with its reasoner and actor."""
 
     def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0) -> None:
+        if loaded.head.config.num_views != VIEWS:
+            raise ValueError(
+                f"the checkpoint was trained with num_views {loaded.head.config.num_views}; this app feeds "
+                f"{VIEWS} (primary + wrist), and the head has no mask for missing views"
+            )
         self.loaded = loaded
         self.head = loaded.head
         self.action_space = loaded.action_space
-        config = loaded.config
-        layers = config.get("vlm_multi_layer_indices", [-1]) if config.get("vlm_use_multi_layer", False) \
-            else [config.get("vlm_hidden_layer", -1)]
         self.reasoner = Reasoner(
             loaded.vlm, loaded.tokenizer, loaded.image_preprocessor,
-            use_cot=loaded.use_cot, cot_max_length=loaded.cot_max_length, layers=layers,
+            use_cot=loaded.use_cot, cot_max_length=loaded.cot_max_length, layers=loaded.feature_layers,
         )
         self.wrist_encoder = VisionEncoder(loaded.wrist_visual)
         self.actor_device = next(self.head.parameters()).device
