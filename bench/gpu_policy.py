@@ -209,7 +209,8 @@ def bench_actor(policy: Policy, wrist: Frame, arm: ArmState, state, args, device
         policy.head.denoise = (torch.compile(eager_denoise, mode="reduce-overhead", dynamic=False)
                                if device.type == "cuda" else torch.compile(eager_denoise, backend="eager"))
         label = "CUDA graphs" if device.type == "cuda" else "dynamo, eager backend"
-        head_graph = line(f"head only, compiled step ({label})", timed(head_only, args.repeats, args.warmup, device), head_eager)
+        head_graph = line(f"head only, compiled step ({label})",
+                          timed(head_only, args.repeats, args.warmup, device), head_eager)
         act_graph = line("act() with the compiled step", timed(lambda: policy.act(wrist, arm, state), args.repeats,
                                                                 args.warmup, device), act)
         best = min(best, head_graph, act_graph)

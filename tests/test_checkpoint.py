@@ -243,7 +243,8 @@ def test_misshaped_tensor_is_named_with_both_shapes(copy_of):
     key = "transformer.pos_emb"
     tensors[key] = torch.zeros(1, 10, tensors[key].shape[2])
     rewrite(copy_of[0], tensors)
-    with pytest.raises(CheckpointError, match=r"transformer\.pos_emb \(1, 10, 64\) in model\.safetensors, model \(1, 208, 64\)"):
+    expected = r"transformer\.pos_emb \(1, 10, 64\) in model\.safetensors, model \(1, 208, 64\)"
+    with pytest.raises(CheckpointError, match=expected):
         load_checkpoint(*copy_of)
 
 
@@ -258,7 +259,8 @@ def test_vocabulary_mismatch(copy_of):
     key = "vlm.model.language_model.embed_tokens.weight"
     tensors[key] = tensors[key][:-1].clone()
     rewrite(copy_of[0], tensors)
-    with pytest.raises(CheckpointError, match=r"vocabulary mismatch: .* has 293 rows .* plus the 12 CoT tokens needs 294"):
+    expected = r"vocabulary mismatch: .* has 293 rows .* plus the 12 CoT tokens needs 294"
+    with pytest.raises(CheckpointError, match=expected):
         load_checkpoint(*copy_of)
 
 
