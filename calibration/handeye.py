@@ -11,11 +11,12 @@ B_i = T_camera_board seen in view i:
 Writing M_i = A_i^-1 (eye-to-hand) or A_i (eye-in-hand), both read Y = M_i X B_i, which is
 the AX = XB problem `cv2.calibrateHandEye` solves. We start from Park and Martin's method
 (least squares on the rotation group over all motion pairs; among OpenCV's closed forms it
-is the one the literature finds most robust to noise) and then refine X and Y together by
-minimising the reprojection error of every detected corner in every view. That is the
-maximum-likelihood estimate under pixel noise: it weighs each view by how well its corners
-constrain the pose, instead of trusting each per-view PnP pose equally, and it removes the
-closed form's split of rotation from translation.
+is the one the literature finds most robust to noise) and then refine X and Y together so
+that every view's estimate of the board, Y_i = M_i X B_i, agrees best with Y: the quantity
+the residuals below report, with a robust loss. This removes the closed form's split of
+rotation from translation. Minimising the corners' reprojection error instead is the right
+estimate only while the arm's pose feedback is far more precise than the image: with joint
+errors of 0.02 degrees it was worse than Park alone in our simulations (bench/README.md).
 
 The reported residuals are how consistently the views agree on the board: the RMS distance
 of the board centre and the RMS angle of the board orientation, over views, between Y_i =
@@ -41,6 +42,7 @@ Setup = Literal["eye_to_hand", "eye_in_hand"]
 MIN_VIEWS = 5
 MIN_ROTATION_DEG = 10.0  # the largest rotation between two views must reach this
 MIN_AXIS_SPREAD_DEG = 15.0  # rotation axes must differ by about this much
+ROTATION_LEVER_M = 0.1  # weighs a radian of board rotation like 10 cm of board displacement
 ROTATE_HINT = "rotate the flange about at least two different axes (by 20 to 40 degrees) between views"
 
 
@@ -165,33 +167,31 @@ def _initial_guess(motions: list[np.ndarray], boards: list[np.ndarray]) -> tuple
 
 
 def _refine(
-    x0: np.ndarray, y0: np.ndarray, motions: list[np.ndarray], views: Sequence[HandEyeView], spec: BoardSpec, model: CameraModel
+    x0: np.ndarray, y0: np.ndarray, motions: list[np.ndarray], boards: list[np.ndarray], spec: BoardSpec
 ) -> tuple[np.ndarray, np.ndarray]:
-    """X and Y that minimise every corner's reprojection error (robust soft-L1 loss, 1 px scale).
+    """X and Y under which the views agree best on the board: least squares over every view of
+    the board centre's offset (m) and its rotation (rad, times a 0.1 m lever) between
+    Y_i = M_i X B_i and Y, with a soft-L1 loss past 1 mm so one spoiled view cannot drag it.
 
     Both are parametrised as small corrections, X = X0 exp(dx) and Y = Y0 exp(dy), so the
     rotation parameters stay far from the Rodrigues singularity.
     """
-    inverse_motions = [np.linalg.inv(m) for m in motions]
-    object_points = [spec.corners[v.observation.corner_ids] for v in views]
-    observed = np.concatenate([v.observation.image_points for v in views]).reshape(-1)
-    k, dist = model.camera_matrix, model.dist_coeffs
+    centre = np.append(spec.center, 1.0)
 
     def poses(params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return x0 @ _pose(params[0:3], params[3:6]), y0 @ _pose(params[6:9], params[9:12])
 
     def residuals(params: np.ndarray) -> np.ndarray:
         x, y = poses(params)
-        x_inv = np.linalg.inv(x)
-        projected = []
-        for m_inv, points in zip(inverse_motions, object_points, strict=True):
-            camera_board = x_inv @ m_inv @ y
-            rvec = cv2.Rodrigues(camera_board[:3, :3])[0]
-            pixels, _ = cv2.projectPoints(points, rvec, camera_board[:3, 3], k, dist)
-            projected.append(pixels.reshape(-1))
-        return np.concatenate(projected) - observed
+        y_inv = np.linalg.inv(y)
+        out = []
+        for m, b in zip(motions, boards, strict=True):
+            disagreement = y_inv @ m @ x @ b
+            out.append((disagreement @ centre - centre)[:3])
+            out.append(ROTATION_LEVER_M * cv2.Rodrigues(disagreement[:3, :3])[0].reshape(3))
+        return np.concatenate(out)
 
-    solution = least_squares(residuals, np.zeros(12), method="trf", loss="soft_l1", f_scale=1.0, x_scale="jac")
+    solution = least_squares(residuals, np.zeros(12), method="trf", loss="soft_l1", f_scale=0.001, x_scale="jac")
     return poses(solution.x)
 
 
@@ -208,7 +208,7 @@ def solve_hand_eye(
     motions = _motions(setup, [v.T_base_flange for v in views])
     boards = [v.observation.T_camera_board for v in views]
     x0, y0 = _initial_guess(motions, boards)
-    x, y = _refine(x0, y0, motions, views, spec, model)
+    x, y = _refine(x0, y0, motions, boards, spec)
     return _assess(setup, x, y, motions, views, spec, model)
 
 
