@@ -125,7 +125,9 @@ class PolicyConfig(Section):
     flow_steps: Annotated[int, Field(ge=1, le=100)] = 10
     seed: int = 0
     speculative: bool = True
-    torch_threads: Annotated[int, Field(ge=1)] | None = None
+    # Per worker. On a CPU the two workers share the cores with the control, CAN and camera
+    # threads: more torch threads than cores starve those and trip the watchdogs.
+    torch_threads: Annotated[int, Field(ge=1)] | None = 1
 
 
 class RecordingConfig(Section):

@@ -128,8 +128,7 @@ def test_each_sim_fault_holds_the_arm_in_time(tmp_path, fault, watchdog, limit_s
                      "--sim-fault", fault)
     assert result.returncode == 0, result.stderr  # the process kept running to the end
     by_topic = topic_messages(path)  # and the recording is valid
-    start = next(m.log_time_ns for m in by_topic["/events"] if m.data["kind"] == "episode_start")
-    fault_ns = start + 3e9
+    fault_ns = next(m.log_time_ns for m in by_topic["/events"] if "injected" in m.data["message"])
     trips = [m for m in by_topic["/events"] if m.data["kind"] in ("watchdog", "fault") and watchdog in m.data["message"]
              and m.log_time_ns >= fault_ns]
     assert trips, [e["message"] for e in events(by_topic)]

@@ -78,6 +78,7 @@ class Cell:
             self._stop()
 
     def inject(self, fault: SimFault) -> None:
+        """Inject `fault` now (the session schedules it)."""
         if self._inject is None:
             raise ConfigError(f"--sim-fault {fault.kind} needs the simulated cell (--sim)")
         self._inject(fault)
@@ -107,7 +108,7 @@ def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], No
         sim.arm, dict(sim.cameras), models, "sim",
         _start=lambda: sim.start(connect_timeout=config.arm.connect_timeout_s),
         _stop=sim.stop,
-        _inject=lambda fault: sim.inject(fault.kind, fault.at_s, camera=fault.camera),
+        _inject=lambda fault: sim.inject(fault.kind, None, camera=fault.camera),
     )
 
 

@@ -280,11 +280,13 @@ class ControlLoop:
                 self._emit("resume", f"resumed; easing in from the measured pose over {self.ease_in_s:g} s")
 
         causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_stamp(), self._newest_chunk_ns)
+        if causes:  # a cause that went away and came back is a new trip, and says so again
+            present = {c.key for c in self._causes}
+            for cause in causes:
+                if cause.key not in present:
+                    self._latched[cause.key] = cause
+                    self._emit(cause.kind, cause.message)
         self._causes = causes
-        for cause in causes:
-            if cause.key not in self._latched:
-                self._latched[cause.key] = cause
-                self._emit(cause.kind, cause.message)
 
         if self._latched or self._operator_hold is not None:
             if not self._holding:

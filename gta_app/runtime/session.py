@@ -271,10 +271,19 @@ class Session:
         self._start_workers()
         self._start_console()
         self._record_flags()
+        self.event("episode_start", f"task {opts.task!r} on the {self.cell.kind} cell")
         for fault in opts.faults:
             if fault.kind not in WORKER_FAULTS:
-                self.cell.inject(fault)
-        self.event("episode_start", f"task {opts.task!r} on the {self.cell.kind} cell")
+                timer = threading.Timer(fault.at_s, self._inject, (fault,))
+                timer.daemon = True
+                timer.start()
+                self._teardown.append(timer.cancel)
+
+    def _inject(self, fault: SimFault) -> None:
+        assert self.cell is not None
+        self.cell.inject(fault)
+        where = f" ({fault.camera})" if fault.kind == "camera-freeze" else ""
+        self.event("sim_fault", f"injected {fault.kind}{where} at {fault.at_s:g} s")
 
     def _open_recording(self) -> None:
         from gta_app.recording.writer import Recorder, default_recording_path
