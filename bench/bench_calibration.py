@@ -4,8 +4,9 @@ For each camera of the simulated cell, the planner's safe views (as `gta-app cal
 --poses auto` plans them) are rendered with sensor noise, the board is detected, and the
 camera pose is solved twice: Park and Martin's closed form alone (the baseline, what
 `cv2.calibrateHandEye` gives) and `solve_hand_eye` (that closed form refined by the
-board-consistency least squares). Joint-encoder noise on the flange poses models a real arm's feedback. Printed:
-pose errors against the sim's truth (median and worst over trials), and per-step timings.
+board-consistency least squares). Joint-encoder noise on the flange poses models a real
+arm's feedback. Printed: pose errors against the sim's truth (median and worst over
+trials), and per-step timings.
 
     .venv/bin/python bench/bench_calibration.py [--trials 5] [--views 12]
 """
