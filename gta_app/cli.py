@@ -338,8 +338,8 @@ def calibrate(
     legacy_pattern: bool = typer.Option(False, "--legacy-pattern", help="The board was made by OpenCV < 4.6 (or a generator that follows it)."),
     board_image: Path | None = typer.Option(None, "--board-image", help="Only write the board as a PNG that prints at true size (300 dpi), then exit."),
 ) -> None:
-    """Find a camera's pose by hand-eye calibration from views of a ChArUco board, and write it to
-    the setup's [cameras.<name>.calibration] with the date and residuals."""
+    """Find a camera's pose by hand-eye calibration from views of a ChArUco board, and write it into
+    the setup file (cameras.<name>.calibration) with the date and residuals."""
     import click
 
     from calibration.capture import MotionError
