@@ -178,7 +178,7 @@ def describe(outcome: ViewOutcome) -> str:
     return f"{outcome.label}: board seen, {seen.corner_count} corners, reprojection {seen.reprojection_rms_px:.2f} px"
 
 
-def _capture_taught(session: CaptureSession, request: CalibrationRequest, operator: Operator) -> None:
+def capture_taught(session: CaptureSession, request: CalibrationRequest, operator: Operator) -> None:
     operator.say(
         "Teach mode: press the arm's teach button and move it by hand; the app sends it no commands. "
         f"For each view, put the board fully in the {request.camera} camera's image from a new angle "
@@ -190,7 +190,7 @@ def _capture_taught(session: CaptureSession, request: CalibrationRequest, operat
         operator.say(describe(session.capture()))
 
 
-def _capture_planned(session: CaptureSession, request: CalibrationRequest, geometry: CellGeometry, operator: Operator) -> None:
+def capture_planned(session: CaptureSession, request: CalibrationRequest, geometry: CellGeometry, operator: Operator) -> None:
     first = session.capture()
     operator.say(describe(first))
     if first.view is None:
@@ -223,9 +223,9 @@ def run_calibration(request: CalibrationRequest, config: AppConfig, operator: Op
             grace_s=cell.feedback_grace_s,
         )
         if request.poses == "teach":
-            _capture_taught(session, request, operator)
+            capture_taught(session, request, operator)
         else:
-            _capture_planned(session, request, geometry, operator)
+            capture_planned(session, request, geometry, operator)
         result = session.solve()
         model = calibrated_model(session.model, result, datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
     finally:

@@ -170,3 +170,57 @@ def test_firmware_speed_limit_sits_above_the_host_profile() -> None:
     assert firmware_speed_percent(0.3, 100) == 15
     assert firmware_speed_percent(0.01, 100) == 5
     assert firmware_speed_percent(1.5, 40) == 40
+
+
+def test_teach_mode_captures_where_the_person_put_the_arm_and_solves() -> None:
+    """A person (the operator double) moves the arm to each pose before pressing Enter; the
+    camera double shows the board as the true camera sees it there."""
+    from calibration.poses import CellGeometry, find_start, plan_views, start_candidates, viewing_distances
+    from calibration.procedure import CalibrationRequest, capture_taught
+    from calibration.synthetic import render_board, sim_board_mount
+    from drivers.piper.kinematics import flange_pose
+
+    model = load_camera_model(SIM_SETUP, "primary")
+    spec, geometry = BoardSpec(), CellGeometry()
+    mount = sim_board_mount("base", spec, 0.0)
+    candidates = start_candidates(spec, viewing_distances(model, spec))
+    q0, reference = find_start("eye_to_hand", model, spec, mount.T_parent_board, candidates, np.zeros(6), geometry)
+    poses = [q0, *plan_views("eye_to_hand", model, spec, mount.T_parent_board, reference, q0, 5, geometry)]
+    arm = ScriptedArm(q0)
+    camera = ScriptedCamera(np.zeros((480, 640, 3), dtype=np.uint8))
+    camera.name = "primary"
+
+    class Person:
+        def __init__(self) -> None:
+            self.said: list[str] = []
+            self.placed = 0
+
+        def say(self, text: str) -> None:
+            self.said.append(text)
+
+        def confirm(self, question: str) -> bool:
+            raise AssertionError("teach mode never moves the arm, so it never asks to")
+
+        def ready(self, prompt: str) -> bool:
+            if self.placed == len(poses):
+                return False  # "q": done before the requested count
+            q = poses[self.placed]
+            self.placed += 1
+            arm.q = np.array(q)
+            flange = flange_pose(q)
+            camera.image = render_board(model, np.linalg.inv(model.T_base_camera(flange)) @ mount.T_base_board(flange), spec)
+            return True
+
+    person = Person()
+    request = CalibrationRequest("primary", SIM_SETUP, SIM_SETUP, False, 8, "teach", 0.3, spec)
+    session = CaptureSession(arm, camera, model, spec, teaching=True)
+    try:
+        capture_taught(session, request, person)
+    finally:
+        camera.stop()
+    assert not arm.commands and arm.holds == 0  # the arm was only listened to
+    assert len(session.views) == len(poses) == 6
+    assert sum("board seen" in line for line in person.said) == 6
+    result = session.solve()
+    delta = np.linalg.inv(model.T_parent_camera) @ result.T_parent_camera
+    assert np.linalg.norm(delta[:3, 3]) < 0.002
