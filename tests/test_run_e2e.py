@@ -9,6 +9,8 @@ finalized recording.
 from __future__ import annotations
 
 import os
+import pty
+import select
 import signal
 import subprocess
 import sys
@@ -160,3 +162,57 @@ def test_ctrl_c_exits_130_quickly_with_a_finished_recording(tmp_path):
     assert elapsed < 2.0
     by_topic = topic_messages(path)
     assert any("interrupted" in e["message"] for e in events(by_topic) if e["kind"] == "episode_end")
+
+
+def test_console_over_a_pty_steers_the_next_reasoning_cycle(tmp_path):
+    path = tmp_path / "console.mcap"
+    master, slave = pty.openpty()
+    process = subprocess.Popen([*APP, "run", "--task", "pick the red cup", "--sim", "--record", str(path)],
+                               stdin=slave, stdout=slave, stderr=slave, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    os.close(slave)
+    screen = bytearray()
+
+    def read_until(text: str, timeout: float = 90.0) -> None:
+        deadline = time.monotonic() + timeout
+        while text.encode() not in screen:
+            assert time.monotonic() < deadline and process.poll() is None, screen.decode(errors="replace")[-2000:]
+            if select.select([master], [], [], 0.1)[0]:
+                try:
+                    screen.extend(os.read(master, 65536))
+                except OSError:
+                    break
+
+    def type_line(line: str) -> None:
+        os.write(master, (line + "\n").encode())
+
+    try:
+        read_until("console ready")
+        type_line("p 320 240 red cup")
+        read_until("with affordance")
+        time.sleep(2.5)  # at least one reasoning cycle on the new epoch
+        type_line("b 10 10 10 50")
+        read_until("zero area")
+        type_line("clear")
+        type_line("t 100 100 300 300")
+        read_until("follow the gripper path")
+        time.sleep(2.5)
+        type_line("quit")
+        process.wait(timeout=30)
+    finally:
+        process.kill()
+        os.close(master)
+    assert process.returncode == 0, screen.decode(errors="replace")[-2000:]
+
+    by_topic = topic_messages(path)
+    point = "pick the red cup with affordance <|affordance_2d_start|>(500,500)<|affordance_2d_end|>"
+    trace = ("pick the red cup, follow the gripper path <|gripper_path_2d_start|>"
+             "(156,208);(234,312);(312,416);(390,520);(468,625)<|gripper_path_2d_end|>")
+    lines = [m.data for m in by_topic["/operator/guidance"]]
+    assert [(g["line"], g["applied"]) for g in lines] == [
+        ("p 320 240 red cup", True), ("b 10 10 10 50", False), ("clear", True), ("t 100 100 300 300", True),
+        ("quit", True)]  # every typed line is recorded
+    assert lines[0]["instruction"] == point and lines[3]["instruction"] == trace
+    assert "zero area" in lines[1]["error"] and lines[1]["instruction"] is None
+    by_epoch = {m.data["epoch"]: m.data["instruction"] for m in by_topic["/policy/reasoning"]}
+    assert by_epoch[0] == "pick the red cup" and by_epoch[1] == point and by_epoch[3] == trace
+    assert 2 not in by_epoch or by_epoch[2] == "pick the red cup"  # `clear`, replaced at once by the trace
