@@ -19,10 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration import handeye
 from calibration.camera_model import load_camera_models
 from calibration.charuco import BoardSpec, observe_board
-from calibration.handeye import HandEyeView, rotation_angle_deg, setup_for, solve_hand_eye
+from calibration.handeye import HandEyeView, park_closed_form, rotation_angle_deg, setup_for, solve_hand_eye
 from calibration.poses import CellGeometry, find_start, plan_views, start_candidates, viewing_distances
 from calibration.synthetic import render_board, sim_board_mount
 from drivers.piper.kinematics import flange_pose
@@ -75,9 +74,8 @@ def main() -> None:
                 detect_ms.append(1000 * (time.perf_counter() - t))
                 measured_q = q + np.radians(args.joint_noise_deg) * rng.standard_normal(6)
                 views.append(HandEyeView(flange_pose(measured_q), observation, f"view {i + 1}"))
-            motions = handeye._motions(setup, [v.T_base_flange for v in views])
             t = time.perf_counter()
-            park, _ = handeye._initial_guess(motions, [v.observation.T_camera_board for v in views])
+            park, _ = park_closed_form(setup, views)
             park_ms.append(1000 * (time.perf_counter() - t))
             t = time.perf_counter()
             result = solve_hand_eye(setup, views, model, spec)

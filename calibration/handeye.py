@@ -151,7 +151,11 @@ def _mean_pose(poses: Sequence[np.ndarray]) -> np.ndarray:
     return pose
 
 
-def _initial_guess(motions: list[np.ndarray], boards: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def park_closed_form(setup: Setup, views: Sequence[HandEyeView]) -> tuple[np.ndarray, np.ndarray]:
+    """(X, Y) from OpenCV's Park and Martin closed form, Y the mean of the views' board poses:
+    the starting point of `solve_hand_eye`, and the baseline it is measured against."""
+    motions = _motions(setup, [v.T_base_flange for v in views])
+    boards = [v.observation.T_camera_board for v in views]
     rotation, translation = cv2.calibrateHandEye(
         [m[:3, :3] for m in motions],
         [m[:3, 3] for m in motions],
@@ -207,7 +211,7 @@ def solve_hand_eye(
     check_motion(setup, [v.T_base_flange for v in views])
     motions = _motions(setup, [v.T_base_flange for v in views])
     boards = [v.observation.T_camera_board for v in views]
-    x0, y0 = _initial_guess(motions, boards)
+    x0, y0 = park_closed_form(setup, views)
     x, y = _refine(x0, y0, motions, boards, spec)
     return _assess(setup, x, y, motions, views, spec, model)
 
