@@ -7,7 +7,7 @@ follower firmware executes those frames; nothing else in the cell is driven, so 
 recorded is exactly what a teleoperated demonstration on the bench would record.
 
 A pick has four phases: move above the object while opening the gripper, descend
-straight onto it, close the gripper, lift straight up. Joint targets come from the
+straight onto it, close the gripper (gently across the object's width), lift straight up. Joint targets come from the
 kinematics' IK along the Cartesian path, fingers closing across the radial direction and
 the gripper leaning 30 degrees away from the base (the Piper's wrist cannot point straight
 down close to the table). Between demonstrations the leader stays where it last was.
@@ -38,10 +38,13 @@ ABOVE_M = 0.10  # pre-grasp height over the grasp point
 LIFT_M = 0.15
 APPROACH_SPEED_RAD_S = 1.2  # sets the approach duration from the largest joint move
 MIN_APPROACH_S = 1.0
-DESCEND_S = 1.0
+DESCEND_S = 0.8
 SETTLE_S = 0.2
-CLOSE_S = 0.6
-LIFT_S = 1.0
+# Closing: quickly to just wider than the object, gently across its width (as an operator
+# feels for contact, and so the fingers' approach is seen at any camera rate), then shut.
+CLOSE_NEAR_S, CLOSE_CONTACT_S, CLOSE_SHUT_S = 0.2, 0.5, 0.2
+CONTACT_BAND_M = 0.01
+LIFT_S = 0.8
 PATH_STEPS = 10  # IK points along each straight segment
 
 
@@ -158,7 +161,7 @@ class SimExpert:
             current = self._target
         if current is None:
             raise RuntimeError("start the expert before asking for a demonstration")
-        segments = self._plan(target, *current)
+        segments = self._plan(target, current[0])
         with self._lock:
             self._t0 = time.monotonic()
             self._segments = segments
@@ -169,7 +172,7 @@ class SimExpert:
         with self._lock:
             return bool(self._segments) and time.monotonic() - self._t0 < self._segments[-1].end_s
 
-    def _plan(self, target: str, q_now: np.ndarray, gripper_now: float) -> list[_Segment]:
+    def _plan(self, target: str, q_now: np.ndarray) -> list[_Segment]:
         obj = self.scene.objects[target]
         x, y = obj.position_m
         table = self.scene.table_height_m
@@ -181,13 +184,19 @@ class SimExpert:
         lift = self._line(x, y, grasp_z, grasp_z + LIFT_M, descent[-1], target)
         approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
         t = 0.0
-        segments = [_Segment(t, approach_s, np.stack([q_now, above]), (gripper_now, GRIPPER_MAX_M))]
+        # Open at once: the fingers must be wide before they reach the object.
+        segments = [_Segment(t, approach_s, np.stack([q_now, above]), (GRIPPER_MAX_M, GRIPPER_MAX_M))]
         t += approach_s
         segments.append(_Segment(t, DESCEND_S, descent, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
         t += DESCEND_S + SETTLE_S
         hold = np.stack([descent[-1], descent[-1]])
-        segments.append(_Segment(t, CLOSE_S, hold, (GRIPPER_MAX_M, 0.0)))
-        t += CLOSE_S + SETTLE_S
+        near = min(obj.width_m + CONTACT_BAND_M, GRIPPER_MAX_M)
+        past = max(obj.width_m - CONTACT_BAND_M, 0.0)
+        for duration, opening in ((CLOSE_NEAR_S, (GRIPPER_MAX_M, near)), (CLOSE_CONTACT_S, (near, past)),
+                                  (CLOSE_SHUT_S, (past, 0.0))):
+            segments.append(_Segment(t, duration, hold, opening))
+            t += duration
+        t += SETTLE_S
         segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
         return segments
 

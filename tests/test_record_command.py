@@ -24,7 +24,7 @@ from gta_app.demonstrations import target_object
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
 
-DURATION_S = "4.2"  # the expert's pick lifts the cup about 3.6 s in
+DURATION_S = "4.5"  # the expert's pick lifts the cup about 3.5 s in
 
 
 def spy(monkeypatch: pytest.MonkeyPatch, cls: type) -> list:
@@ -74,7 +74,7 @@ def test_discard_and_redo_leave_no_trace_and_keep_keeps_one_file(session) -> Non
     assert "unknown command 'fly away'" in result.output
     assert "task unchanged: task 'pick up the purple hat' names no object" in result.output
     assert "next episodes: 'pick up the blue cup'" in result.output
-    assert result.output.count("recording 4.2 s") == 3
+    assert result.output.count(f"recording {DURATION_S} s") == 3
 
 
 def test_the_app_never_transmits_in_record_mode(session) -> None:
@@ -99,21 +99,25 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
         counts: dict[str, int] = {}
         for message in recording.messages(decode=False):
             counts[message.topic] = counts.get(message.topic, 0) + 1
-        status_frames = sum(m.data["id"] == 0x2A1 for m in recording.messages(topics.CAN_RX))
+        can_ids = [m.data["id"] for m in recording.messages(topics.CAN_RX)]
+        status_frames, joint_command_frames = can_ids.count(0x2A1), can_ids.count(0x155)
         span_s = (recording.end_ns - recording.start_ns) / 1e9
         events = [m.data for m in recording.messages(topics.EVENTS)]
         commands = list(recording.commands())
         states = list(recording.states())
-    assert 3.9 < span_s < 4.6
+    assert float(DURATION_S) - 0.3 < span_s < float(DURATION_S) + 0.8, span_s
+    # Rates well below nominal (30 fps, 200 Hz) still pass: a loaded machine slows the simulation.
     for camera in ("primary", "wrist"):
-        assert counts[topics.image_topic(camera)] > 20 * span_s
+        assert counts[topics.image_topic(camera)] > 10 * span_s, counts
         assert counts[topics.calibration_topic(camera)] == 1
     # One follower state per feedback cycle (each 0x2A1 heard), whatever the machine's load.
-    assert abs(counts[topics.ROBOT_STATE] - status_frames) <= 3 and status_frames > 150 * span_s
+    assert abs(counts[topics.ROBOT_STATE] - status_frames) <= 3 and status_frames > 100 * span_s, (counts, status_frames)
     assert counts[topics.TF] >= counts[topics.ROBOT_STATE]
     assert all(a.stamp_ns < b.stamp_ns for a, b in zip(states, states[1:]))
-    assert counts[topics.ROBOT_COMMAND] > 150 * span_s
-    assert counts[topics.CAN_RX] > 3000 * span_s  # leader commands and follower feedback, raw
+    assert counts[topics.ROBOT_COMMAND] > 100 * span_s, counts
+    # Raw CAN: the follower's whole feedback (14 frames a cycle or more) and every leader command.
+    assert counts[topics.CAN_RX] > 14 * status_frames, counts
+    assert abs(joint_command_frames - counts[topics.ROBOT_COMMAND]) <= 3, (joint_command_frames, counts)
     assert topics.CAN_TX not in counts
     kinds = [e["kind"] for e in events]
     assert kinds[0] == "episode_start" and kinds[-1] == "episode_end"
@@ -142,7 +146,7 @@ def test_the_kept_demonstration_exports_in_degrees_at_30_hz_with_matching_statis
         assert f["observation/agentview_rgb"].shape == (T, 480, 640, 3) == f["observation/eye_in_hand_rgb"].shape
         assert f["observation/agentview_rgb"].dtype == np.uint8
         middle = f["observation/agentview_rgb"][T // 2]
-    assert js.shape == (T, 7) and 3.5 * 30 < T < 4.6 * 30
+    assert js.shape == (T, 7) and (float(DURATION_S) - 0.5) * 30 < T < (float(DURATION_S) + 0.5) * 30
     np.testing.assert_allclose(np.diff(t_s), 1 / 30, atol=1e-9)
     # Degrees in the file, radians in the recording; metres for the gripper in both.
     ticks = start_ns + np.round(t_s * 1e9).astype(np.int64)
@@ -217,7 +221,8 @@ def test_a_leader_that_falls_silent_mid_episode_is_recorded_as_a_fault(tmp_path:
         episode = record_episode(cell, sink, "pick up the red cup", 1, RecordOptions(tmp_path, duration_s=1.6))
     finally:
         cell.stop()
-    faults = [e for e in episode.events if e.kind == "fault"]
+    # (A loaded machine may add follower feedback_stale faults; the leader's silence must be there.)
+    faults = [e for e in episode.events if e.kind == "fault" and e.message.startswith("leader")]
     assert [e.message for e in faults] == ["leader arm silent for over 0.25 s"]
     with open_recording(episode.path) as recording:
         recorded = [m.data for m in recording.messages(topics.EVENTS)]

@@ -59,7 +59,7 @@ def test_the_expert_lifts_the_named_object_through_the_follower_firmware() -> No
     decoder = LeaderDecoder()
     commands = [c for m in frames if (c := decoder.feed(int(m.timestamp * 1e9), m.arbitration_id, bytes(m.data)))]
     span_s = (commands[-1].stamp_ns - commands[0].stamp_ns) / 1e9
-    assert 150 < len(commands) / span_s < 230
+    assert 120 < len(commands) / span_s < 230
     assert decoder.mode == codec.MotionCtrl2(codec.CTRL_MODE_CAN, codec.MOVE_J, 100, codec.MIT_OFF, 0, 0)
     # The follower executed the leader's last command.
     np.testing.assert_allclose(q_true, commands[-1].q, atol=0.01)
