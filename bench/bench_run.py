@@ -7,13 +7,13 @@ allocator start clean. The probe only appends stamps from the session's fan-outs
 from the moment the workers start to the end of the episode.
 
 Scenarios (rounds interleaved so load from other processes falls on all of them alike):
-  idle        the workers are not started: the baseline of the same loop, cell and recorder
-  busy        both workers flat out, torch's default thread count
-  busy-t1     both workers, `policy.torch_threads = 1`
-  -si         and a 0.5 ms GIL switch interval (what ControlLoop(gil_switch_interval_s=) sets)
-  -gcf        and `gc.collect(); gc.freeze()` once the policy is loaded and warmed up, so the
-              first full collection does not walk the model's millions of objects while the
-              arm and cameras are live
+  idle      the workers are not started: the baseline of the same loop, cell and recorder
+  busy      both workers flat out, the setup as it is (sim.toml: one torch thread per
+            worker, 0.5 ms GIL switch interval)
+  busy-t2   two torch threads per worker (torch's default on a 2-core machine)
+  busy-si5  Python's default 5 ms GIL switch interval instead of 0.5 ms
+  -gcf      `gc.collect(); gc.freeze()` once the policy is loaded and warmed up, so a full
+            collection never walks the model's objects while the arm and cameras are live
 With --resume (default) the bench resumes after a watchdog trip as an operator would, so
 every trip is counted and chunks keep executing; without it a trip latches the hold.
 
@@ -51,8 +51,8 @@ TRIP_KINDS = ("watchdog", "fault")
 class Scenario:
     name: str
     workers: bool
-    torch_threads: int | None = None
-    switch_interval_s: float | None = None
+    torch_threads: int | None = None  # None: the setup's policy.torch_threads
+    switch_interval_s: float | None = None  # None: the setup's control.gil_switch_interval_s
     gc_freeze: bool = False
 
 
@@ -62,10 +62,9 @@ SCENARIOS = {
         Scenario("idle", workers=False),
         Scenario("idle-gcf", workers=False, gc_freeze=True),
         Scenario("busy", workers=True),
-        Scenario("busy-t1", workers=True, torch_threads=1),
-        Scenario("busy-t1-si", workers=True, torch_threads=1, switch_interval_s=0.0005),
-        Scenario("busy-t1-gcf", workers=True, torch_threads=1, gc_freeze=True),
-        Scenario("busy-t1-si-gcf", workers=True, torch_threads=1, switch_interval_s=0.0005, gc_freeze=True),
+        Scenario("busy-t2", workers=True, torch_threads=2),
+        Scenario("busy-si5", workers=True, switch_interval_s=0.005),
+        Scenario("busy-gcf", workers=True, gc_freeze=True),
     )
 }
 
@@ -271,12 +270,11 @@ def rate_hz(arrivals: list[int]) -> float:
 
 
 def run_child(scenario: Scenario, seconds: float, resume: bool, workdir: Path) -> dict:
-    if scenario.switch_interval_s is not None:
-        sys.setswitchinterval(scenario.switch_interval_s)
     from gta_app.config import load_config
     from gta_app.runtime.session import RunOptions
 
-    overrides = {"policy.torch_threads": scenario.torch_threads, "viewer.sink": "none"}
+    overrides = {"policy.torch_threads": scenario.torch_threads, "viewer.sink": "none",
+                 "control.gil_switch_interval_s": scenario.switch_interval_s}
     config = load_config(None, overrides)
     options = RunOptions(task=TASK, source="sim", duration_s=seconds, record=True,
                          record_path=workdir / f"{scenario.name}.mcap", viewer="none")
@@ -309,6 +307,8 @@ def run_child(scenario: Scenario, seconds: float, resume: bool, workdir: Path) -
     end_stats = probe.stats_at_end or probe.control.stats()
     return {
         "scenario": asdict(scenario),
+        "torch_threads": config.policy.torch_threads,
+        "gil_switch_interval_s": config.control.gil_switch_interval_s,
         "exit_code": code,
         "window_s": (end - start) / 1e9,
         "period_error_us": hist_percentiles_us(hist_diff(probe.stats_at_start, end_stats)),
@@ -358,8 +358,10 @@ def recording_figures(path: Path, feedback_s: float) -> dict:
 
     with open_recording(path) as rec:
         rx = [m.log_time_ns for m in rec.messages(topics.CAN_RX, decode=False)]
-        events = [m.data for m in rec.messages(topics.EVENTS)]
-    trips = [f"{e['kind']}: {e['message']}" for e in events if e.get("kind") in TRIP_KINDS]
+        events = [(m.log_time_ns, m.data) for m in rec.messages(topics.EVENTS)]
+    start = next((t for t, e in events if e.get("kind") == "episode_start"), rx[0] if rx else 0)
+    trips = [f"{(t - start) / 1e9:6.2f} s after episode_start [{e['kind']}] {e['message']}"
+             for t, e in events if e.get("kind") in TRIP_KINDS]
     return {"can_rx": gaps(rx, rx[0], rx[-1], feedback_s * 1e3) if rx else {}, "trips": trips}
 
 
@@ -417,6 +419,11 @@ def best(runs: list[dict]) -> dict:
 
 def report(results: dict[str, list[dict]]) -> None:
     base = best(results["idle"]) if results.get("idle") else None
+    for name, runs in results.items():
+        r = runs[0]
+        print(f"{name}: workers {'on' if r['scenario']['workers'] else 'off'}, torch_threads {r['torch_threads']},"
+              f" GIL switch interval {r['gil_switch_interval_s'] * 1e3:g} ms,"
+              f" gc freeze {'yes' if r['scenario']['gc_freeze'] else 'no'}; {len(runs)} runs")
     print("\n== control loop period error at 200 Hz (window: workers start .. episode end) ==")
     print(f"{'scenario':12} {'load':>5} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7} {'missed':>6}"
           f" {'p99/idle':>8} {'max/idle':>8}")
@@ -533,7 +540,7 @@ def main() -> None:
                       f" peak RSS {c['peak_rss_mib']:.0f} MiB (sampled), ru_maxrss {c['ru_maxrss_mib']:.0f} MiB;"
                       f" /can/rx max gap {rx.get('max_ms', float('nan')):.1f} ms ({rx.get('over', 0)} over 50 ms);"
                       f" {len(c.get('trips', []))} watchdog/fault events")
-                for t in c.get("trips", [])[:6]:
+                for t in c.get("trips", [])[:8]:
                     print(f"    {t}")
             print(f"peak RSS target < 2048 MiB: best {min(c['peak_rss_mib'] for c in everything['cli']):.0f} MiB")
     if args.json:
