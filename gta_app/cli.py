@@ -10,6 +10,8 @@ import typer
 
 from gta_app import __version__
 
+EXIT_HARDWARE = 3  # the arm or a camera could not be reached at start
+
 app = typer.Typer(
     name="gta-app",
     help="Run and steer the GTA-VLA policy on an AgileX Piper arm (or its simulated cell).",
@@ -266,7 +268,7 @@ def record(
         cell.start()
     except (PiperConnectionError, LeaderSilentError, ConnectionError, RuntimeError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_HARDWARE) from None
     try:
         run_session(cell, sink, task=task, episodes=episodes, options=options,
                     lines=iter(sys.stdin.readline, ""), say=typer.echo)
@@ -397,7 +399,10 @@ def calibrate(
     request = CalibrationRequest(camera, source, output or source, use_sim, views, poses, max_speed, spec)  # type: ignore[arg-type]
     try:
         result, model = run_calibration(request, setup, Console())
-    except (CalibrationError, MotionError, PiperConnectionError, RuntimeError) as exc:
+    except PiperConnectionError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_HARDWARE) from None
+    except (CalibrationError, MotionError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(1) from None
     typer.echo(f"{'view':>8} {'board mm':>9} {'board deg':>9} {'reproj px':>9}")

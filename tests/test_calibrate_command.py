@@ -110,6 +110,6 @@ def test_hardware_setup_with_a_silent_arm_exits_1_and_writes_nothing(tmp_path) -
     setup.write_text(tomlkit.dumps(document))
     before = setup.read_text()
     result = run("--camera", "wrist", "--config", str(setup), "--yes")
-    assert result.exit_code == 1, result.output
+    assert result.exit_code == 3, result.output
     assert "no feedback from the Piper on virtual:calibrate-silent-" in result.output
     assert setup.read_text() == before

@@ -200,7 +200,7 @@ def test_hardware_recording_without_a_follower_on_the_bus_says_what_to_check(tmp
     setup.write_text(text)
     out = tmp_path / "o"
     result = CliRunner().invoke(app, ["record", "-c", str(setup), "--task", "pick up the red cup", "--output-dir", str(out)])
-    assert result.exit_code == 1, result.output
+    assert result.exit_code == 3, result.output
     assert f"no joint feedback (0x2A5-0x2A7) from a follower Piper on virtual:{channel}" in result.output
     assert "a leader arm, 0x470 0xFA, streams no feedback" in result.output
     assert not out.exists()
