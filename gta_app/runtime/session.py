@@ -20,7 +20,9 @@ import numpy as np
 
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
+from drivers.piper.codec import ARM_STATUS
+from gta_app.messages import ArmState, CanFrame, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
+from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
 from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
@@ -97,8 +99,21 @@ def camera_pump(camera, sink: Callable[[Any], None], stop: threading.Event) -> P
     return Pump(f"pump-{camera.name}", step, stop)
 
 
+def state_on_status_frame(arm, sink: Callable[[Any], None]) -> Callable[[CanFrame], None]:
+    """A CAN tap passing the arm's state on once per feedback cycle, at each arm-status frame
+    (0x2A1, 200 Hz): driven by the frames themselves, so a busy machine loses none."""
+
+    def tap(frame: CanFrame) -> None:
+        if frame.arbitration_id == ARM_STATUS and frame.direction == "rx":
+            state = arm.state()
+            if state is not None:
+                sink(state)
+
+    return tap
+
+
 def arm_pump(arm, sink: Callable[[Any], None], stop: threading.Event, rate_hz: float) -> Pump:
-    """Arm state at the feedback rate: the newest decoded state whenever its stamp moved."""
+    """Arm state of a bus-less (replayed) arm: the newest state whenever its stamp moved."""
     last = 0
     period = 1.0 / rate_hz
 
@@ -132,11 +147,12 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     dtype = None if p.dtype == "auto" else getattr(__import__("torch"), p.dtype)
     if p.checkpoint is None:
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
-        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device)
+        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device,
+                           speculative=p.speculative)
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
     return Policy.load(p.checkpoint, p.base_model, reasoner_device=p.reasoner_device,
-                       actor_device=p.actor_device, dtype=dtype, seed=seed)
+                       actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative)
 
 
 def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
@@ -253,7 +269,10 @@ class Session:
         for camera in self.cell.cameras.values():
             pump = camera_pump(camera, self.on_frame, self._pumps_stop)
             pump.start()
-        arm_pump(self.cell.arm, self.on_state, self._pumps_stop, config.control.rate_hz).start()
+        if self.cell.kind == "replay":
+            arm_pump(self.cell.arm, self.on_state, self._pumps_stop, config.control.rate_hz).start()
+        else:
+            self.on_can.sinks.append(state_on_status_frame(self.cell.arm, self.on_state))
 
         self.directives = DirectiveHolder(opts.task, opts.guidance)
         self.cache = ReasoningCache()
@@ -310,13 +329,18 @@ class Session:
         r = self.recorder
         self.on_event.sinks.append(r.record_event)
         self.on_frame.sinks.append(r.record_frame)
-        self.on_state.sinks.append(r.record_state)
+        self.on_state.sinks.extend([r.record_state, self._record_flange])
         self.on_can.sinks.append(r.record_can)
         self.on_command.sinks.append(r.record_command)
         self.on_chunk.sinks.append(r.record_chunk)
         self.on_reasoning.sinks.append(self._record_reasoning)
         self.on_guidance.sinks.append(r.record_guidance)
         self.say(f"recording to {path}")
+
+    def _record_flange(self, state: ArmState) -> None:
+        assert self.recorder is not None
+        if state.flange_pose is not None:
+            self.recorder.record_transform(BASE_FRAME, FLANGE_FRAME, state.flange_pose, state.stamp_ns)
 
     def _record_reasoning(self, state: ReasoningState) -> None:
         from gta_app.overlays import annotation_layers
