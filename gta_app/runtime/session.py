@@ -31,6 +31,7 @@ from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
 EXIT_OK, EXIT_USAGE, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
+FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
 
 
@@ -263,6 +264,7 @@ class Session:
         except (ConnectionError, TimeoutError, OSError, RuntimeError) as exc:
             raise HardwareUnreachable(str(exc)) from exc
         self._teardown.append(self.cell.stop)
+        self._adopt_camera_intrinsics()
         if self.recorder is not None:
             for model in self.cell.models.values():
                 self.recorder.record_calibration(model)
@@ -297,6 +299,21 @@ class Session:
                 timer.daemon = True
                 timer.start()
                 self._teardown.append(timer.cancel)
+
+    def _adopt_camera_intrinsics(self) -> None:
+        """Wait for each camera's first frame; where the device reports its own intrinsics
+        (RealSense, a recording), they replace the setup file's."""
+        assert self.cell is not None
+        for name, camera in self.cell.cameras.items():
+            frame = camera.wait_newer(0, FIRST_FRAME_TIMEOUT_S)
+            if frame is None:
+                raise HardwareUnreachable(f"camera {name}: no frame within {FIRST_FRAME_TIMEOUT_S:g} s of starting")
+            model = self.cell.models[name]
+            if frame.intrinsics is not None and frame.intrinsics != model.intrinsics:
+                self.cell.models[name] = dataclasses.replace(model, intrinsics=frame.intrinsics)
+                k = frame.intrinsics
+                self.event("calibration", f"camera {name}: intrinsics from the device "
+                                          f"(fx {k.fx:.1f}, fy {k.fy:.1f}, cx {k.cx:.1f}, cy {k.cy:.1f})")
 
     def _inject(self, fault: SimFault) -> None:
         assert self.cell is not None
