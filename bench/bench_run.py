@@ -81,7 +81,7 @@ class Probe:
         # the probe itself lengthen the garbage collector's pauses.
         self.rx_id, self.rx_stamp, self.rx_arrival = array("q"), array("q"), array("q")  # every RX frame
         self.frames: dict[str, tuple[array, array]] = {}  # camera -> (stamps, seqs)
-        self.commands = 0
+        self.command_stamps = array("q")
         self.starts: list[tuple[int, int]] = []  # (chunk source stamp, first command stamp)
         self.chunks: list[tuple[int, int, float]] = []  # (source stamp, arrival, act ms)
         self.reasonings: list[tuple[int, int, float]] = []  # (source stamp, arrival, reason ms)
@@ -110,7 +110,7 @@ class Probe:
     def command(self, command) -> None:
         # The loop's executing chunk (private, read-only): a change marks the first command
         # computed from a newly started chunk.
-        self.commands += 1
+        self.command_stamps.append(command.stamp_ns)
         chunk = self.control._chunk
         if chunk is not None and chunk is not self._last_chunk:
             self.starts.append((chunk.chunk.source_stamp_ns, command.stamp_ns))
@@ -327,7 +327,10 @@ def run_child(scenario: Scenario, seconds: float, resume: bool, workdir: Path) -
                      "obs_to_publish_ms": pct([(a - s) / 1e6 for s, a, _ in reasonings])},
         "chunks_started": len(in_window),
         "trips": trips,
-        "commands": probe.commands,
+        "commands": len(probe.command_stamps),
+        # Ticks stamp their commands with wall time: the longest interval minus one period is
+        # the worst lateness exactly, where the histogram's top bin only says "over 20 ms".
+        "tick_interval_max_ms": gaps(np.frombuffer(probe.command_stamps, np.int64), start, end, 0.0)["max_ms"],
         "gc_tracked_objects_after_load": probe.tracked_objects,
         "maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
@@ -426,7 +429,7 @@ def report(results: dict[str, list[dict]]) -> None:
               f" gc freeze {'yes' if r['scenario']['gc_freeze'] else 'no'}; {len(runs)} runs")
     print("\n== control loop period error at 200 Hz (window: workers start .. episode end) ==")
     print(f"{'scenario':12} {'load':>5} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7} {'missed':>6}"
-          f" {'p99/idle':>8} {'max/idle':>8}")
+          f" {'p99/idle':>8} {'max/idle':>8} {'longest tick interval':>22}")
     for name, runs in results.items():
         for r in runs:
             pe = r["period_error_us"]
@@ -434,7 +437,8 @@ def report(results: dict[str, list[dict]]) -> None:
             print(f"{name:11}{mark} {r['load_average']:5.1f} {ms(pe['p50']):>7} {ms(pe['p99']):>7} {ms(pe['p999']):>7}"
                   f" {ms(pe['max_bin']):>7} {r['missed_deadlines']:6d}"
                   f" {ratio(pe['p99'], base['period_error_us']['p99']) if base else '-':>8}"
-                  f" {ratio(pe['max_bin'], base['period_error_us']['max_bin']) if base else '-':>8}")
+                  f" {ratio(pe['max_bin'], base['period_error_us']['max_bin']) if base else '-':>8}"
+                  f" {r['tick_interval_max_ms']:19.1f} ms")
     print("(* = better run of the scenario; max is the 10 us histogram bin, overflow above 20 ms)")
 
     print("\n== stalls: longest gap (ms) and gaps over the watchdog limit, better run ==")
