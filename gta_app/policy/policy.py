@@ -3,7 +3,8 @@
 The two calls run on their own worker threads and devices. `reason` is the slow path
 (prompt with the operator's guidance -> CoT -> features); `act` is the fast path that
 combines the latest reasoning with a fresh wrist frame and the arm state into a chunk of
-absolute targets. Model output never raises: a malformed CoT is parsed as far as it goes
+absolute targets. With `speculative` on, `reason` decodes against the previous CoT of the
+same prompt and epoch (`speculative.py`): the same tokens in far fewer passes on a static scene. Model output never raises: a malformed CoT is parsed as far as it goes
 and its problems are listed in `ReasoningState.cot.problems`.
 """
 
@@ -25,6 +26,7 @@ from gta_app.policy.cot import CoT, parse_cot
 from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
+from gta_app.policy.speculative import DraftStore
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
 
@@ -34,7 +36,7 @@ VIEWS = 2  # the primary view (into the VLM) and one wrist view (into the head)
 class Policy:
     """A loaded GTA-VLA checkpoint with its reasoner and actor."""
 
-    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0) -> None:
+    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True) -> None:
         if loaded.head.config.num_views != VIEWS:
             raise ValueError(
                 f"the checkpoint was trained with num_views {loaded.head.config.num_views}; this app feeds "
@@ -57,6 +59,8 @@ class Policy:
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
         self._actor_lock = threading.Lock()
         self._features: tuple[int, int, torch.Tensor] | None = None  # (version, epoch, on actor device)
+        self.speculative = speculative
+        self._drafts = DraftStore()
 
     @classmethod
     def load(
@@ -68,19 +72,20 @@ class Policy:
         actor_device: str = "cpu",
         dtype: torch.dtype | None = None,
         seed: int = 0,
+        speculative: bool = True,
     ) -> Policy:
         """Load strictly from local files; raises `CheckpointError` saying what is wrong."""
         loaded = load_checkpoint(checkpoint_dir, base_model_dir, reasoner_device=reasoner_device,
                                  actor_device=actor_device, dtype=dtype)
-        return cls(loaded, seed=seed)
+        return cls(loaded, seed=seed, speculative=speculative)
 
     @classmethod
     def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
-             cache_root: str | Path | None = None) -> Policy:
+             cache_root: str | Path | None = None, speculative: bool = True) -> Policy:
         """The tiny random checkpoint (written once to the user cache), for sims and tests."""
         checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
         return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device,
-                        actor_device=actor_device, seed=seed)
+                        actor_device=actor_device, seed=seed, speculative=speculative)
 
     @property
     def action_mode(self) -> str:
@@ -101,11 +106,17 @@ class Policy:
         return self._dt
 
     def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
-        """Think about one primary frame. Bad task or guidance input raises ValueError."""
+        """Think about one primary frame. Bad task or guidance input raises ValueError.
+
+        `timings` counts `forward_passes` and the `accepted_tokens` of `draft_tokens`.
+        """
         height, width = frame.rgb.shape[:2]
         instruction = build_instruction(task, guidance, (width, height))
         prompt = build_prompt(instruction, self.image_tokens)
-        thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget)
+        draft = self._drafts.draft_for(epoch, prompt) if self.speculative else None
+        thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget, draft=draft)
+        if self.speculative:
+            self._drafts.remember(epoch, prompt, thought.token_ids)
         cot = parse_cot(thought.text) if self.reasoner.use_cot else CoT()  # no CoT was trained
         if self.reasoner.use_cot and not thought.finished:
             cot = dataclasses.replace(cot, problems=cot.problems + (

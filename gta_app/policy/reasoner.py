@@ -14,9 +14,10 @@ token fed later sits at `cache length + rope delta` on all three axes.
 
 `forward_tokens` is one cached pass over any number of new tokens and returns logits and
 features for each of them, so a verification pass over several draft tokens followed by
-`rollback` (a cache crop) fits the same loop. On a GPU, `static_cache` preallocates the
-KV cache for the whole thought and `compile_decode` captures the single-token step
-(torch.compile, CUDA graphs), which only static shapes allow.
+`rollback` (a cache crop) fits the same loop: given the previous cycle's CoT as `draft`,
+`think` decodes speculatively (`speculative.py`) to exactly the same tokens. On a GPU,
+`static_cache` preallocates the KV cache for the whole thought and `compile_decode`
+captures the single-token step (torch.compile, CUDA graphs), which only static shapes allow.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 from transformers import Cache, DynamicCache, PreTrainedTokenizerBase, Qwen3VLForConditionalGeneration, StaticCache
 
+from gta_app.policy.speculative import check_draft, decode_with_draft, default_max_span
 from gta_app.policy.vision import ImagePreprocessor, Patches
 
 STATIC_CACHE_TOKENS = 1536  # one preallocated cache covers a long prompt plus a 768-token CoT
@@ -61,6 +63,9 @@ class Decoding:
     rope_delta: int
     token_ids: list[int]  # generated ids, starting with <|cot_start|>
     features: list[torch.Tensor] = field(default_factory=list)  # per pass, [n, hidden]
+    passes: int = 0  # cached passes after the prefill
+    draft_tokens: int = 0  # draft tokens fed for verification
+    accepted_tokens: int = 0  # of which the model agreed with
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,7 +76,7 @@ class Thought:
     text: str
     features: torch.Tensor  # [tokens, hidden], on the reasoner device
     finished: bool  # <|cot_end|> was produced
-    timings: dict[str, float]  # milliseconds, plus `tokens`
+    timings: dict[str, float]  # milliseconds, and counts: tokens, prompt_tokens, forward_passes, ...
 
 
 class Reasoner:
@@ -87,9 +92,13 @@ class Reasoner:
         cot_max_length: int = 768,
         layers: Sequence[int] = DEFAULT_LAYERS,
         static_cache: bool = False,
+        max_span: int | None = None,
     ) -> None:
+        """`max_span` caps the draft tokens one pass verifies (default: by device, see `speculative.py`)."""
         if cot_max_length < 2:
             raise ValueError(f"cot_max_length must be at least 2, got {cot_max_length}")
+        if max_span is not None and max_span < 1:
+            raise ValueError(f"max_span must be at least 1, got {max_span}")
         self.vlm = vlm
         self.tokenizer = tokenizer
         self.preprocessor = preprocessor
@@ -100,6 +109,7 @@ class Reasoner:
         self._compiled_step: Callable[..., Step] | None = None
         self._static: StaticCache | None = None
         self.device = vlm.device
+        self.max_span = default_max_span(self.device) if max_span is None else max_span
         self.image_token_id = vlm.config.image_token_id
         if use_cot:
             self.cot_start_id, self.cot_end_id = (tokenizer.convert_tokens_to_ids(t) for t in (COT_START, COT_END))
@@ -175,6 +185,7 @@ class Reasoner:
         """Feed `token_ids` [1, n] after what the cache holds; logits and features for each."""
         past = decoding.cache.get_seq_length()  # an int, or a 0-d tensor for a static cache
         n = token_ids.shape[1]
+        decoding.passes += 1
         text_positions = torch.arange(n, device=self.device) + (past + decoding.rope_delta)
         positions = text_positions.view(1, 1, n).expand(3, 1, n)
         if n == 1 and self._compiled_step is not None:
@@ -199,13 +210,18 @@ class Reasoner:
         *,
         feature_budget: int | None = None,
         decode_tokens: int | None = None,
+        draft: Sequence[int] | None = None,
     ) -> Thought:
         """Prefill, decode greedily, and return the CoT and the features.
 
         `feature_budget` keeps the first tokens the head can take (the reference head
         truncates the same way). `decode_tokens` forces exactly that many generated
-        tokens, ignoring `<|cot_end|>` (benchmarks on random weights).
+        tokens, ignoring `<|cot_end|>` (benchmarks on random weights). With `draft` (a previous
+        thought's `token_ids`) each pass verifies up to `max_span` draft tokens; the result is
+        the same as without it.
         """
+        if draft is not None:
+            draft = check_draft(draft, self.vlm.get_input_embeddings().num_embeddings)
         clock = _Clock(self.device)
         prompt = self.encode(rgb, prompt_text)
         clock.lap("preprocess")
@@ -213,7 +229,10 @@ class Reasoner:
         decoding, step = self.prefill(prompt, limit)
         clock.lap("prefill")
         finished = False
-        if self.use_cot:
+        if self.use_cot and draft is not None:
+            finished = decode_with_draft(self, decoding, step, limit, stop=decode_tokens is None, draft=draft,
+                                         max_span=self.max_span)
+        elif self.use_cot:
             finished = self._decode(decoding, step, limit, stop=decode_tokens is None)
         clock.lap("decode")
         features = torch.cat(decoding.features, dim=0)
@@ -223,6 +242,9 @@ class Reasoner:
         timings = clock.timings
         timings["tokens"] = float(len(decoding.token_ids))
         timings["prompt_tokens"] = float(prompt.input_ids.shape[1])
+        timings["forward_passes"] = float(decoding.passes)
+        timings["draft_tokens"] = float(decoding.draft_tokens)
+        timings["accepted_tokens"] = float(decoding.accepted_tokens)
         return Thought(tuple(decoding.token_ids), text, features, finished, timings)
 
     def _decode(self, decoding: Decoding, step: Step, limit: int, *, stop: bool) -> bool:
