@@ -6,6 +6,10 @@ tiny checkpoint. Random weights never emit <|cot_end|>, so every thought decodes
 `--tokens` tokens. It prints, each as p50/p99 and against plain cached greedy decoding:
 
 - the CoT: plain DynamicCache, static KV cache, static cache + compiled step (CUDA graphs);
+- speculative CoT decoding against plain greedy, per span cap: the draft is the model's own
+  previous greedy CoT for the same image (the static scene; random weights never repeat a
+  trained model's CoT otherwise), that CoT with one token in 20 changed (coordinates moved),
+  and another image's CoT (a useless draft: the overhead); tokens checked identical;
 - the actor: `act()` (wrist vision + 10 flow steps) eager, and with the head's denoising
   step compiled (CUDA graphs);
 - both at once on one GPU: two threads, each on its own CUDA stream;
@@ -40,6 +44,7 @@ from gta_app.policy.flow import sample_actions
 from gta_app.policy.policy import Policy
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
+from gta_app.policy.speculative import default_max_span
 from gta_app.policy.tiny import tiny_gtavla_config, write_tiny_checkpoint
 from gta_app.policy.vision import ImagePreprocessor
 
@@ -192,6 +197,78 @@ def bench_cot(policy: Policy, primary: Frame, tokens: int, args: argparse.Namesp
     return best
 
 
+def changed_every(tokens: tuple[int, ...], every: int, vocab_rows: int) -> list[int]:
+    """`tokens` with every `every`-th generated id replaced by another: a CoT with a few coordinates moved."""
+    out = list(tokens)
+    for i in range(every, len(out), every):
+        out[i] = (out[i] + 1) % vocab_rows
+    return out
+
+
+def draft_line(label: str, reasoner: Reasoner, draft: tuple[int, ...] | list[int], reference, primary: Frame,
+               prompt: str, tokens: int, baseline: float, device: torch.device) -> float:
+    """Time one speculative variant on one draft, and say whether it decoded what plain greedy did."""
+    last: dict[str, object] = {}
+
+    def think() -> None:
+        last["thought"] = reasoner.think(primary.rgb, prompt, decode_tokens=tokens, draft=draft)
+
+    samples = timed(think, 3, 1, device)
+    thought = last["thought"]
+    if thought.token_ids == reference.token_ids:
+        gap = (thought.features.float() - reference.features.float()).abs().max().item()
+        verdict = f"identical, max |features - plain| {gap:.2g}"
+    else:
+        first = next(i for i, (a, b) in enumerate(zip(thought.token_ids, reference.token_ids)) if a != b)
+        verdict = f"DIFFER from token {first}"
+    t = thought.timings
+    return line(label, samples, baseline, f"  {t['forward_passes']:.0f} passes, "
+                f"{t['accepted_tokens']:.0f}/{t['draft_tokens']:.0f} accepted, {verdict}")
+
+
+def bench_speculative(policy: Policy, primary: Frame, other: Frame, tokens: int, args: argparse.Namespace,
+                      device: torch.device) -> float:
+    """Draft decoding against plain cached greedy on the same forced length; returns the static-scene p50 ms."""
+    loaded, plain = policy.loaded, policy.reasoner
+    instruction = build_instruction(TASK, Guidance(), (primary.rgb.shape[1], primary.rgb.shape[0]))
+    prompt = build_prompt(instruction, policy.image_tokens)
+    reference = plain.think(primary.rgb, prompt, decode_tokens=tokens)
+    rows = loaded.vlm.get_input_embeddings().num_embeddings
+    every = min(20, max(2, tokens // 4))
+    drafts = {
+        "static scene (own previous CoT)": reference.token_ids,
+        f"1 token in {every} changed": changed_every(reference.token_ids, every, rows),
+        "another image's CoT": plain.think(other.rgb, prompt, decode_tokens=tokens).token_ids,
+    }
+    print(f"Speculative CoT: {tokens} tokens forced; 3 repeats per variant")
+    baseline = line("plain cached greedy (DynamicCache)", timed(
+        lambda: plain.think(primary.rgb, prompt, decode_tokens=tokens), args.repeats, args.warmup, device))
+
+    def reasoner(cap: int, compiled: bool) -> Reasoner:
+        made = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor, layers=plain.layers, max_span=cap)
+        if compiled and device.type == "cuda":
+            made.compile_decode(mode="reduce-overhead")
+        elif compiled:
+            made.compile_decode(mode="default", backend="eager")
+        return made
+
+    default = default_max_span(device)
+    variants = [(cap, False) for cap in sorted({default, 8})] + [(default, True)]
+    static_ms = float("inf")
+    for cap, compiled in variants:
+        label = f"cap {cap}" + (", compiled step" if compiled else "")
+        try:
+            made = reasoner(cap, compiled)
+            for name, draft in drafts.items():
+                p50 = draft_line(f"{label}: {name}", made, draft, reference, primary, prompt, tokens, baseline,
+                                 device)
+                if draft is reference.token_ids:
+                    static_ms = min(static_ms, p50)
+        except Exception as error:  # one variant failing must not hide the others
+            print(f"  {label} FAILED: {type(error).__name__}: {str(error)[:300]}")
+    return static_ms
+
+
 def bench_actor(policy: Policy, wrist: Frame, arm: ArmState, state, args, device) -> float:
     print(f"Actor: wrist vision + 10 flow steps x {policy.num_actions} actions, batch 1")
     act = line("act() eager", timed(lambda: policy.act(wrist, arm, state), args.repeats, args.warmup, device))
@@ -292,6 +369,8 @@ def main() -> None:
     state = policy.reason(primary, TASK, Guidance(), version=1, epoch=0)
 
     cot_ms, reasoner = bench_cot(policy, primary, args.tokens, args, device)
+    other = Frame("primary", 3, 1, rng.integers(0, 256, (480, 640, 3), dtype=np.uint8))
+    static_ms = bench_speculative(policy, primary, other, args.tokens, args, device)
     eager_denoise = policy.head.denoise
     head_ms = bench_actor(policy, wrist, arm, state, args, device)
     together = bench_together(policy, reasoner, primary, wrist, arm, state, args.tokens, args.together_seconds, device)
@@ -304,6 +383,7 @@ def main() -> None:
     if args.tiny:
         return  # the targets are for the real sizes
     print(f"Target CoT >= 4 Hz ({args.tokens} tokens): {cot_hz:.2f} Hz {'PASS' if cot_hz >= 4 else 'MISS'}")
+    print(f"Speculative CoT on a static scene: {1000.0 / static_ms:.2f} Hz")
     print(f"Target head >= 30 Hz: {head_hz:.2f} Hz {'PASS' if head_hz >= 30 else 'MISS'}")
     if device.type == "cuda":
         peak = torch.cuda.max_memory_allocated(device) / GIB

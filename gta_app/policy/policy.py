@@ -3,9 +3,10 @@
 The two calls run on their own worker threads and devices. `reason` is the slow path
 (prompt with the operator's guidance -> CoT -> features); `act` is the fast path that
 combines the latest reasoning with a fresh wrist frame and the arm state into a chunk of
-absolute targets. With `speculative` on, `reason` decodes against the previous CoT of the
-same prompt and epoch (`speculative.py`): the same tokens in far fewer passes on a static scene. Model output never raises: a malformed CoT is parsed as far as it goes
-and its problems are listed in `ReasoningState.cot.problems`.
+absolute targets. Model output never raises: a malformed CoT is parsed as far as it goes
+and its problems are listed in `ReasoningState.cot.problems`. With `speculative` on,
+`reason` decodes against the previous CoT of the same prompt and epoch (`speculative.py`):
+the same tokens, in far fewer passes when the scene has not changed much.
 """
 
 from __future__ import annotations

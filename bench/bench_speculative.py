@@ -1,0 +1,175 @@
+"""Speculative CoT decoding on the CPU: forward passes and wall time per CoT, plain vs draft.
+
+Each scene is a run of reasoning cycles decoded twice, plainly and with the previous
+cycle's CoT as the draft, the tokens checked identical. Figures are over cycles 2..N (the
+first has no draft):
+
+- static: the same primary frame every cycle (tiny random checkpoint, `Policy.reason`);
+- moving: the simulated cell's primary view while a commanded joint trajectory moves the
+  arm, one frame per cycle (tiny random checkpoint, `Policy.reason`);
+- scripted: a stand-in model that writes a structured CoT (objects, pick, place, gripper
+  path) whose gripper coordinates follow the arm and whose boxes jitter by a unit now and
+  then, tokenised by the tiny tokenizer (one token per digit, as Qwen's): the alignment on
+  the CoT a trained model gives, which random weights never do. Passes only, for both caps.
+
+    .venv/bin/python bench/bench_speculative.py [--cycles 12] [--tokens 96] [--max-span 8] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from calibration.camera_model import load_camera_models
+from drivers.sim_scene import SimScene, load_scene
+from gta_app.config import SIM_SETUP
+from gta_app.messages import Box, Frame, Guidance
+from gta_app.policy.cot import CoT, format_cot
+from gta_app.policy.policy import Policy
+from gta_app.policy.reasoner import Decoding, Step
+from gta_app.policy.speculative import CPU_MAX_SPAN, GPU_MAX_SPAN, decode_with_draft
+
+TASK = "pick up the red cube and put it in the blue bowl"
+GUIDANCE = Guidance(pick=Box(250, 200, 330, 270, phrase="red cube"))
+Q0 = np.array([0.0, 1.2, -1.0, 0.0, 0.6, 0.0])
+DQ_PER_CYCLE = np.array([0.03, 0.015, -0.01, 0.0, 0.01, 0.02])  # ~0.06 rad/s at 2 Hz reasoning
+
+
+def moving_frames(cycles: int) -> list[Frame]:
+    """The sim cell's primary view, the arm one trajectory step further each cycle."""
+    objects, table = load_scene(SIM_SETUP)
+    step = {"k": 0}
+    scene = SimScene(objects, table, arm_state=lambda: (Q0 + step["k"] * DQ_PER_CYCLE, 0.05))
+    model = load_camera_models(SIM_SETUP)["primary"]
+    frames = []
+    for k in range(cycles):
+        step["k"] = k
+        frames.append(Frame("primary", k + 1, k, scene.render(model)))
+    return frames
+
+
+def run_cycles(policy: Policy, frames: list[Frame]) -> list[tuple[str, dict[str, float], float]]:
+    """(cot_text, timings, wall ms) of one reasoning cycle per frame, one epoch."""
+    out = []
+    for version, frame in enumerate(frames):
+        start = time.perf_counter()
+        state = policy.reason(frame, TASK, GUIDANCE, version=version, epoch=0)
+        out.append((state.cot_text, dict(state.timings), (time.perf_counter() - start) * 1000.0))
+    return out
+
+
+def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, frames: list[Frame]) -> None:
+    plain, fast = run_cycles(plain_policy, frames), run_cycles(fast_policy, frames)
+    same = all(p[0] == f[0] for p, f in zip(plain, fast))
+    plain, fast = plain[1:], fast[1:]
+    passes = [np.mean([c[1]["forward_passes"] for c in run]) for run in (plain, fast)]
+    wall = [np.percentile([c[2] for c in run], [50, 99]) for run in (plain, fast)]
+    decode = [np.median([c[1]["decode"] for c in run]) for run in (plain, fast)]
+    drafted = sum(c[1]["draft_tokens"] for c in fast)
+    accepted = sum(c[1]["accepted_tokens"] for c in fast)
+    tokens = np.mean([c[1]["tokens"] for c in fast])
+    print(f"{name}: {len(fast)} cycles, {tokens:.0f} tokens per CoT, tokens identical: {same}")
+    print(f"  forward passes per CoT   plain {passes[0]:6.1f}   speculative {passes[1]:6.1f}"
+          f"   x{passes[0] / passes[1]:.2f} fewer")
+    print(f"  reason() p50 / p99 ms    plain {wall[0][0]:6.1f} / {wall[0][1]:6.1f}"
+          f"   speculative {wall[1][0]:6.1f} / {wall[1][1]:6.1f}   x{wall[0][0] / wall[1][0]:.2f}")
+    print(f"  decode p50 ms            plain {decode[0]:6.1f}   speculative {decode[1]:6.1f}"
+          f"   x{decode[0] / decode[1]:.2f}")
+    print(f"  draft tokens accepted    {accepted:.0f} of {drafted:.0f}"
+          f" ({100.0 * accepted / max(drafted, 1):.0f} %)")
+
+
+class ScriptedModel:
+    """Stands in for `Reasoner` in `decode_with_draft`: its greedy choice is always `target`'s next id."""
+
+    device = torch.device("cpu")
+
+    def __init__(self, target: list[int], cot_end_id: int, vocab: int) -> None:
+        self.target, self.cot_end_id, self.vocab = target, cot_end_id, vocab
+        self.position = 1  # output index of the next fed token (<|cot_start|> came with the prompt)
+
+    def logits(self, indices: range) -> torch.Tensor:
+        """One-hot rows on the target's next ids; past its end (drafts about to be rejected) on <|cot_end|>."""
+        chosen = [self.target[i + 1] if i + 1 < len(self.target) else self.cot_end_id for i in indices]
+        rows = torch.zeros(len(indices), self.vocab)
+        rows[torch.arange(len(indices)), torch.tensor(chosen)] = 1.0
+        return rows
+
+    def forward_tokens(self, token_ids: torch.Tensor, decoding: Decoding) -> Step:
+        n = token_ids.shape[1]
+        decoding.passes += 1
+        indices = range(self.position, self.position + n)
+        self.position += n
+        return Step(logits=self.logits(indices), features=torch.zeros(n, 0))
+
+    def rollback(self, decoding: Decoding, tokens: int) -> None:
+        self.position -= tokens
+
+
+def scripted_cot(k: int, rng: np.random.Generator) -> CoT:
+    """Cycle `k` of a pick-and-place CoT: the gripper path moves, detections jitter by a unit."""
+    def jitter(box: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+        return tuple(int(v + rng.choice([-1, 0, 0, 0, 1])) for v in box)  # type: ignore[return-value]
+
+    cube, bowl = jitter((412, 515, 468, 580)), jitter((610, 402, 745, 530))
+    gripper = np.array([300.0 + 6.0 * k, 250.0 + 4.0 * k])
+    path = [tuple(int(v) for v in gripper + s * (np.array(cube[:2]) - gripper)) for s in np.linspace(0, 1, 5)]
+    return CoT(
+        task=TASK, subtasks=("reach the red cube", "grasp it", "move it over the blue bowl", "release it"),
+        current="reach the red cube",
+        objects=(("red cube", cube), ("blue bowl", bowl), ("green cup", jitter((120, 300, 190, 390)))),
+        pick=("red cube", cube), place=bowl, affordance=((cube[0] + cube[2]) // 2, (cube[1] + cube[3]) // 2),
+        gripper_path=tuple(path),  # type: ignore[arg-type]
+    )
+
+
+def report_scripted(policy: Policy, cycles: int) -> None:
+    tokenizer, reasoner = policy.loaded.tokenizer, policy.reasoner
+    vocab = reasoner.vlm.get_input_embeddings().num_embeddings
+    rng = np.random.default_rng(0)
+    cots = [tokenizer(format_cot(scripted_cot(k, rng)), add_special_tokens=False)["input_ids"] for k in range(cycles)]
+    print(f"scripted structured CoT: {cycles - 1} cycles, {np.mean([len(c) for c in cots]):.0f} tokens per CoT")
+    plain = np.mean([len(c) - 2 for c in cots[1:]])
+    print(f"  forward passes per CoT   plain {plain:6.1f}")
+    for cap in (CPU_MAX_SPAN, GPU_MAX_SPAN):
+        passes, drafted, accepted = [], 0, 0
+        for previous, target in zip(cots, cots[1:]):
+            model = ScriptedModel(target, reasoner.cot_end_id, vocab)
+            decoding = Decoding(cache=None, rope_delta=0, token_ids=[target[0]])  # type: ignore[arg-type]
+            first = Step(logits=model.logits(range(0, 1)), features=torch.zeros(1, 0))
+            finished = decode_with_draft(model, decoding, first, 10_000, stop=True, draft=previous,  # type: ignore[arg-type]
+                                         max_span=cap)
+            assert finished and decoding.token_ids == target
+            passes.append(decoding.passes)
+            drafted, accepted = drafted + decoding.draft_tokens, accepted + decoding.accepted_tokens
+        print(f"  span cap {cap:2d}: passes per CoT {np.mean(passes):6.1f}   x{plain / np.mean(passes):.2f} fewer,"
+              f" draft tokens accepted {accepted} of {drafted} ({100.0 * accepted / max(drafted, 1):.0f} %)")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=12)
+    parser.add_argument("--tokens", type=int, default=96, help="cot_max_length: random weights rarely stop earlier")
+    parser.add_argument("--max-span", type=int, default=CPU_MAX_SPAN, help="draft tokens verified per pass, at most")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+
+    fast = Policy.tiny()
+    plain = Policy(fast.loaded, speculative=False)
+    for policy in (fast, plain):
+        policy.reasoner.cot_max_length = args.tokens
+    fast.reasoner.max_span = args.max_span
+    print(f"tiny checkpoint {fast.checkpoint_id}, torch {torch.__version__}, {args.threads} thread(s), "
+          f"span cap {args.max_span}")
+    frames = moving_frames(args.cycles)
+    report_model_scene("static scene", plain, fast, [frames[0]] * args.cycles)
+    report_model_scene("moving arm (sim cell)", plain, fast, frames)
+    report_scripted(fast, args.cycles * 4)
+
+
+if __name__ == "__main__":
+    main()
