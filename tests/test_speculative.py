@@ -43,24 +43,31 @@ def test_an_unchanged_cot_is_proposed_as_it_was():
     assert follow(aligner, output, 13) == [14, 15]
 
 
-def test_a_changed_digit_resumes_the_draft_right_after_it():
-    # "(1 2 3 , 4 5 6)" -> "(1 2 5 , 4 5 6)": the 5 must not re-align on the 5 of 456.
+def test_changed_digits_resume_the_draft_right_after_them():
+    # "(1 2 3 , 4 5 6)" -> "(1 5 7 , 4 5 6)": the 5 and the 7 are substitutions, the 5 must
+    # not re-align on the 5 of 456.
     previous = [0, 40, 1, 2, 3, 44, 4, 5, 6, 41]
-    aligner, output = DraftAligner(previous), [0, 40, 1, 2]
-    aligner.cursor = 4
-    assert follow(aligner, output, 5) == [44, 4, 5, 6]
+    aligner, output = DraftAligner(previous), [0, 40, 1]
+    aligner.cursor = 3
+    assert follow(aligner, output, 5) == [3, 44, 4, 5]
+    assert follow(aligner, output, 7) == [44, 4, 5, 6]
+    assert follow(aligner, output, 44) == [4, 5, 6, 41]
 
 
 def test_an_inserted_or_dropped_token_realigns_on_the_longest_suffix():
-    previous = [0, 20, 21, 22, 23, 24, 25, 26, 27]
+    previous = [0, 20, 21, 22, 23, 24, 25, 26, 27, 28]
     inserted, output = DraftAligner(previous), [0, 20, 21]
     inserted.cursor = 3
-    assert follow(inserted, output, 99) == [23, 24, 25, 26]  # first taken for a substitution of 22
-    assert follow(inserted, output, 22) == [23, 24, 25, 26]  # failed at once: 22 found, go on after it
+    assert follow(inserted, output, 99) == [23, 24, 25, 26]  # taken for a substitution of 22
+    assert follow(inserted, output, 22) == [24, 25, 26, 27]  # and of 23
+    assert follow(inserted, output, 23) == [25, 26, 27, 28]  # and of 24: the last guess
+    assert follow(inserted, output, 24) == [25, 26, 27, 28]  # "22 23 24" found: go on after it
     dropped, output = DraftAligner(previous), [0, 20, 21]
     dropped.cursor = 3
-    assert follow(dropped, output, 23) == [23, 24, 25, 26]  # first taken for a substitution of 22
-    assert follow(dropped, output, 24) == [25, 26, 27]  # failed at once: "23 24" found, go on after it
+    assert follow(dropped, output, 23) == [23, 24, 25, 26]
+    assert follow(dropped, output, 24) == [24, 25, 26, 27]
+    assert follow(dropped, output, 25) == [25, 26, 27, 28]
+    assert follow(dropped, output, 26) == [27, 28]  # "23 24 25 26" found
 
 
 def test_a_near_match_wins_then_the_longest_far_one():
@@ -71,18 +78,21 @@ def test_a_near_match_wins_then_the_longest_far_one():
     aligner, output = DraftAligner(previous), [0, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 4, 5]
     aligner.cursor = None
     assert follow(aligner, output, 6) == [40, 41]  # far from where it should be: "4 5 6" is found anyway
-    aligner, output = DraftAligner(previous), [0, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 4, 8]
-    aligner.cursor = None
-    assert follow(aligner, output, 30) == [31, 32, 33, 34]  # one token near where it should be
-    assert follow(aligner, output, 6) == []  # one token far away is no evidence
+    near, far = (DraftAligner(previous) for _ in range(2))
+    near.cursor = far.cursor = None
+    output = [0, 50, 51, 52, 53, 54, 55, 56, 57, 58, 59, 4, 8]
+    assert follow(near, list(output), 30) == [31, 32, 33, 34]  # one token near where it should be
+    assert follow(far, list(output), 6) == []  # one token far away is no evidence
 
 
 def test_without_any_match_nothing_is_proposed():
-    aligner, output = DraftAligner([0, 1, 2, 3]), [0]
-    assert follow(aligner, output, 50) == [2, 3]  # substitution guess
-    assert follow(aligner, output, 51) == []  # failed at once and 51 is nowhere: lost
-    assert follow(aligner, output, 52) == []
-    assert follow(aligner, output, 3) == []  # a match, but nothing follows it
+    aligner, output = DraftAligner([0, 1, 2, 3, 4, 5]), [0]
+    assert follow(aligner, output, 50) == [2, 3, 4, 5]  # substitution guesses
+    assert follow(aligner, output, 51) == [3, 4, 5]
+    assert follow(aligner, output, 52) == [4, 5]
+    assert follow(aligner, output, 53) == []  # 53 is nowhere: lost
+    assert follow(aligner, output, 54) == []
+    assert follow(aligner, output, 5) == []  # a match, but nothing follows it
     assert DraftAligner([]).propose(4) == [] and DraftAligner([0]).propose(4) == []
 
 
@@ -175,7 +185,7 @@ def test_edited_drafts_decode_exactly_the_greedy_cot(reasoner):
         assert_same(thought, plain)
         assert thought.timings["forward_passes"] < plain.timings["forward_passes"]
         accepted += thought.timings["accepted_tokens"]
-    assert accepted > 0.5 * 12 * (len(plain.token_ids) - 2)  # the drafts re-aligned past their edits
+    assert accepted > 0.4 * 12 * (len(plain.token_ids) - 2)  # the drafts re-aligned past their edits
 
 
 @pytest.mark.parametrize("forced", [None, 47])

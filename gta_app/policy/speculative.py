@@ -10,13 +10,14 @@ only, so the tokens are those of plain greedy decoding, and the features kept ar
 verified pass's hidden states of exactly the tokens plain decoding feeds (the last token,
 `<|cot_end|>` or the one at `cot_max_length`, is never fed, nor ever drafted).
 
-Alignment. A draft token the model rejects is first taken for a substitution (a digit of a
-coordinate changed), so the draft goes on right after it. If the draft fails again at once,
-it re-aligns prompt-lookup style on a suffix of the output (up to `MAX_NGRAM` tokens) found
-in the previous CoT: the longest within `WINDOW` tokens of where the output should stand in
-it (edits are local: a coordinate is a few digits), else the longest of at least two tokens
-anywhere (a line added or dropped), the nearest on ties. Without a match a pass carries
-no draft (a plain single-token step, the compiled one if there is one) until a match appears.
+Alignment. A draft token the model rejects is taken for a substitution (a digit of a
+coordinate changed), so the draft goes on right after it; so are up to `GUESSES` rejections
+in a row (the digits of one coordinate). Past that the draft re-aligns prompt-lookup style on
+a suffix of the output (up to `MAX_NGRAM` tokens) found in the previous CoT: the longest
+within `WINDOW` tokens of where the output should stand in it (edits are local), else the
+longest of at least two tokens anywhere (a line added or dropped), the nearest on ties.
+Without a match a pass carries no draft (a plain single-token step, the compiled one if
+there is one) until a match appears.
 
 Span. The first pass verifies up to the cap; the span doubles (up to the cap) after a pass
 that accepted draft tokens and halves after one that accepted none, so an aligned draft is
@@ -37,6 +38,7 @@ import torch
 if TYPE_CHECKING:
     from gta_app.policy.reasoner import Decoding, Reasoner, Step
 
+GUESSES = 3  # rejections in a row still taken for substitutions
 MAX_NGRAM = 8  # longest output suffix looked up in the previous CoT when re-aligning
 WINDOW = 4  # matches this close to where the output should be come first; one-token ones only count here
 GPU_MAX_SPAN = 32
@@ -59,7 +61,7 @@ class DraftAligner:
         self.stop_id = stop_id
         self.cursor: int | None = 1  # index of the next proposed token; None when lost
         self._shift = 0  # previous index minus output index, at the last alignment
-        self._tentative = False  # aligned by a guess that no accepted token has confirmed yet
+        self._guesses = 0  # substitutions guessed since the draft last agreed with the model
         self._positions: dict[int, list[int]] = {}
         for index, token in enumerate(self.previous):
             self._positions.setdefault(token, []).append(index)
@@ -78,23 +80,23 @@ class DraftAligner:
         if count:
             assert self.cursor is not None
             self.cursor += count
-            self._tentative = False
+            self._guesses = 0
 
     def observe(self, output: Sequence[int]) -> None:
         """The model chose `output[-1]`: follow the draft if it agrees, re-align if not."""
         token = output[-1]
         cursor = self.cursor
         if cursor is not None and cursor < len(self.previous) and self.previous[cursor] == token:
-            self.cursor = cursor + 1
-            self._tentative = False
+            self.cursor, self._guesses = cursor + 1, 0
             return
         expected = len(output) + self._shift  # where the next token would be after a substitution
-        if cursor is not None and not self._tentative and expected < len(self.previous):
-            self.cursor, self._tentative = expected, True
+        if cursor is not None and self._guesses < GUESSES and expected < len(self.previous):
+            self.cursor, self._guesses = expected, self._guesses + 1
             return
+        self._guesses = 0
         self.cursor = self._lookup(output, expected)
         if self.cursor is not None:
-            self._shift, self._tentative = self.cursor - len(output), True
+            self._shift = self.cursor - len(output)
 
     def _lookup(self, output: Sequence[int], expected: int) -> int | None:
         """The index after a suffix of `output` found in the previous CoT: near `expected` first, then longest."""
