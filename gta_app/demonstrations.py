@@ -21,16 +21,14 @@ the scene object the task names, so the whole path runs without hardware.
 from __future__ import annotations
 
 import re
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from calibration.camera_model import CameraModel, camera_model_from_table
+from calibration.camera_model import CameraModel
 from drivers.base import Camera
-from drivers.piper import codec
 from drivers.piper.arm import PiperArm
 from drivers.piper.leader import PiperLeader
 from gta_app.clock import wall_ns
@@ -38,6 +36,8 @@ from gta_app.config import AppConfig, ConfigError
 from gta_app.messages import ArmState, CanFrame, Event, JointCommand
 from gta_app.recording import topics
 from gta_app.recording.writer import Recorder, default_recording_path
+from gta_app.runtime.cell import camera_models, realsense_cameras, scene_objects, staged
+from gta_app.runtime.pumps import FramePump, state_on_status_frame
 
 DEMONSTRATION_KIND = "demonstration"
 DECISIONS = ("keep", "discard", "redo", "quit")
@@ -71,15 +71,8 @@ class EpisodeSink:
         self.states = 0
 
     def follower_tap(self, follower: Callable[[], PiperArm]) -> Callable[[CanFrame], None]:
-        """A PiperArm tap recording the follower's state once per feedback cycle: at each
-        arm-status frame (0x2A1, 200 Hz), before it is decoded, so the state is the last
-        cycle's, whole. Driven by the frames, not a poller, it misses none under load."""
-
-        def tap(frame: CanFrame) -> None:
-            if frame.arbitration_id == codec.ARM_STATUS and self.recorder is not None:
-                self.state(follower().state())
-
-        return tap
+        """A PiperArm tap recording the follower's state once per feedback cycle."""
+        return state_on_status_frame(follower, self.state)
 
     def state(self, state: ArmState | None) -> None:
         recorder = self.recorder
@@ -123,41 +116,13 @@ class DemonstrationCell:
     still_demonstrating: Callable[[], bool] = lambda: False
 
 
-def _camera_models(config: AppConfig) -> dict[str, CameraModel]:
-    return {name: camera_model_from_table(name, cam.model_dump()) for name, cam in config.cameras.items()}
-
-
-def _with_teardown(steps: Sequence[tuple[Callable[[], None], Callable[[], None]]]) -> tuple[Callable[[], None], Callable[[], None]]:
-    """start/stop from (start, stop) pairs: started in order, stopped in reverse, and a failed
-    start stops whatever already started before the error propagates."""
-    started: list[Callable[[], None]] = []
-
-    def stop() -> None:
-        while started:
-            started.pop()()
-
-    def start() -> None:
-        try:
-            for begin, end in steps:
-                begin()
-                started.append(end)
-        except BaseException:
-            stop()
-            raise
-
-    return start, stop
-
-
 def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 0) -> DemonstrationCell:
     """The simulated cell with the scripted expert as the leader arm on its virtual bus."""
     from drivers.sim_cell import SimCell
     from drivers.sim_expert import SimExpert
-    from drivers.sim_scene import SceneObject
 
-    if config.scene is None or not config.scene.objects:
-        raise ConfigError("recording in the simulated cell needs a [scene] section with [[scene.objects]] to pick")
-    objects = [SceneObject(o.name, o.shape, tuple(o.color_rgb), tuple(o.position_m), tuple(o.size_m)) for o in config.scene.objects]
-    models = _camera_models(config)
+    objects = scene_objects(config)
+    models = camera_models(config)
     sim = SimCell(
         models, objects, table_height_m=config.scene.table_height_m, on_event=sink.event, seed=seed,
         tap=sink.follower_tap(lambda: sim.arm),
@@ -171,7 +136,7 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
     )
     leader = PiperLeader("virtual", sim.channel, tap=sink.can, on_command=sink.command)
     timeout = config.arm.connect_timeout_s
-    start, stop = _with_teardown([
+    start, stop = staged([
         (lambda: sim.start(connect_timeout=timeout, listen_only=True), sim.stop),
         (expert.start, expert.stop),
         (lambda: leader.start(timeout=timeout), leader.close),
@@ -195,46 +160,20 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
 
 def hardware_demonstration_cell(config: AppConfig, sink: EpisodeSink) -> DemonstrationCell:
     """The follower Piper and the leader arm on the setup's CAN bus, and the RealSense cameras."""
-    from drivers.realsense import realsense_camera
-
     if config.arm.driver != "piper":
         raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim the setup must use driver = \"piper\"")
     arm = config.arm
     follower = PiperArm(interface=arm.interface, channel=arm.channel, speed_percent=arm.speed_percent,
                         gripper_effort_nm=arm.gripper_effort_nm, tap=sink.follower_tap(lambda: follower))
     leader = PiperLeader(arm.interface, arm.channel, tap=sink.can, on_command=sink.command)
-    cameras: dict[str, Camera] = {}
-    for name, cam in config.cameras.items():
-        if cam.driver != "realsense" or not cam.serial:
-            raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to record on hardware")
-        cameras[name] = realsense_camera(name, cam.serial, width=cam.width, height=cam.height, fps=cam.fps,
-                                         stale_after_s=config.watchdog.frame_s, on_event=sink.event)
-    start, stop = _with_teardown([
+    cameras = realsense_cameras(config, sink.event)
+    start, stop = staged([
         (lambda: follower.listen(timeout=arm.connect_timeout_s), follower.close),
         (lambda: leader.start(timeout=arm.connect_timeout_s), leader.close),
         *((camera.start, camera.stop) for camera in cameras.values()),
     ])
-    return DemonstrationCell(follower, leader, cameras, _camera_models(config), "hardware",
+    return DemonstrationCell(follower, leader, cameras, camera_models(config), "hardware",
                              f"{arm.interface}:{arm.channel}", start, stop)
-
-
-class _CameraPump(threading.Thread):
-    """Every new frame of one camera into the episode's recorder."""
-
-    def __init__(self, camera: Camera, recorder: Recorder) -> None:
-        super().__init__(name=f"demonstration-{camera.name}", daemon=True)
-        self.camera, self.recorder = camera, recorder
-        self.halt = threading.Event()
-        self.frames = 0
-
-    def run(self) -> None:
-        frame = self.camera.latest()
-        seq = 0 if frame is None else frame.seq
-        while not self.halt.is_set():
-            frame = self.camera.wait_newer(seq, 0.1)
-            if frame is not None:
-                seq = frame.seq
-                self.frames += self.recorder.record_frame(frame)
 
 
 class _HealthWatch:
@@ -300,7 +239,7 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
                         queue_size=options.queue_size, cameras=tuple(cell.cameras))
     for model in cell.models.values():
         recorder.record_calibration(model)
-    pumps = [_CameraPump(camera, recorder) for camera in cell.cameras.values()]
+    pumps = [FramePump(camera, recorder.record_frame) for camera in cell.cameras.values()]
     health = _HealthWatch(cell, sink)
     sink.events = []
     sink.states = 0
@@ -334,13 +273,11 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
                    recorder.stats().total_dropped, list(sink.events))
 
 
-def _close(pumps: Sequence[_CameraPump], sink: EpisodeSink, recorder: Recorder) -> None:
+def _close(pumps: Sequence[FramePump], sink: EpisodeSink, recorder: Recorder) -> None:
     """Stop feeding the recorder and finish its file; idempotent."""
     sink.recorder = None
     for pump in pumps:
-        pump.halt.set()
-        if pump.is_alive():
-            pump.join()
+        pump.stop()
     recorder.close()
 
 

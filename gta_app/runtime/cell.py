@@ -6,12 +6,13 @@ choice of hardware becomes objects, and where `--sim-fault` injections are aimed
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from calibration.camera_model import CameraModel, camera_model_from_table
 from drivers.base import Arm, Camera, FrameTap
+from drivers.sim_scene import SceneObject
 from gta_app.config import AppConfig, ConfigError
 from gta_app.messages import Event
 
@@ -54,6 +55,48 @@ def camera_models(config: AppConfig) -> dict[str, CameraModel]:
     return {name: camera_model_from_table(name, cam.model_dump()) for name, cam in config.cameras.items()}
 
 
+def scene_objects(config: AppConfig) -> list[SceneObject]:
+    if config.scene is None or not config.scene.objects:
+        raise ConfigError("the simulated cell needs a [scene] section with [[scene.objects]]")
+    return [SceneObject(o.name, o.shape, tuple(o.color_rgb), tuple(o.position_m), tuple(o.size_m))
+            for o in config.scene.objects]
+
+
+def realsense_cameras(config: AppConfig, on_event: Callable[[Event], None]) -> dict[str, Camera]:
+    """The setup's cameras as RealSense devices, each selected by its serial."""
+    from drivers.realsense import realsense_camera
+
+    cameras: dict[str, Camera] = {}
+    for name, cam in config.cameras.items():
+        if cam.driver != "realsense" or not cam.serial:
+            raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to run on hardware")
+        cameras[name] = realsense_camera(name, cam.serial, width=cam.width, height=cam.height, fps=cam.fps,
+                                         stale_after_s=config.watchdog.frame_s, on_event=on_event)
+    return cameras
+
+
+def staged(steps: Iterable[tuple[Callable[[], None], Callable[[], None]]]) -> tuple[Callable[[], None], Callable[[], None]]:
+    """start/stop from (start, stop) pairs: started in order, stopped in reverse, and a failed
+    start stops whatever already started before the error propagates."""
+    steps = list(steps)
+    started: list[Callable[[], None]] = []
+
+    def stop() -> None:
+        while started:
+            started.pop()()
+
+    def start() -> None:
+        try:
+            for begin, end in steps:
+                begin()
+                started.append(end)
+        except BaseException:
+            stop()
+            raise
+
+    return start, stop
+
+
 @dataclass
 class Cell:
     """Arm, cameras and their models, with the lifecycle of whatever drives them."""
@@ -86,12 +129,9 @@ class Cell:
 
 def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None], seed: int) -> Cell:
     from drivers.sim_cell import SimCell
-    from drivers.sim_scene import SceneObject
 
-    if config.scene is None:
-        raise ConfigError("the simulated cell needs a [scene] section with [[scene.objects]]")
+    objects = scene_objects(config)
     models = camera_models(config)
-    objects = [SceneObject(o.name, o.shape, tuple(o.color_rgb), tuple(o.position_m), tuple(o.size_m)) for o in config.scene.objects]
     sim = SimCell(
         models,
         objects,
@@ -136,7 +176,6 @@ def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Ce
 def hardware_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None]) -> Cell:
     """The Piper on SocketCAN and RealSense cameras, as the setup file names them."""
     from drivers.piper.arm import PiperArm
-    from drivers.realsense import realsense_camera
 
     if config.arm.driver != "piper":
         raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim or --replay the setup must use driver = \"piper\"")
@@ -147,30 +186,8 @@ def hardware_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event
         gripper_effort_nm=config.arm.gripper_effort_nm,
         tap=tap,
     )
-    cameras: dict[str, Camera] = {}
-    for name, cam in config.cameras.items():
-        if cam.driver != "realsense" or not cam.serial:
-            raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to run on hardware")
-        cameras[name] = realsense_camera(
-            name, cam.serial, width=cam.width, height=cam.height, fps=cam.fps,
-            stale_after_s=config.watchdog.frame_s, on_event=on_event,
-        )
-    started: list[Callable[[], None]] = []
-
-    def start() -> None:
-        try:
-            arm.connect(timeout=config.arm.connect_timeout_s)
-            started.append(arm.close)
-            for camera in cameras.values():
-                camera.start()
-                started.append(camera.stop)
-        except BaseException:
-            stop()
-            raise
-
-    def stop() -> None:
-        while started:
-            started.pop()()
-
+    cameras = realsense_cameras(config, on_event)
+    start, stop = staged([(lambda: arm.connect(timeout=config.arm.connect_timeout_s), arm.close),
+                          *((camera.start, camera.stop) for camera in cameras.values())])
     serials = {name: cam.serial for name, cam in config.cameras.items()} | {"arm": f"{config.arm.interface}:{config.arm.channel}"}
     return Cell(arm, cameras, camera_models(config), "hardware", serials, _start=start, _stop=stop)

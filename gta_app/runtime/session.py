@@ -11,7 +11,7 @@ import dataclasses
 import signal
 import sys
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
@@ -20,12 +20,12 @@ import numpy as np
 
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
-from drivers.piper.codec import ARM_STATUS
-from gta_app.messages import ArmState, CanFrame, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
+from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
 from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
+from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
@@ -54,79 +54,6 @@ class RunOptions:
     guidance_flags: str | None = None  # the up-front flags as typed, for /operator/guidance
     seed: int = 0
     faults: tuple[SimFault, ...] = ()
-
-
-class Fanout:
-    """Calls every sink with a message; a failing sink is reported once and never stops the rest."""
-
-    def __init__(self, name: str, sinks: Iterable[Callable[[Any], Any]]) -> None:
-        self.name = name
-        self.sinks = list(sinks)
-        self._failed: set[int] = set()
-
-    def __call__(self, message: Any) -> None:
-        for i, sink in enumerate(self.sinks):
-            try:
-                sink(message)
-            except Exception as exc:  # a sink bug must not take the producer thread down
-                if i not in self._failed:
-                    self._failed.add(i)
-                    print(f"warning: {self.name} sink {getattr(sink, '__qualname__', sink)} failed: {exc}", file=sys.stderr)
-
-
-class Pump(threading.Thread):
-    """Moves newest values from a driver to recorder and viewer, off every producer's thread."""
-
-    def __init__(self, name: str, step: Callable[[], None], stop: threading.Event) -> None:
-        super().__init__(name=name, daemon=True)
-        self._step = step
-        self._stop = stop
-
-    def run(self) -> None:
-        while not self._stop.is_set():
-            self._step()
-
-
-def camera_pump(camera, sink: Callable[[Any], None], stop: threading.Event) -> Pump:
-    seq = 0
-
-    def step() -> None:
-        nonlocal seq
-        frame = camera.wait_newer(seq, 0.1)
-        if frame is not None:
-            seq = frame.seq
-            sink(frame)
-
-    return Pump(f"pump-{camera.name}", step, stop)
-
-
-def state_on_status_frame(arm, sink: Callable[[Any], None]) -> Callable[[CanFrame], None]:
-    """A CAN tap passing the arm's state on once per feedback cycle, at each arm-status frame
-    (0x2A1, 200 Hz): driven by the frames themselves, so a busy machine loses none."""
-
-    def tap(frame: CanFrame) -> None:
-        if frame.arbitration_id == ARM_STATUS and frame.direction == "rx":
-            state = arm.state()
-            if state is not None:
-                sink(state)
-
-    return tap
-
-
-def arm_pump(arm, sink: Callable[[Any], None], stop: threading.Event, rate_hz: float) -> Pump:
-    """Arm state of a bus-less (replayed) arm: the newest state whenever its stamp moved."""
-    last = 0
-    period = 1.0 / rate_hz
-
-    def step() -> None:
-        nonlocal last
-        state = arm.state()
-        if state is not None and state.stamp_ns != last:
-            last = state.stamp_ns
-            sink(state)
-        stop.wait(period)
-
-    return Pump("pump-arm", step, stop)
 
 
 def safety_filter(config: AppConfig) -> SafetyFilter:
@@ -181,7 +108,6 @@ class Session:
         self._stdin = stdin if stdin is not None else sys.stdin
         self._stdout = stdout if stdout is not None else sys.stdout
         self._quit = threading.Event()
-        self._pumps_stop = threading.Event()
         self._teardown: list[Callable[[], None]] = []
         self.recording_path: Path | None = None
         self.console: Console | None = None
@@ -268,13 +194,14 @@ class Session:
         if self.recorder is not None:
             for model in self.cell.models.values():
                 self.recorder.record_calibration(model)
-        for camera in self.cell.cameras.values():
-            pump = camera_pump(camera, self.on_frame, self._pumps_stop)
-            pump.start()
+        pumps: list[FramePump | StatePump] = [FramePump(camera, self.on_frame) for camera in self.cell.cameras.values()]
         if self.cell.kind == "replay":
-            arm_pump(self.cell.arm, self.on_state, self._pumps_stop, config.control.rate_hz).start()
+            pumps.append(StatePump(self.cell.arm, self.on_state, config.control.rate_hz))
         else:
-            self.on_can.sinks.append(state_on_status_frame(self.cell.arm, self.on_state))
+            self.on_can.sinks.append(state_on_status_frame(lambda: self.cell.arm, self.on_state))
+        for pump in pumps:
+            pump.start()
+            self._teardown.append(pump.stop)
 
         self.directives = DirectiveHolder(opts.task, opts.guidance)
         self.cache = ReasoningCache()
@@ -477,7 +404,6 @@ class Session:
                 step()
             except Exception as exc:
                 print(f"warning: while stopping, {getattr(step, '__qualname__', step)} failed: {exc}", file=sys.stderr)
-        self._pumps_stop.set()
         if self.recorder is not None:
             try:
                 self.recorder.close()
