@@ -1,8 +1,8 @@
 """Speculative CoT decoding on the CPU: forward passes and wall time per CoT, plain vs draft.
 
 Each scene is a run of reasoning cycles decoded twice, plainly and with the previous
-cycle's CoT as the draft, the tokens checked identical. Figures are over cycles 2..N (the
-first has no draft):
+cycle's CoT as the draft (taking turns on each frame), the tokens checked identical.
+Figures are over cycles 2..N (the first has no draft):
 
 - static: the same primary frame every cycle (tiny random checkpoint, `Policy.reason`);
 - moving: the simulated cell's primary view while a commanded joint trajectory moves the
@@ -51,18 +51,22 @@ def moving_frames(cycles: int) -> list[Frame]:
     return frames
 
 
-def run_cycles(policy: Policy, frames: list[Frame]) -> list[tuple[str, dict[str, float], float]]:
-    """(cot_text, timings, wall ms) of one reasoning cycle per frame, one epoch."""
-    out = []
+def run_cycles(policies: tuple[Policy, ...], frames: list[Frame]) -> list[list[tuple[str, dict[str, float], float]]]:
+    """Per policy, (cot_text, timings, wall ms) of one reasoning cycle per frame, one epoch.
+
+    The policies take turns on each frame, so both see the same load from other processes.
+    """
+    out: list[list[tuple[str, dict[str, float], float]]] = [[] for _ in policies]
     for version, frame in enumerate(frames):
-        start = time.perf_counter()
-        state = policy.reason(frame, TASK, GUIDANCE, version=version, epoch=0)
-        out.append((state.cot_text, dict(state.timings), (time.perf_counter() - start) * 1000.0))
+        for policy, cycles in zip(policies, out):
+            start = time.perf_counter()
+            state = policy.reason(frame, TASK, GUIDANCE, version=version, epoch=0)
+            cycles.append((state.cot_text, dict(state.timings), (time.perf_counter() - start) * 1000.0))
     return out
 
 
 def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, frames: list[Frame]) -> None:
-    plain, fast = run_cycles(plain_policy, frames), run_cycles(fast_policy, frames)
+    plain, fast = run_cycles((plain_policy, fast_policy), frames)
     same = all(p[0] == f[0] for p, f in zip(plain, fast))
     plain, fast = plain[1:], fast[1:]
     passes = [np.mean([c[1]["forward_passes"] for c in run]) for run in (plain, fast)]
