@@ -8,7 +8,9 @@ draft tokens that agree with the model's own greedy choice, takes the model's to
 first disagreement and crops the cache past it (`Reasoner.rollback`). Acceptance is greedy
 only, so the tokens are those of plain greedy decoding, and the features kept are the
 verified pass's hidden states of exactly the tokens plain decoding feeds (the last token,
-`<|cot_end|>` or the one at `cot_max_length`, is never fed, nor ever drafted).
+`<|cot_end|>` or the one at `cot_max_length`, is never fed, nor ever drafted). A pass over
+several tokens rounds differently from single-token steps (fp32 features agree to ~1e-5), so
+a token could differ only where two logits tie to within that rounding.
 
 Alignment. A draft token the model rejects is taken for a substitution (a digit of a
 coordinate changed), so the draft goes on right after it; so are up to `GUESSES` rejections
