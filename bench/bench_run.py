@@ -14,6 +14,7 @@ Scenarios (rounds interleaved so load from other processes falls on all of them 
   busy-si5  Python's default 5 ms GIL switch interval instead of 0.5 ms
   -gcf      `gc.collect(); gc.freeze()` once the policy is loaded and warmed up, so a full
             collection never walks the model's objects while the arm and cameras are live
+  -rt       the control loop thread at SCHED_FIFO priority 50 (control.realtime_priority)
 With --resume (default) the bench resumes after a watchdog trip as an operator would, so
 every trip is counted and chunks keep executing; without it a trip latches the hold.
 
@@ -54,6 +55,7 @@ class Scenario:
     torch_threads: int | None = None  # None: the setup's policy.torch_threads
     switch_interval_s: float | None = None  # None: the setup's control.gil_switch_interval_s
     gc_freeze: bool = False
+    realtime_priority: int | None = None  # control.realtime_priority (SCHED_FIFO for the loop thread)
 
 
 SCENARIOS = {
@@ -65,6 +67,7 @@ SCENARIOS = {
         Scenario("busy-t2", workers=True, torch_threads=2),
         Scenario("busy-si5", workers=True, switch_interval_s=0.005),
         Scenario("busy-gcf", workers=True, gc_freeze=True),
+        Scenario("busy-gcf-rt", workers=True, gc_freeze=True, realtime_priority=50),
     )
 }
 
@@ -274,7 +277,8 @@ def run_child(scenario: Scenario, seconds: float, resume: bool, workdir: Path) -
     from gta_app.runtime.session import RunOptions
 
     overrides = {"policy.torch_threads": scenario.torch_threads, "viewer.sink": "none",
-                 "control.gil_switch_interval_s": scenario.switch_interval_s}
+                 "control.gil_switch_interval_s": scenario.switch_interval_s,
+                 "control.realtime_priority": scenario.realtime_priority}
     config = load_config(None, overrides)
     options = RunOptions(task=TASK, source="sim", duration_s=seconds, record=True,
                          record_path=workdir / f"{scenario.name}.mcap", viewer="none")
@@ -426,7 +430,8 @@ def report(results: dict[str, list[dict]]) -> None:
         r = runs[0]
         print(f"{name}: workers {'on' if r['scenario']['workers'] else 'off'}, torch_threads {r['torch_threads']},"
               f" GIL switch interval {r['gil_switch_interval_s'] * 1e3:g} ms,"
-              f" gc freeze {'yes' if r['scenario']['gc_freeze'] else 'no'}; {len(runs)} runs")
+              f" gc freeze {'yes' if r['scenario']['gc_freeze'] else 'no'},"
+              f" SCHED_FIFO {r['scenario']['realtime_priority'] or 'no'}; {len(runs)} runs")
     print("\n== control loop period error at 200 Hz (window: workers start .. episode end) ==")
     print(f"{'scenario':12} {'load':>5} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7} {'missed':>6}"
           f" {'p99/idle':>8} {'max/idle':>8} {'longest tick interval':>22}")
