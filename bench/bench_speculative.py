@@ -71,7 +71,7 @@ def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, fra
     plain, fast = plain[1:], fast[1:]
     passes = [np.mean([c[1]["forward_passes"] for c in run]) for run in (plain, fast)]
     wall = [np.percentile([c[2] for c in run], [50, 99]) for run in (plain, fast)]
-    decode = [np.median([c[1]["decode"] for c in run]) for run in (plain, fast)]
+    decode = [np.median([c[1]["decode_ms"] for c in run]) for run in (plain, fast)]
     drafted = sum(c[1]["draft_tokens"] for c in fast)
     accepted = sum(c[1]["accepted_tokens"] for c in fast)
     tokens = np.mean([c[1]["tokens"] for c in fast])

@@ -188,8 +188,8 @@ def bench_cot(policy: Policy, primary: Frame, tokens: int, args: argparse.Namesp
                                            feature_budget=policy.feature_budget).timings)
 
             samples = timed(think, args.repeats, args.warmup, device)
-            rate = tokens * 1000.0 / last["decode"]
-            p50 = line(name, samples, baseline, f"  {rate:6.1f} tok/s decode, prefill {last['prefill']:.1f} ms")
+            rate = tokens * 1000.0 / last["decode_ms"]
+            p50 = line(name, samples, baseline, f"  {rate:6.1f} tok/s decode, prefill {last['prefill_ms']:.1f} ms")
             baseline = baseline or p50
             best = min(best, (p50, reasoner), key=lambda item: item[0])
         except Exception as error:  # one variant failing must not hide the others

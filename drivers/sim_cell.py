@@ -51,6 +51,7 @@ class SimCell:
         speed_percent: int = 100,
         gripper_effort_nm: float = 1.0,
         fk_variant: str = "2deg",
+        feedback_timeout_s: float = 0.05,
     ) -> None:
         missing = [name for name in CAMERA_NAMES if name not in camera_models]
         if missing:
@@ -65,6 +66,7 @@ class SimCell:
             speed_percent=speed_percent,
             gripper_effort_nm=gripper_effort_nm,
             tap=tap,
+            feedback_timeout_s=feedback_timeout_s,
         )
         self.scene = SimScene(
             objects, table_height_m, arm_state=self.firmware.true_state, on_event=on_event, fk_variant=fk_variant

@@ -153,7 +153,7 @@ class ReasoningState:
     cot_text: str
     cot: CoT
     features: Any  # torch.Tensor [tokens, hidden]
-    timings: Mapping[str, float] = field(default_factory=dict)  # milliseconds
+    timings: Mapping[str, float] = field(default_factory=dict)  # durations (keys ending in _ms) and counts
 
 
 @dataclass(frozen=True, slots=True)
@@ -169,7 +169,7 @@ class ActionChunk:
     epoch: int
     dt: float
     actions: np.ndarray  # N x 7: 6 joints (rad) + gripper (m), read-only
-    timings: Mapping[str, float] = field(default_factory=dict)  # milliseconds
+    timings: Mapping[str, float] = field(default_factory=dict)  # durations, keys ending in _ms
 
     def due_ns(self, k: int) -> int:
         return self.source_stamp_ns + round((k + 1) * self.dt * 1e9)

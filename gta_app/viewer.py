@@ -428,7 +428,7 @@ class Viewer:
     def _draw_reasoning(self, state: ReasoningState) -> None:
         self._at(state.source_stamp_ns)
         self._recording.log(COT_TEXT, rr.TextDocument(cot_markdown(state), media_type="text/markdown"))
-        timings = ", ".join(f"{k} {v:.0f} ms" for k, v in state.timings.items())
+        timings = ", ".join(f"{k} {v:.0f}" for k, v in state.timings.items())
         summary = f"v{state.version} epoch {state.epoch}: {state.instruction}" + (f" ({timings})" if timings else "")
         self._recording.log(REASONING_LOG, rr.TextLog(summary, level=rr.TextLogLevel.INFO))
         root = cot_overlay_path()

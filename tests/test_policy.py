@@ -54,7 +54,7 @@ def test_reason_writes_guidance_and_parses_without_raising(policy, reasoning):
     assert isinstance(reasoning.cot, CoT)
     assert reasoning.cot.problems  # random weights: the CoT is noise, reported not raised
     assert tuple(reasoning.features.shape) == (policy.feature_budget, 64)
-    for key in ("preprocess", "prefill", "decode", "tokens"):
+    for key in ("preprocess_ms", "prefill_ms", "decode_ms", "tokens"):
         assert reasoning.timings[key] >= 0
 
 
@@ -77,7 +77,7 @@ def test_act_returns_a_chunk_in_physical_units(policy, reasoning):
     assert np.all(chunk.actions >= lower) and np.all(chunk.actions <= upper)
     assert chunk.source_stamp_ns == 2_000 and chunk.reasoning_version == 3 and chunk.epoch == 2
     assert chunk.dt == policy.dt
-    assert {"preprocess", "vision", "head", "total"} <= set(chunk.timings)
+    assert {"preprocess_ms", "vision_ms", "head_ms", "total_ms"} <= set(chunk.timings)
 
 
 def test_act_depends_on_proprio_wrist_and_noise(tiny_checkpoint, reasoning):

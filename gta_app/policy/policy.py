@@ -158,10 +158,10 @@ class Policy:
             dt=self._dt,
             actions=frozen_array(actions),
             timings={
-                "preprocess": (preprocessed - start) * 1000.0,
-                "vision": (encoded - preprocessed) * 1000.0,
-                "head": (done - encoded) * 1000.0,
-                "total": (done - start) * 1000.0,
+                "preprocess_ms": (preprocessed - start) * 1000.0,
+                "vision_ms": (encoded - preprocessed) * 1000.0,
+                "head_ms": (done - encoded) * 1000.0,
+                "total_ms": (done - start) * 1000.0,
             },
         )
 

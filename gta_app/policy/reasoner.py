@@ -278,5 +278,5 @@ class _Clock:
         if self.cuda:
             torch.cuda.current_stream(self.device).synchronize()
         now = time.perf_counter()
-        self.timings[name] = (now - self.last) * 1000.0
+        self.timings[f"{name}_ms"] = (now - self.last) * 1000.0
         self.last = now

@@ -143,6 +143,7 @@ def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], No
         speed_percent=config.arm.speed_percent,
         gripper_effort_nm=config.arm.gripper_effort_nm,
         fk_variant=config.arm.fk_variant,
+        feedback_timeout_s=config.watchdog.feedback_s,
     )
     return Cell(
         sim.arm, dict(sim.cameras), models, "sim",
@@ -185,6 +186,7 @@ def hardware_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event
         speed_percent=config.arm.speed_percent,
         gripper_effort_nm=config.arm.gripper_effort_nm,
         tap=tap,
+        feedback_timeout_s=config.watchdog.feedback_s,
     )
     cameras = realsense_cameras(config, on_event)
     start, stop = staged([(lambda: arm.connect(timeout=config.arm.connect_timeout_s), arm.close),

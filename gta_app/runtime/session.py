@@ -8,6 +8,7 @@ Whatever happens, the arm is left holding (never disabled) and the recording is 
 from __future__ import annotations
 
 import dataclasses
+import gc
 import signal
 import sys
 import threading
@@ -184,6 +185,10 @@ class Session:
             raise ConfigError(str(exc)) from exc
         self.event("policy", f"checkpoint {self.policy.checkpoint_id}, action mode {self.policy.action_mode}")
         warm_up(self.policy, self._image_size(), opts.task)
+        # The loaded model leaves ~400k tracked objects: a full collection later would hold the
+        # GIL for ~0.2 s and stall every thread at once. Freeze them out of the collector.
+        gc.collect()
+        gc.freeze()
         self.cell = self._build_cell()
         try:
             self.cell.start()
