@@ -12,8 +12,9 @@ Scenarios (rounds interleaved so load from other processes falls on all of them 
             worker, 0.5 ms GIL switch interval)
   busy-t2   two torch threads per worker (torch's default on a 2-core machine)
   busy-si5  Python's default 5 ms GIL switch interval instead of 0.5 ms
-  -gcf      `gc.collect(); gc.freeze()` once the policy is loaded and warmed up, so a full
-            collection never walks the model's objects while the arm and cameras are live
+  -unfrozen the model's objects handed back to the garbage collector (`gc.unfreeze()`), undoing
+            what the session does once the policy is loaded and warmed up: a full collection
+            then walks ~400k objects while the arm and cameras are live
   -rt       the control loop thread at SCHED_FIFO priority 50 (control.realtime_priority)
 With --resume (default) the bench resumes after a watchdog trip as an operator would, so
 every trip is counted and chunks keep executing; without it a trip latches the hold.
@@ -54,7 +55,7 @@ class Scenario:
     workers: bool
     torch_threads: int | None = None  # None: the setup's policy.torch_threads
     switch_interval_s: float | None = None  # None: the setup's control.gil_switch_interval_s
-    gc_freeze: bool = False
+    gc_unfreeze: bool = False
     realtime_priority: int | None = None  # control.realtime_priority (SCHED_FIFO for the loop thread)
 
 
@@ -62,12 +63,11 @@ SCENARIOS = {
     s.name: s
     for s in (
         Scenario("idle", workers=False),
-        Scenario("idle-gcf", workers=False, gc_freeze=True),
         Scenario("busy", workers=True),
+        Scenario("busy-unfrozen", workers=True, gc_unfreeze=True),
         Scenario("busy-t2", workers=True, torch_threads=2),
         Scenario("busy-si5", workers=True, switch_interval_s=0.005),
-        Scenario("busy-gcf", workers=True, gc_freeze=True),
-        Scenario("busy-gcf-rt", workers=True, gc_freeze=True, realtime_priority=50),
+        Scenario("busy-rt", workers=True, realtime_priority=50),
     )
 }
 
@@ -97,7 +97,7 @@ class Probe:
         self.session = None
         self._last_chunk = None
         self.tripped = threading.Event()
-        self.tracked_objects = 0
+        self.frozen_objects = 0
 
     def can(self, frame) -> None:
         if frame.direction == "rx":
@@ -156,11 +156,10 @@ def probed_session(config, options, probe: Probe, scenario: Scenario, stdin, std
 
     class ProbedSession(Session):
         def _build_cell(self):
-            # Called right after the policy is loaded and warmed up, before anything is live.
-            probe.tracked_objects = len(gc.get_objects())
-            if scenario.gc_freeze:
-                gc.collect()
-                gc.freeze()
+            # Called right after the policy is loaded, warmed up and frozen, before anything is live.
+            probe.frozen_objects = gc.get_freeze_count()
+            if scenario.gc_unfreeze:
+                gc.unfreeze()
             return super()._build_cell()
 
         def _start_workers(self) -> None:
@@ -335,7 +334,7 @@ def run_child(scenario: Scenario, seconds: float, resume: bool, workdir: Path) -
         # Ticks stamp their commands with wall time: the longest interval minus one period is
         # the worst lateness exactly, where the histogram's top bin only says "over 20 ms".
         "tick_interval_max_ms": gaps(np.frombuffer(probe.command_stamps, np.int64), start, end, 0.0)["max_ms"],
-        "gc_tracked_objects_after_load": probe.tracked_objects,
+        "gc_frozen_objects_after_load": probe.frozen_objects,
         "maxrss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     }
 
@@ -430,7 +429,7 @@ def report(results: dict[str, list[dict]]) -> None:
         r = runs[0]
         print(f"{name}: workers {'on' if r['scenario']['workers'] else 'off'}, torch_threads {r['torch_threads']},"
               f" GIL switch interval {r['gil_switch_interval_s'] * 1e3:g} ms,"
-              f" gc freeze {'yes' if r['scenario']['gc_freeze'] else 'no'},"
+              f" gc freeze {'no' if r['scenario']['gc_unfreeze'] else 'yes'},"
               f" SCHED_FIFO {r['scenario']['realtime_priority'] or 'no'}; {len(runs)} runs")
     print("\n== control loop period error at 200 Hz (window: workers start .. episode end) ==")
     print(f"{'scenario':12} {'load':>5} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7} {'missed':>6}"
@@ -464,7 +463,7 @@ def report(results: dict[str, list[dict]]) -> None:
               f" {r['frames'].get('wrist', {}).get('stamps', {}).get('at_s', float('nan')):.2f} s;"
               f" gc pauses gen0/1/2: {g['gen0_n']}/{g['gen1_n']}/{g['gen2_n']},"
               f" longest {g['gen0_max_ms']:.1f}/{g['gen1_max_ms']:.1f}/{g['gen2_max_ms']:.1f} ms"
-              f" ({r['gc_tracked_objects_after_load']:,} objects tracked after the policy loaded)")
+              f" ({r['gc_frozen_objects_after_load']:,} objects frozen after the policy loaded)")
     if base:
         for name, runs in results.items():
             if name != "idle":
