@@ -35,6 +35,7 @@ from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
 from gta_app.runtime.slots import DirectiveHolder, LatestSlot, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
+SPIN_S = 0.0005  # the loop's default; --spin-ms overrides
 HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.3, 0.0])
 
 
@@ -107,7 +108,7 @@ class Tuning:
 def run_scenario(arm, load: bool, seconds: float, policy, tuning: Tuning) -> dict[str, float]:
     safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
     events: list = []
-    loop = ControlLoop(arm, safety, rate_hz=200, blend_s=0.2, ease_in_s=0.5, on_event=events.append,
+    loop = ControlLoop(arm, safety, rate_hz=200, blend_s=0.2, ease_in_s=0.5, on_event=events.append, spin_s=SPIN_S,
                        realtime_priority=tuning.realtime_priority, gil_switch_interval_s=tuning.switch_interval_s)
     workers, cameras, feeder_stop = [], [], threading.Event()
     if load:
@@ -190,7 +191,10 @@ def main() -> None:
     parser.add_argument("--piper", action="store_true", help="also run the PiperArm driver against SimPiper")
     parser.add_argument("--switch-interval-ms", type=float, default=0.5, help="GIL switch interval of the tuned runs")
     parser.add_argument("--rt", type=int, default=10, help="SCHED_FIFO priority of the tuned runs' loop thread")
+    parser.add_argument("--spin-ms", type=float, default=0.5, help="the loop's spin before each deadline")
     args = parser.parse_args()
+    global SPIN_S
+    SPIN_S = args.spin_ms / 1000.0
     torch.set_num_threads(1)
     from gta_app.policy.policy import Policy
 

@@ -15,7 +15,8 @@ Scenarios (rounds interleaved so load from other processes falls on all of them 
   -unfrozen the model's objects handed back to the garbage collector (`gc.unfreeze()`), undoing
             what the session does once the policy is loaded and warmed up: a full collection
             then walks ~400k objects while the arm and cameras are live
-  -rt       the control loop thread at SCHED_FIFO priority 50 (control.realtime_priority)
+  -nort     the control loop thread at normal priority (control.realtime_priority = 0) instead
+            of the setup's SCHED_FIFO priority
 With --resume (default) the bench resumes after a watchdog trip as an operator would, so
 every trip is counted and chunks keep executing; without it a trip latches the hold.
 
@@ -56,7 +57,7 @@ class Scenario:
     torch_threads: int | None = None  # None: the setup's policy.torch_threads
     switch_interval_s: float | None = None  # None: the setup's control.gil_switch_interval_s
     gc_unfreeze: bool = False
-    realtime_priority: int | None = None  # control.realtime_priority (SCHED_FIFO for the loop thread)
+    realtime_priority: int | None = None  # None: the setup's control.realtime_priority (0: normal priority)
 
 
 SCENARIOS = {
@@ -67,7 +68,7 @@ SCENARIOS = {
         Scenario("busy-unfrozen", workers=True, gc_unfreeze=True),
         Scenario("busy-t2", workers=True, torch_threads=2),
         Scenario("busy-si5", workers=True, switch_interval_s=0.005),
-        Scenario("busy-rt", workers=True, realtime_priority=50),
+        Scenario("busy-nort", workers=True, realtime_priority=0),
     )
 }
 
@@ -312,6 +313,7 @@ def run_child(scenario: Scenario, seconds: float, resume: bool, workdir: Path) -
         "scenario": asdict(scenario),
         "torch_threads": config.policy.torch_threads,
         "gil_switch_interval_s": config.control.gil_switch_interval_s,
+        "realtime_priority": config.control.realtime_priority,
         "exit_code": code,
         "window_s": (end - start) / 1e9,
         "period_error_us": hist_percentiles_us(hist_diff(probe.stats_at_start, end_stats)),
@@ -430,7 +432,7 @@ def report(results: dict[str, list[dict]]) -> None:
         print(f"{name}: workers {'on' if r['scenario']['workers'] else 'off'}, torch_threads {r['torch_threads']},"
               f" GIL switch interval {r['gil_switch_interval_s'] * 1e3:g} ms,"
               f" gc freeze {'no' if r['scenario']['gc_unfreeze'] else 'yes'},"
-              f" SCHED_FIFO {r['scenario']['realtime_priority'] or 'no'}; {len(runs)} runs")
+              f" SCHED_FIFO {r['realtime_priority'] or 'no'}; {len(runs)} runs")
     print("\n== control loop period error at 200 Hz (window: workers start .. episode end) ==")
     print(f"{'scenario':12} {'load':>5} {'p50 ms':>7} {'p99 ms':>7} {'p99.9':>7} {'max ms':>7} {'missed':>6}"
           f" {'p99/idle':>8} {'max/idle':>8} {'longest tick interval':>22}")

@@ -75,7 +75,9 @@ class ControlConfig(Section):
     blend_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.25
     ease_in_s: Annotated[float, Field(ge=0.0, le=10.0)] = 2.0
     gil_switch_interval_s: Annotated[float, Field(gt=0.0, le=0.005)] = 0.0005
-    realtime_priority: Annotated[int, Field(ge=1, le=99)] | None = None  # SCHED_FIFO; needs CAP_SYS_NICE
+    # SCHED_FIFO priority of the control thread (needs CAP_SYS_NICE or an rtprio limit; when
+    # refused, the loop says so and runs at normal priority). 0: never ask.
+    realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
 
 
 class WatchdogConfig(Section):

@@ -213,7 +213,7 @@ class Session:
         self.control = ControlLoop(
             self.cell.arm, safety_filter(config),
             rate_hz=config.control.rate_hz, blend_s=config.control.blend_s, ease_in_s=config.control.ease_in_s,
-            realtime_priority=config.control.realtime_priority,
+            realtime_priority=config.control.realtime_priority or None,
             gil_switch_interval_s=config.control.gil_switch_interval_s,
             cameras=list(self.cell.cameras.values()), reasoning=self.cache,
             epoch=lambda: self.directives.epoch, on_command=self.on_command, on_event=self.on_event,
