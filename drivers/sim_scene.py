@@ -322,7 +322,10 @@ class SimScene:
 
     def _grasp_candidate(self, flange: np.ndarray, previous: float, opening: float) -> str | None:
         """The object the fingers just closed onto: between the pads, roughly centred on the
-        closing axis, wider than the opening was and no narrower than the opening is now."""
+        closing axis, wider than the opening was and no narrower than the opening is now.
+        Only a closing gripper grasps: one opening past an object leaves it standing."""
+        if opening >= previous:
+            return None
         inv = np.linalg.inv(flange)
         tcp = transform(flange, np.array([[0.0, 0.0, FINGER_CENTER_Z_M]]))[0]
         for name, obj in self.objects.items():

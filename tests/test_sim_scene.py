@@ -173,6 +173,7 @@ def test_held_object_never_goes_below_the_table() -> None:
         ("closed_first", "fingers closed above the cup cannot close around it"),
         ("not_touching", "an opening that stops short of the cup's width does not hold it"),
         ("too_high", "fingers above the rim"),
+        ("opening_past", "fingers opening across the cup's width let it stand"),
     ],
 )
 def test_no_grasp_without_the_cup_between_closing_fingers(approach: str, reason: str) -> None:
@@ -186,6 +187,10 @@ def test_no_grasp_without_the_cup_between_closing_fingers(approach: str, reason:
     elif approach == "not_touching":
         cell.move(0.32, -0.12, 0.045)
         cell.move(0.32, -0.12, 0.045, gripper_m=0.062)
+    elif approach == "opening_past":
+        cell.arm.gripper_m = 0.0555  # just wider than the cup, set before the scene sees it
+        cell.move(0.32, -0.12, 0.045)
+        cell.move(0.32, -0.12, 0.045, gripper_m=0.07, steps=20)
     else:
         cell.move(0.32, -0.12, 0.12)
         cell.move(0.32, -0.12, 0.12, gripper_m=0.0)
