@@ -71,6 +71,7 @@ class SimCell:
         self.scene = SimScene(
             objects, table_height_m, arm_state=self.firmware.true_state, on_event=on_event, fk_variant=fk_variant
         )
+        self.firmware.gripper_stall_m = self.scene.held_width_m  # fingers stop on what they hold
         rates = fps or {}
         self.sim_cameras = {
             name: SimCamera(name, self.scene, camera_models[name], rates.get(name, 30.0)) for name in CAMERA_NAMES

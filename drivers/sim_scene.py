@@ -264,6 +264,12 @@ class SimScene:
 
     # state
 
+    def held_width_m(self) -> float | None:
+        """Width of the object between the fingers, where closing fingers stall; lock-free so
+        the simulated firmware may ask from inside its own lock."""
+        name = self._held
+        return None if name is None else self.objects[name].width_m
+
     def reset(self) -> None:
         """Put every object back where the setup places it and re-arm the success event."""
         with self._lock:

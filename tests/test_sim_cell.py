@@ -38,16 +38,18 @@ def cell() -> Iterator[tuple[SimCell, Recorder]]:
         sim.stop()
 
 
-def drive(cell: SimCell, q: np.ndarray, gripper_m: float, timeout: float = 3.0) -> None:
-    """Command a target at 100 Hz through the driver until the firmware's true state is there."""
+def drive(cell: SimCell, q: np.ndarray, gripper_m: float, timeout: float = 3.0, stall_m: float | None = None) -> None:
+    """Command a target at 100 Hz through the driver until the firmware's true state is there
+    (the gripper at `stall_m` instead, where its fingers stop on a held object)."""
+    expected = gripper_m if stall_m is None else stall_m
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         cell.arm.command(q, gripper_m)
         true_q, true_gripper = cell.firmware.true_state()
-        if np.abs(true_q - q).max() < 2e-3 and abs(true_gripper - gripper_m) < 1e-3:
+        if np.abs(true_q - q).max() < 2e-3 and abs(true_gripper - expected) < 1e-3:
             return
         time.sleep(0.01)
-    raise AssertionError(f"the arm did not reach {q} / {gripper_m} within {timeout} s")
+    raise AssertionError(f"the arm did not reach {q} / {expected} within {timeout} s")
 
 
 def fresh_frame(camera: Camera, after_ns: int):
@@ -95,8 +97,9 @@ def test_grasp_and_lift_through_the_driver_reports_success(cell: tuple[SimCell, 
     above, at = grasp_q(x, y, 0.15), grasp_q(x, y, 0.045)
     drive(sim, above, 0.07)
     drive(sim, at, 0.07)
-    drive(sim, at, 0.0)
-    drive(sim, grasp_q(x, y, 0.16, seed=at), 0.0)
+    width = objects["blue cup"].width_m
+    drive(sim, at, 0.0, stall_m=width)  # closing on the cup: the fingers stop at its width
+    drive(sim, grasp_q(x, y, 0.16, seed=at), 0.0, stall_m=width)
     kinds = [(e.kind, e.message) for e in seen.events]
     assert [k for k, _ in kinds] == ["grasp", "success"] and "blue cup" in kinds[1][1]
     assert sim.scene.update().poses["blue cup"][2, 3] > 0.1

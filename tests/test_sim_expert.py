@@ -48,8 +48,10 @@ def test_the_expert_lifts_the_named_object_through_the_follower_firmware() -> No
     assert state.held == "blue cup"
     lift = state.poses["blue cup"][2, 3] - cell.scene.table_height_m
     assert lift > 0.05
-    # The fingers closed onto the cup: the commanded 0 m stopped nowhere, the cup is held between them.
-    assert gripper_true < cell.scene.objects["blue cup"].width_m
+    # The fingers closed onto the cup and stalled there, short of the commanded 0 m, as a real
+    # gripper does: the follower's measured opening is the cup's width.
+    width = cell.scene.objects["blue cup"].width_m
+    assert width - 0.004 <= gripper_true <= width
     # On the bus: the follower's control cycle, as a leader arm sends it, at about 200 Hz.
     frames = []
     while (msg := heard.get_message(timeout=0.0)) is not None:

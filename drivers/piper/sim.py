@@ -27,6 +27,7 @@ from __future__ import annotations
 import random
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -91,6 +92,8 @@ class SimPiper:
         self._gripper = float(np.clip(gripper0_m, 0.0, GRIPPER_MAX_M))
         self._gripper_target = self._gripper
         self._gripper_enabled = False
+        # Where closing fingers stall on a held object (the simulated cell's scene says), in m.
+        self.gripper_stall_m: Callable[[], float | None] | None = None
         self._ctrl_mode = codec.CTRL_MODE_STANDBY
         self._move_mode = codec.MOVE_P
         self._speed_percent = 0
@@ -323,7 +326,8 @@ class SimPiper:
         self._q = np.clip(self._q + qd * dt, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
         if self._gripper_enabled:
             step = np.clip(self._gripper_target - self._gripper, -_GRIPPER_SPEED_M_S * dt, _GRIPPER_SPEED_M_S * dt)
-            self._gripper = float(self._gripper + step)
+            stall = self.gripper_stall_m() if self.gripper_stall_m is not None and step < 0 else None
+            self._gripper = float(self._gripper + step) if stall is None else max(self._gripper + step, min(self._gripper, stall))
 
     def _arm_status(self) -> int:
         if self._quick_stopped:
