@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gta_app.config import SIM_SETUP
 from gta_app.recording.reader import open_recording
 
 APP = [sys.executable, "-m", "gta_app"]
@@ -217,3 +218,32 @@ def test_console_over_a_pty_steers_the_next_reasoning_cycle(tmp_path):
     by_epoch = {m.data["epoch"]: m.data["instruction"] for m in by_topic["/policy/reasoning"]}
     assert by_epoch[0] == "pick the red cup" and by_epoch[1] == point and by_epoch[3] == trace
     assert 2 not in by_epoch or by_epoch[2] == "pick the red cup"  # `clear`, replaced at once by the trace
+
+
+def test_a_bad_checkpoint_is_a_usage_error_that_records_nothing(tmp_path):
+    checkpoint = tmp_path / "ckpt-1"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text('{"model_type": "llama"}')
+    base = tmp_path / "base"
+    base.mkdir()
+    path = tmp_path / "never.mcap"
+    result = run_app("--task", "pick the red cup", "--sim", "--checkpoint", str(checkpoint), "--base-model", str(base),
+                     "--record", str(path))
+    assert result.returncode == 2, result.stderr
+    assert "model_type is 'llama', expected 'gtavla'" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not path.exists()
+
+
+def test_an_unreachable_arm_exits_3_saying_what_to_check(tmp_path):
+    setup = tmp_path / "cell.toml"
+    text = SIM_SETUP.read_text()
+    text = text.replace('driver = "sim"\ninterface = "virtual"\nchannel = "gta-sim"',
+                        f'driver = "piper"\ninterface = "virtual"\nchannel = "nobody-{os.getpid()}"')
+    text = text.replace("connect_timeout_s = 5.0", "connect_timeout_s = 0.5")
+    text = text.replace('driver = "sim"\nserial = ""', 'driver = "realsense"\nserial = "123456789012"')
+    setup.write_text(text)
+    result = run_app("--task", "pick the red cup", "--config", str(setup), "--no-record")
+    assert result.returncode == 3, result.stderr
+    assert "bitrate" in result.stderr and "leader" in result.stderr  # what to check, named
+    assert "Traceback" not in result.stderr

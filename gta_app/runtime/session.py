@@ -172,25 +172,26 @@ class Session:
 
     def _start(self) -> None:
         config, opts = self.config, self.options
-        self._open_recording()
         self._open_viewer()
         # The policy loads before anything live starts: loading holds the GIL for seconds,
-        # which would starve the CAN and camera threads and trip every watchdog.
+        # which would starve the CAN and camera threads and trip every watchdog. It also loads
+        # before the recording opens, so a bad checkpoint leaves no file behind.
         self.say(f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
+        from gta_app.policy.checkpoint import CheckpointError
+
         try:
             self.policy = load_policy(config, opts.seed, self.say)
-        except ConfigError:
-            raise
-        except (OSError, ValueError) as exc:
+        except (CheckpointError, OSError) as exc:
             raise ConfigError(str(exc)) from exc
-        self.event("policy", f"checkpoint {self.policy.checkpoint_id}, action mode {self.policy.action_mode}")
         warm_up(self.policy, self._image_size(), opts.task)
         # The loaded model leaves ~400k tracked objects: a full collection later would hold the
         # GIL for ~0.2 s and stall every thread at once. Freeze them out of the collector.
         gc.collect()
         gc.freeze()
-        self.cell = self._build_cell()
+        self._open_recording()
+        self.event("policy", f"checkpoint {self.policy.checkpoint_id}, action mode {self.policy.action_mode}")
         try:
+            self.cell = self._build_cell()
             self.cell.start()
         except (ConnectionError, TimeoutError, OSError, RuntimeError) as exc:
             raise HardwareUnreachable(str(exc)) from exc
@@ -265,7 +266,9 @@ class Session:
             "source": opts.source,
             "replay_of": str(opts.replay) if opts.replay else "",
             "config": config.model_dump(mode="json"),
-            "checkpoint": str(config.policy.checkpoint or "tiny"),
+            "checkpoint": str(config.policy.checkpoint or "built-in tiny model"),
+            "checkpoint_id": self.policy.checkpoint_id,
+            "action_mode": self.policy.action_mode,
             "seed": opts.seed,
             "serials": {name: cam.serial for name, cam in config.cameras.items()},
         }
