@@ -24,10 +24,10 @@ import threading
 import time
 from dataclasses import dataclass
 
-import can
 import numpy as np
 
 from drivers.piper import codec
+from drivers.piper.bus_node import BusNode
 from drivers.piper.kinematics import GRIPPER_MAX_M, inverse_kinematics
 from drivers.sim_scene import FINGER_CENTER_Z_M, ArmStateSource, SimScene
 
@@ -86,8 +86,10 @@ def grasp_pose(x: float, y: float, tcp_z: float) -> np.ndarray:
     return pose
 
 
-class SimExpert:
+class SimExpert(BusNode):
     """The leader arm's stand-in on a virtual bus: streams commands, demonstrates picks."""
+
+    thread_name = "sim-expert"
 
     def __init__(
         self,
@@ -102,8 +104,7 @@ class SimExpert:
     ) -> None:
         self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
         codec.encode_gripper_command(0.0, gripper_effort_nm)  # validates the effort
-        self.channel = channel
-        self.interface = interface
+        super().__init__(channel, interface)
         self.scene = scene
         self.gripper_effort_nm = gripper_effort_nm
         self.fk_variant = fk_variant
@@ -112,43 +113,16 @@ class SimExpert:
         self._segments: list[_Segment] = []
         self._t0 = 0.0
         self._target: tuple[np.ndarray, float] | None = None
-        self._bus: can.BusABC | None = None
-        self._thread: threading.Thread | None = None
-        self._running = threading.Event()
-        self.frames_sent = 0
 
     # ------------------------------------------------------------ lifecycle
 
-    def start(self) -> None:
+    def _on_open(self) -> None:
         """Enable the follower, then stream its current pose as the leader's command."""
-        if self._thread is not None:
-            raise RuntimeError("SimExpert already started")
-        self._bus = can.Bus(interface=self.interface, channel=self.channel)
         q, gripper_m = self._arm_state()
         self._target = (np.asarray(q, dtype=float).copy(), float(gripper_m))
         enable = codec.encode_motor_enable(codec.ALL_MOTORS, True)
         for _ in range(2):
-            self._send(codec.MOTOR_ENABLE, enable)
-        self._running.set()
-        self._thread = threading.Thread(target=self._run, name=f"sim-expert-{self.channel}", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop streaming and release the bus (the follower holds its last target)."""
-        self._running.clear()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
-
-    def __enter__(self) -> SimExpert:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
+            self._transmit(codec.MOTOR_ENABLE, enable)
 
     # ------------------------------------------------------------ demonstrations
 
@@ -240,12 +214,8 @@ class SimExpert:
         grip = codec.encode_gripper_command(
             min(max(gripper_m, 0.0), GRIPPER_MAX_M), self.gripper_effort_nm, codec.GRIPPER_ENABLE
         )
-        self._send(codec.MOTION_CTRL_2, self._motion_ctrl)
+        self._transmit(codec.MOTION_CTRL_2, self._motion_ctrl)
         for can_id, data in zip(codec.JOINT_TARGET_IDS, (j12, j34, j56), strict=True):
-            self._send(can_id, data)
-        self._send(codec.GRIPPER_COMMAND, grip)
+            self._transmit(can_id, data)
+        self._transmit(codec.GRIPPER_COMMAND, grip)
 
-    def _send(self, can_id: int, data: bytes) -> None:
-        assert self._bus is not None
-        self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        self.frames_sent += 1

@@ -35,6 +35,7 @@ import can
 import numpy as np
 
 from drivers.piper import codec
+from drivers.piper.bus_node import BusNode
 from drivers.piper.kinematics import (
     GRIPPER_MAX_M,
     JOINT_LOWER_RAD,
@@ -62,8 +63,10 @@ class _Faults:
     drop_fraction: float = 0.0
 
 
-class SimPiper:
+class SimPiper(BusNode):
     """The arm's firmware in a thread on `channel`; `true_state()` is the ground truth."""
+
+    thread_name = "sim-piper"
 
     def __init__(
         self,
@@ -77,8 +80,7 @@ class SimPiper:
         lag_s: float = 0.03,
         seed: int = 0,
     ) -> None:
-        self.channel = channel
-        self.interface = interface
+        super().__init__(channel, interface)
         self.rate_hz = rate_hz
         self.low_rate_divider = low_rate_divider
         self.lag_s = lag_s
@@ -102,40 +104,12 @@ class SimPiper:
         self._faults = _Faults()
         self._pending: list[tuple[float, str, dict[str, Any]]] = []
         self._t0 = 0.0
-        self._bus: can.BusABC | None = None
-        self._thread: threading.Thread | None = None
-        self._running = threading.Event()
-        self.frames_sent = 0
         self.frames_received = 0
 
     # ------------------------------------------------------------ lifecycle
 
-    def start(self) -> None:
-        """Open the bus and start streaming feedback."""
-        if self._thread is not None:
-            raise RuntimeError("SimPiper already started")
-        self._bus = can.Bus(interface=self.interface, channel=self.channel)
+    def _on_open(self) -> None:
         self._t0 = time.monotonic()
-        self._running.set()
-        self._thread = threading.Thread(target=self._run, name=f"sim-piper-{self.channel}", daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        """Stop the firmware thread and release the bus; safe to call twice."""
-        self._running.clear()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
-
-    def __enter__(self) -> SimPiper:
-        self.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop()
 
     # ------------------------------------------------------------ ground truth and faults
 
@@ -219,13 +193,11 @@ class SimPiper:
                 self._faults.drop_fraction = float(params["fraction"])
 
     def _send(self, can_id: int, data: bytes) -> None:
-        assert self._bus is not None
         if self._faults.silent or (
             self._faults.drop_fraction and self._rng.random() < self._faults.drop_fraction
         ):
             return
-        self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        self.frames_sent += 1
+        self._transmit(can_id, data)
 
     # ------------------------------------------------------------ commands
 

@@ -1,0 +1,64 @@
+"""A simulated device on a python-can bus: one thread that owns the bus while it runs.
+
+The simulated Piper firmware and the scripted leader arm are both such devices; this is
+their shared lifecycle (open the bus, run, stop, release), so each keeps only its behaviour.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Self
+
+import can
+
+
+class BusNode:
+    """Subclasses implement `_run` (loop while `_running` is set) and may extend `_on_open`."""
+
+    thread_name = "bus-node"
+
+    def __init__(self, channel: str, interface: str) -> None:
+        self.channel = channel
+        self.interface = interface
+        self.frames_sent = 0
+        self._bus: can.BusABC | None = None
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+
+    def start(self) -> None:
+        """Open the bus, then start the device's thread."""
+        if self._thread is not None:
+            raise RuntimeError(f"{type(self).__name__} already started")
+        self._bus = can.Bus(interface=self.interface, channel=self.channel)
+        self._on_open()
+        self._running.set()
+        self._thread = threading.Thread(target=self._run, name=f"{self.thread_name}-{self.channel}", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and release the bus; safe to call twice."""
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def __enter__(self) -> Self:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _on_open(self) -> None:
+        """Runs once the bus is open, before the thread starts."""
+
+    def _run(self) -> None:
+        raise NotImplementedError
+
+    def _transmit(self, can_id: int, data: bytes) -> None:
+        assert self._bus is not None
+        self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        self.frames_sent += 1
