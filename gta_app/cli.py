@@ -120,7 +120,7 @@ def run(
     trace: str | None = typer.Option(None, "--trace", help="Gripper path \"X,Y;X,Y;...\" in primary-image pixels."),
     object_phrase: str | None = typer.Option(None, "--object", help="The phrase in the task that --box/--point refer to."),
     place_phrase: str | None = typer.Option(None, "--place", help="The phrase in the task that --place-box refers to."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the flow-matching noise and the simulated cell."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of the flow-matching noise and the simulated cell (default: the setup's policy.seed)."),
     sim_fault: list[str] = typer.Option([], "--sim-fault", help="KIND[:CAMERA]@SECONDS: can-silence, camera-freeze[:primary|:wrist], reasoner-crash, actor-crash."),
     reasoner_device: str | None = typer.Option(None, "--reasoner-device", help="cpu, cuda:0, ... (default: the setup's)."),
     actor_device: str | None = typer.Option(None, "--actor-device", help="cpu, cuda:0, cuda:1, ... (default: the setup's)."),
@@ -144,7 +144,7 @@ def run(
     except ConfigError as exc:
         _usage(str(exc))
     values |= {"policy.checkpoint": checkpoint and str(checkpoint), "policy.base_model": base_model and str(base_model),
-               "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device}
+               "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device, "policy.seed": seed}
     setup = load_setup(config, values)
     source = "replay" if replay is not None else "sim" if sim or setup.arm.driver == "sim" else "hardware"
     if faults and any(f.kind in ("can-silence", "camera-freeze") for f in faults) and source != "sim":
@@ -159,7 +159,7 @@ def run(
     typed = " ".join(f"--{k.replace('_phrase', '').replace('_', '-')} {v}" for k, v in flags.items() if v is not None)
     options = RunOptions(
         task=task, source=source, replay=replay, duration_s=duration, record=not no_record, record_path=record,
-        viewer=viewer, guidance=guidance, guidance_flags=typed or None, seed=seed, faults=faults,
+        viewer=viewer, guidance=guidance, guidance_flags=typed or None, seed=setup.policy.seed, faults=faults,
     )
     raise typer.Exit(Session(setup, options).run())
 

@@ -133,7 +133,6 @@ class PolicyConfig(Section):
 
 
 class RecordingConfig(Section):
-    enabled: bool = True
     directory: Path = Path("recordings")
     jpeg_quality: Annotated[int, Field(ge=10, le=100)] = 85
     flush_interval_s: Annotated[float, Field(gt=0.0, le=10.0)] = 1.0
