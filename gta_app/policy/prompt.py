@@ -2,9 +2,10 @@
 
 Guidance arrives in primary-image pixels and is written on the model's 0..1000 scale,
 `int(px * 1000 / size)` clamped, exactly as the training data was. The scale is relative,
-so pixels of the 640x480 camera image give the same numbers as the 256x256 image the
-model sees. Phrases are matched case-insensitively (first match) and never inside a tag
-already written, so a place phrase such as "box" cannot hit `<|box_start|>`.
+so boxes and points in pixels of the 640x480 camera image give the same numbers as on a
+resized image; paths do not (`model_path`). Phrases are matched case-insensitively (first
+match) and never inside a tag already written, so a place phrase such as "box" cannot hit
+`<|box_start|>`.
 """
 
 from __future__ import annotations
@@ -56,29 +57,26 @@ def to_model_box(box: Box, image_size: tuple[int, int]) -> ModelBox:
     return (x1, y1, x2, y2)
 
 
-def resample_path(points: Sequence[tuple[float, float]], count: int = PATH_POINTS) -> tuple[tuple[float, float], ...]:
-    """`count` points evenly spaced by cumulative arc length; the end points are kept."""
+def resample_path(points: Sequence[tuple[float, float]], count: int = PATH_POINTS) -> tuple[tuple[int, int], ...]:
+    """`count` pixels evenly spaced by cumulative arc length in image pixels, each truncated
+    to a whole pixel (the reference's `sample_gripper_path`); the end points are kept."""
     path = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if len(path) == 0:
         raise ValueError("a path needs at least one point")
     lengths = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
     if lengths[-1] == 0:
-        return ((float(path[0, 0]), float(path[0, 1])),) * count
+        return ((int(path[0, 0]), int(path[0, 1])),) * count
     targets = np.linspace(0.0, lengths[-1], count)
     xs, ys = np.interp(targets, lengths, path[:, 0]), np.interp(targets, lengths, path[:, 1])
-    return tuple((float(x), float(y)) for x, y in zip(xs, ys))
+    return tuple((int(x), int(y)) for x, y in zip(xs, ys))
 
 
 def model_path(points: Sequence[tuple[float, float]], image_size: tuple[int, int]) -> tuple[ModelPoint, ...]:
-    """A pixel path as the model's 5-point path.
-
-    Arc length is measured on the model scale, i.e. on the square image the model sees
-    (as the reference demo does on its 256x256 preview), not in camera pixels: otherwise
-    the camera's aspect ratio would move the samples of a curved path.
-    """
-    width, height = _check_size(image_size)
-    scaled = [(x * COORD_SCALE / width, y * COORD_SCALE / height) for x, y in points]
-    return tuple((to_model_scale(x, COORD_SCALE), to_model_scale(y, COORD_SCALE)) for x, y in resample_path(scaled))
+    """A pixel path as the model's 5-point path, as in training: resampled in image pixels,
+    then each whole-pixel point put on the 0..1000 scale. On a non-square image this is
+    not the same as resampling on the model scale, so the size of the image the pixels
+    belong to matters (the camera's, not a resized one's)."""
+    return tuple(to_model_point(x, y, image_size) for x, y in resample_path(points))
 
 
 class _Instruction:
