@@ -259,14 +259,39 @@ def test_vocabulary_mismatch(copy_of):
     key = "vlm.model.language_model.embed_tokens.weight"
     tensors[key] = tensors[key][:-1].clone()
     rewrite(copy_of[0], tensors)
-    expected = r"vocabulary mismatch: .* has 293 rows .* plus the 12 CoT tokens needs 294"
+    expected = r"vocabulary mismatch: .* has 293 rows .* plus the 12 CoT tokens needs 294 or 320"
     with pytest.raises(CheckpointError, match=expected):
         load_checkpoint(*copy_of)
 
 
 def test_checkpoint_without_cot_keeps_the_base_vocabulary(copy_of):
     edit_config(copy_of[0] / "config.json", use_cot_training=False)
-    with pytest.raises(CheckpointError, match=r"has 294 rows but the tokenizer of .* needs 320"):
+    with pytest.raises(CheckpointError, match=r"has 294 rows but the tokenizer of .* needs 282 or 320"):
+        load_checkpoint(*copy_of)
+
+
+def test_padded_vocabulary_rows_load_and_cot_tokens_keep_their_ids(copy_of):
+    # 294 rows (tokenizer + CoT tokens) padded to the base's 320, as a checkpoint that kept Qwen's rows.
+    tensors = weights(copy_of[0])
+    key = "vlm.model.language_model.embed_tokens.weight"
+    original = tensors[key]
+    tensors[key] = torch.cat([original, torch.zeros(320 - original.shape[0], original.shape[1])])
+    rewrite(copy_of[0], tensors)
+    loaded = load_checkpoint(*copy_of)
+    embedding = loaded.vlm.model.language_model.embed_tokens.weight
+    assert embedding.shape[0] == 320 and loaded.vlm.lm_head.weight.shape[0] == 320
+    ids = loaded.tokenizer.convert_tokens_to_ids(list(COT_TOKENS))
+    assert ids == list(range(282, 294))
+    assert torch.equal(embedding[:294], original)
+
+
+def test_cot_checkpoint_without_the_cot_rows_is_refused(copy_of):
+    # Rows for the base tokenizer only: the CoT tokens would index past the embedding.
+    tensors = weights(copy_of[0])
+    key = "vlm.model.language_model.embed_tokens.weight"
+    tensors[key] = tensors[key][:282].clone()
+    rewrite(copy_of[0], tensors)
+    with pytest.raises(CheckpointError, match=r"has 282 rows .* plus the 12 CoT tokens needs 294 or 320"):
         load_checkpoint(*copy_of)
 
 

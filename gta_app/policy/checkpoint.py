@@ -5,7 +5,7 @@ A checkpoint (`train.py`'s `ckpt-<step>/`) holds `config.json` (model_type `gtav
 Qwen3VLForConditionalGeneration), `transformer.` (the action head) and `action_space.`.
 The tokenizer and image processor are not saved with it: they come from the base Qwen3-VL
 directory, plus the 12 CoT tokens when the checkpoint was trained with CoT (the
-embedding was then resized to exactly `len(tokenizer)`).
+embedding was then resized to `len(tokenizer)`, or kept at the base's padded size).
 
 Nothing is fetched from a hub and no remote code runs. The VLM is built from the base
 config without initialising weights, and every tensor is copied in from the files after
@@ -100,13 +100,14 @@ def load_checkpoint(
     image_preprocessor = _image_preprocessor(base_dir)
 
     rows = _embedding_rows(shapes)
-    expected_rows = len(tokenizer) if config.get("use_cot_training", False) else vlm_config.text_config.vocab_size
-    if rows != expected_rows:
+    accepted = accepted_vocab_rows(len(tokenizer), vlm_config.text_config.vocab_size)
+    if rows not in accepted:
+        use_cot = config.get("use_cot_training", False)
         raise CheckpointError(
             f"vocabulary mismatch: {EMBEDDING_KEY} in {files[_owner(shapes, EMBEDDING_KEY)].name} has "
             f"{rows} rows but the tokenizer of {base_dir}"
-            + (f" plus the {len(COT_TOKENS)} CoT tokens" if config.get("use_cot_training", False) else "")
-            + f" needs {expected_rows}; is this the base model the checkpoint was trained from?"
+            + (f" plus the {len(COT_TOKENS)} CoT tokens" if use_cot else "")
+            + f" needs {' or '.join(map(str, sorted(accepted)))}; is this the base model the checkpoint was trained from?"
         )
     vlm_config.text_config.vocab_size = rows
 
@@ -247,6 +248,17 @@ def _embedding_rows(shapes: Mapping[str, tuple[int, tuple[int, ...]]]) -> int:
     if EMBEDDING_KEY not in shapes:
         raise CheckpointError(f"the checkpoint has no {EMBEDDING_KEY}: is it a Qwen3-VL GTA-VLA checkpoint?")
     return shapes[EMBEDDING_KEY][1][0]
+
+
+def accepted_vocab_rows(tokenizer_length: int, padded_vocab: int) -> set[int]:
+    """Embedding row counts a checkpoint may have for this tokenizer.
+
+    Exactly `len(tokenizer)` (the reference resizes to it when it adds the CoT tokens), or
+    the base model's padded `vocab_size` (151,936 for Qwen3-VL) where that still covers
+    every token id, CoT tokens included: the rows past the tokenizer are never produced
+    by tokenisation, as in the base model itself.
+    """
+    return {tokenizer_length} | ({padded_vocab} if padded_vocab >= tokenizer_length else set())
 
 
 def _owner(shapes: Mapping[str, tuple[int, tuple[int, ...]]], key: str) -> int:
