@@ -90,7 +90,7 @@ def main() -> None:
                       args.repeats)
     report(f"reason(), natural CoT ({int(state.timings['tokens'])} tokens)", reason_ms)
 
-    prompt_text = build_prompt(state.instruction, policy.image_tokens)
+    prompt_text = build_prompt(state.instruction, policy.image_tokens(*primary.size))
     cached = timed(lambda: reasoner.think(primary.rgb, prompt_text, decode_tokens=args.tokens), args.repeats)
     uncached = timed(lambda: uncached_decode(reasoner, primary.rgb, prompt_text, args.tokens),
                      max(3, args.repeats // 4))

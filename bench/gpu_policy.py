@@ -158,7 +158,7 @@ def bench_cot(policy: Policy, primary: Frame, tokens: int, args: argparse.Namesp
     """Each variant decodes the same forced number of tokens; returns the fastest (p50 ms, reasoner)."""
     loaded = policy.loaded
     instruction = build_instruction(TASK, Guidance(), (primary.rgb.shape[1], primary.rgb.shape[0]))
-    prompt = build_prompt(instruction, policy.image_tokens)
+    prompt = build_prompt(instruction, policy.image_tokens(*primary.size))
     print(f"CoT: {tokens} tokens forced after a {64}-image-token prompt")
     variants: list[tuple[str, Callable[[], Reasoner]]] = [
         ("plain cached greedy (DynamicCache)", lambda: policy.reasoner),
@@ -185,7 +185,7 @@ def bench_cot(policy: Policy, primary: Frame, tokens: int, args: argparse.Namesp
 
             def think() -> None:
                 last.update(reasoner.think(primary.rgb, prompt, decode_tokens=tokens,
-                                           feature_budget=policy.feature_budget).timings)
+                                           feature_budget=policy.feature_budget(*primary.size)).timings)
 
             samples = timed(think, args.repeats, args.warmup, device)
             rate = tokens * 1000.0 / last["decode_ms"]
@@ -231,7 +231,7 @@ def bench_speculative(policy: Policy, primary: Frame, other: Frame, tokens: int,
     """Draft decoding against plain cached greedy on the same forced length; returns the static-scene p50 ms."""
     loaded, plain = policy.loaded, policy.reasoner
     instruction = build_instruction(TASK, Guidance(), (primary.rgb.shape[1], primary.rgb.shape[0]))
-    prompt = build_prompt(instruction, policy.image_tokens)
+    prompt = build_prompt(instruction, policy.image_tokens(*primary.size))
     reference = plain.think(primary.rgb, prompt, decode_tokens=tokens)
     rows = loaded.vlm.get_input_embeddings().num_embeddings
     every = min(20, max(2, tokens // 4))
@@ -300,7 +300,7 @@ def bench_actor(policy: Policy, wrist: Frame, arm: ArmState, state, args, device
 def bench_together(policy: Policy, reasoner: Reasoner, primary: Frame, wrist: Frame, arm: ArmState, state,
                    tokens: int, seconds: float, device: torch.device) -> tuple[float, float] | None:
     """Reasoner and actor looping at once, each thread on its own CUDA stream."""
-    prompt = build_prompt(state.instruction, policy.image_tokens)
+    prompt = build_prompt(state.instruction, policy.image_tokens(*primary.size))
     stop = threading.Event()
     counts = {"reason": 0, "act": 0}
     errors: list[BaseException] = []
@@ -318,7 +318,7 @@ def bench_together(policy: Policy, reasoner: Reasoner, primary: Frame, wrist: Fr
 
     threads = [
         threading.Thread(target=loop, args=("reason", lambda: reasoner.think(
-            primary.rgb, prompt, decode_tokens=tokens, feature_budget=policy.feature_budget))),
+            primary.rgb, prompt, decode_tokens=tokens, feature_budget=policy.feature_budget(*primary.size)))),
         threading.Thread(target=loop, args=("act", lambda: policy.act(wrist, arm, state))),
     ]
     start = time.perf_counter()

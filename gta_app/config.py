@@ -127,6 +127,12 @@ class PolicyConfig(Section):
     flow_steps: Annotated[int, Field(ge=1, le=100)] = 10
     seed: int = 0
     speculative: bool = True
+    # Robot domain of a domain-aware head (use_soft_prompt / use_hetero_proj checkpoints).
+    domain_id: Annotated[int, Field(ge=0)] | None = None
+    # (width, height) every view is resized to, and the filter; by default what the
+    # checkpoint records (resize_short_side, bilinear), else frames as captured.
+    image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]] | None = None
+    image_filter: Literal["bilinear", "lanczos", "bicubic", "nearest"] | None = None
     # Per worker. On a CPU the two workers share the cores with the control, CAN and camera
     # threads: more torch threads than cores starve those and trip the watchdogs.
     torch_threads: Annotated[int, Field(ge=1)] | None = 1

@@ -51,6 +51,11 @@ class Frame:
     rgb: np.ndarray  # H x W x 3, uint8, read-only
     intrinsics: Intrinsics | None = None
 
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.rgb.shape[1], self.rgb.shape[0]
+
 
 @dataclass(frozen=True, slots=True)
 class ArmState:

@@ -41,8 +41,9 @@ def test_properties(policy):
     assert policy.num_actions == 32
     assert policy.checkpoint_id.startswith("ckpt-0@")
     assert policy.dt == pytest.approx(3.33 / 32)
-    assert policy.image_tokens == 64
-    assert policy.feature_budget == 208 - 32 - 64
+    # The tiny checkpoint records resize_short_side 256: a 640x480 view is 16x16 patches, 64 tokens.
+    assert policy.image_tokens(640, 480) == 64
+    assert policy.feature_budget(640, 480) == 208 - 32 - 64
 
 
 def test_reason_writes_guidance_and_parses_without_raising(policy, reasoning):
@@ -53,7 +54,7 @@ def test_reason_writes_guidance_and_parses_without_raising(policy, reasoning):
     assert reasoning.cot_text.startswith("<|cot_start|>")
     assert isinstance(reasoning.cot, CoT)
     assert reasoning.cot.problems  # random weights: the CoT is noise, reported not raised
-    assert tuple(reasoning.features.shape) == (policy.feature_budget, 64)
+    assert tuple(reasoning.features.shape) == (policy.feature_budget(640, 480), 64)
     for key in ("preprocess_ms", "prefill_ms", "decode_ms", "tokens"):
         assert reasoning.timings[key] >= 0
 
@@ -119,9 +120,77 @@ def test_tiny_policy_comes_from_the_user_cache(tmp_path):
     assert len(list(tmp_path.iterdir())) == 1
 
 
-def test_checkpoint_with_more_views_than_the_app_feeds_is_refused(tmp_path):
-    checkpoint_dir, base_dir = write_tiny_checkpoint(tmp_path)
-    config = json.loads((checkpoint_dir / "config.json").read_text())
-    (checkpoint_dir / "config.json").write_text(json.dumps(config | {"num_views": 3}))
-    with pytest.raises(ValueError, match="trained with num_views 3"):
-        Policy.load(checkpoint_dir, base_dir)
+def test_geometry_recorded_in_the_checkpoint_is_used(policy):
+    geometry = policy.geometry
+    assert geometry.size == (256, 256) and geometry.filter == "bilinear"
+    assert geometry.as_metadata() == {"size": [256, 256], "filter": "bilinear",
+                                      "source": "checkpoint (resize_short_side 256)"}
+
+
+def test_without_a_recorded_geometry_frames_go_in_unresized(tmp_path):
+    # As the reference inference server does: 640x480 is a 30x40 patch grid, 300 tokens.
+    wide = {"resize_short_side": None, "max_len_seq": 700}
+    policy = Policy.load(*write_tiny_checkpoint(tmp_path, overrides=wide))
+    assert policy.geometry.size is None and policy.image_tokens(640, 480) == 300
+    state = policy.reason(frame("primary", 1), "pick the cube", Guidance(), version=1, epoch=0)
+    assert state.timings["prompt_tokens"] > 300
+    patches = policy.preprocessor(frame("primary", 1).rgb)
+    assert patches.grid_thw.tolist() == [[1, 30, 40]]
+    assert policy.feature_budget(640, 480) == 700 - 32 - 300
+    assert policy.act(frame("wrist", 2), arm_state(), state).actions.shape == (32, 7)
+
+
+def test_views_that_leave_the_head_no_room_are_refused_before_running(tmp_path):
+    from gta_app.policy.checkpoint import CheckpointError
+
+    policy = Policy.load(*write_tiny_checkpoint(tmp_path, overrides={"resize_short_side": None}))
+    with pytest.raises(CheckpointError, match=r"640x480 views fed as 640x480 \(300 tokens each\).*policy\.image_size"):
+        policy.check_image_size(640, 480)
+    policy.check_image_size(320, 240)
+
+
+def test_setup_size_and_filter_override_the_checkpoint(tiny_checkpoint):
+    from PIL import Image
+
+    policy = Policy.load(*tiny_checkpoint, image_size=(128, 96), image_filter="lanczos")
+    assert policy.geometry.as_metadata() == {"size": [128, 96], "filter": "lanczos", "source": "setup (policy.image_size)"}
+    rgb = frame("primary", 1).rgb
+    expected = policy.preprocessor.processor(images=[Image.fromarray(rgb).resize((128, 96), Image.LANCZOS)],
+                                             return_tensors="pt")
+    patches = policy.preprocessor(rgb)
+    assert torch.equal(patches.pixel_values, expected["pixel_values"])
+    # Below the processor's 65536-pixel floor it scales up: a 14x20 grid, 70 tokens.
+    assert policy.image_tokens(640, 480) == policy.preprocessor.num_tokens(patches) == 70
+
+
+def test_a_bad_recorded_geometry_names_the_key(tmp_path):
+    from gta_app.policy.checkpoint import CheckpointError
+
+    with pytest.raises(CheckpointError, match=r"config\.json: config key 'resize_short_side' must be a positive integer"):
+        Policy.load(*write_tiny_checkpoint(tmp_path, overrides={"resize_short_side": "256"}))
+
+
+def test_a_domain_aware_head_needs_policy_domain_id(tmp_path):
+    from gta_app.policy.checkpoint import CheckpointError
+
+    paths = write_tiny_checkpoint(tmp_path, overrides={"use_soft_prompt": True})
+    with pytest.raises(CheckpointError, match=r"domain-aware \(use_soft_prompt\): set policy\.domain_id .*0\.\.29"):
+        Policy.load(*paths)
+    with pytest.raises(CheckpointError, match="policy.domain_id 30 is outside the checkpoint's 0..29"):
+        Policy.load(*paths, domain_id=30)
+    state = Policy.load(*paths, domain_id=3).reason(frame("primary", 1), "pick", Guidance(), version=1, epoch=0)
+    chunks = [Policy.load(*paths, domain_id=d, seed=1).act(frame("wrist", 2), arm_state(), state).actions
+              for d in (3, 4)]
+    assert not np.array_equal(*chunks)  # each domain has its own soft prompts and encoder
+
+
+def test_a_dual_frequency_head_reads_the_current_primary_view(tmp_path):
+    paths = write_tiny_checkpoint(tmp_path, overrides={"use_dual_frequency": True, "use_cot_training": False})
+    policy = Policy.load(*paths, seed=1)
+    assert policy.needs_primary_frame
+    state = policy.reason(frame("primary", 1), "pick", Guidance(), version=1, epoch=0)
+    with pytest.raises(ValueError, match="use_dual_frequency.*pass primary_frame"):
+        policy.act(frame("wrist", 2), arm_state(), state)
+    chunks = [Policy.load(*paths, seed=1).act(frame("wrist", 2), arm_state(), state,
+                                              primary_frame=frame("primary", 3, seed=s)).actions for s in (1, 2)]
+    assert not np.array_equal(*chunks)

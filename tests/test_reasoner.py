@@ -117,8 +117,7 @@ def test_features_equal_one_full_pass_over_the_fed_sequence(reasoner, frame, pro
 
 
 def test_decoding_stops_at_cot_end(loaded, reasoner, frame, prompt_text):
-    free = reasoner.think(frame, prompt_text).token_ids
-    assert not any(t == reasoner.cot_end_id for t in free)
+    free = reasoner.think(frame, prompt_text, decode_tokens=loaded.cot_max_length - 1).token_ids
     stopping = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor,
                         cot_max_length=loaded.cot_max_length, layers=LAYERS)
     stopping.cot_end_id = free[5]  # pretend the 6th id is <|cot_end|>

@@ -8,6 +8,7 @@ finalized recording.
 
 from __future__ import annotations
 
+import json
 import os
 import pty
 import select
@@ -86,6 +87,12 @@ def test_sim_episode_sends_the_flag_guidance_to_the_model(sim_episode):
     (guidance,) = by_topic["/operator/guidance"]
     assert guidance.data["applied"] and guidance.data["instruction"] == expected
     assert all(m.data["instruction"] == expected for m in by_topic["/policy/reasoning"])
+
+
+def test_sim_episode_metadata_names_the_image_geometry_fed(sim_episode):
+    _, path = sim_episode
+    geometry = json.loads(open_recording(path).metadata["image_geometry"])
+    assert geometry == {"size": [256, 256], "filter": "bilinear", "source": "checkpoint (resize_short_side 256)"}
 
 
 def test_sim_episode_commands_stay_within_limits_and_steps(sim_episode):

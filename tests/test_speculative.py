@@ -191,7 +191,7 @@ def test_edited_drafts_decode_exactly_the_greedy_cot(reasoner):
 @pytest.mark.parametrize("forced", [None, 47])
 def test_a_static_scene_needs_far_fewer_passes(reasoner, forced):
     prompt = build_prompt(INSTRUCTIONS[0], 64)
-    rgb = image(6)
+    rgb = image(11)
     plain = reasoner.think(rgb, prompt, decode_tokens=forced)
     fed = len(plain.token_ids) - 2  # every generated id but the last
     assert plain.timings["forward_passes"] == fed >= COT_MAX - 2

@@ -218,11 +218,11 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, dim * 3, bias=True)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
         batch, length, dim = x.shape
         qkv = self.qkv(x).view(batch, length, 3, self.num_heads, dim // self.num_heads)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)
-        out = F.scaled_dot_product_attention(q, k, v)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
         return self.proj(out.transpose(1, 2).reshape(batch, length, dim))
 
 
@@ -246,8 +246,8 @@ class TransformerBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x))
+    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), attn_mask)
         return x + self.mlp(self.norm2(x))
 
 
@@ -308,6 +308,22 @@ class SoftPromptedTransformer(nn.Module):
             )
         return budget
 
+    def attention_mask(self, aux_token_mask: torch.Tensor | None, vlm_tokens: int,
+                       main_tokens: int = 0) -> torch.Tensor | None:
+        """Keys every position may attend to, [B, 1, 1, L] bool, from the wrist tokens' mask.
+
+        aux_token_mask [B, T_aux] is False on the tokens of a view that is missing (padded
+        with zeros); every action, VLM, main-view and soft-prompt token is kept. `vlm_tokens`
+        is the count after truncation to the budget.
+        """
+        if aux_token_mask is None:
+            return None
+        batch = aux_token_mask.shape[0]
+        device = aux_token_mask.device
+        prefix = torch.ones(batch, self.config.num_actions + vlm_tokens + main_tokens, dtype=torch.bool, device=device)
+        suffix = torch.ones(batch, self.config.num_soft_prompts, dtype=torch.bool, device=device)
+        return torch.cat([prefix, aux_token_mask.to(torch.bool), suffix], dim=1)[:, None, None]
+
     def encode_context(
         self,
         vlm_features: torch.Tensor,
@@ -351,8 +367,11 @@ class SoftPromptedTransformer(nn.Module):
         t: torch.Tensor,
         context: torch.Tensor,
         domain_id: torch.Tensor | None = None,
+        attn_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One step: noisy action [B, N, A], proprio [B, P], t [B] -> clean estimate [B, N, A]."""
+        """One step: noisy action [B, N, A], proprio [B, P], t [B] -> clean estimate [B, N, A].
+
+        `attn_mask` is `attention_mask(...)` when a view is missing."""
         batch, num_actions = action_with_noise.shape[:2]
         time = timestep_embedding(t, self.config.dim_time).unsqueeze(1).expand(batch, num_actions, -1)
         state = proprio.unsqueeze(1).expand(batch, num_actions, proprio.shape[-1])
@@ -364,7 +383,7 @@ class SoftPromptedTransformer(nn.Module):
         x = x + self.pos_emb[:, :num_actions].to(x.dtype)
         x = torch.cat([x, context], dim=1)
         for block in self.blocks:
-            x = block(x)
+            x = block(x, attn_mask)
         x = self.norm(x[:, :num_actions])
         if self.config.use_soft_prompt:
             return self.action_decoder(x, domain_id)
@@ -378,8 +397,12 @@ class SoftPromptedTransformer(nn.Module):
         proprio: torch.Tensor,
         t: torch.Tensor,
         domain_id: torch.Tensor | None = None,
+        aux_token_mask: torch.Tensor | None = None,
         main_visual_inputs: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """The reference's single call: context and one denoising step."""
         context = self.encode_context(vlm_features, aux_visual_inputs, main_visual_inputs, domain_id)
-        return self.denoise(action_with_noise, proprio, t, context, domain_id)
+        main_tokens = 0 if main_visual_inputs is None else main_visual_inputs.shape[1]
+        vlm_tokens = min(vlm_features.shape[1], self.vlm_token_budget(aux_visual_inputs.shape[1], main_tokens))
+        mask = self.attention_mask(aux_token_mask, vlm_tokens, main_tokens)
+        return self.denoise(action_with_noise, proprio, t, context, domain_id, mask)

@@ -32,7 +32,7 @@ from transformers.initialization import no_init_weights
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer
 from gta_app.policy.action_space import ActionSpace, build_action_space
 from gta_app.policy.cot import COT_TOKENS
-from gta_app.policy.vision import ImagePreprocessor
+from gta_app.policy.vision import ImageGeometry, ImagePreprocessor, resolve_geometry
 
 PREFIXES = ("vlm.", "transformer.", "action_space.")
 PICKLE_SUFFIXES = (".bin", ".pt", ".pth", ".ckpt", ".pkl")
@@ -70,10 +70,14 @@ class LoadedCheckpoint:
 
     @property
     def feature_layers(self) -> list[int]:
-        """Decoder layers averaged into the head's features, as the checkpoint was trained."""
+        """Decoder layers averaged into the head's features, as the checkpoint was trained.
+
+        Without multi-layer features the reference's CoT path reads the last layer, whatever
+        `vlm_hidden_layer` says; only its CoT-free path honours that key.
+        """
         if self.config.get("vlm_use_multi_layer", False):
             return list(self.config.get("vlm_multi_layer_indices", [-1]))
-        return [int(self.config.get("vlm_hidden_layer", -1))]
+        return [-1] if self.use_cot else [int(self.config.get("vlm_hidden_layer", -1))]
 
 
 def default_dtype(device: torch.device) -> torch.dtype:
@@ -88,8 +92,13 @@ def load_checkpoint(
     reasoner_device: str | torch.device = "cpu",
     actor_device: str | torch.device = "cpu",
     dtype: torch.dtype | None = None,
+    image_size: tuple[int, int] | None = None,
+    image_filter: str | None = None,
 ) -> LoadedCheckpoint:
-    """Validate both directories, then build and fill the VLM, the head and the action space."""
+    """Validate both directories, then build and fill the VLM, the head and the action space.
+
+    `image_size` and `image_filter` override the image geometry the checkpoint records
+    (`vision.resolve_geometry`)."""
     checkpoint_dir, base_dir = Path(checkpoint_dir), Path(base_model_dir)
     reasoner_device, actor_device = _device(reasoner_device), _device(actor_device)
     config = read_gtavla_config(checkpoint_dir)
@@ -97,7 +106,11 @@ def load_checkpoint(
     shapes = tensor_shapes(files)
     vlm_config = read_base_config(base_dir)
     tokenizer = load_tokenizer(base_dir, use_cot=bool(config.get("use_cot_training", False)))
-    image_preprocessor = _image_preprocessor(base_dir)
+    try:
+        geometry = resolve_geometry(config, image_size, image_filter)
+    except ValueError as error:
+        raise CheckpointError(f"{checkpoint_dir / 'config.json'}: {error}") from None
+    image_preprocessor = _image_preprocessor(base_dir, geometry)
 
     rows = _embedding_rows(shapes)
     accepted = accepted_vocab_rows(len(tokenizer), vlm_config.text_config.vocab_size)
@@ -361,9 +374,9 @@ def load_tokenizer(base_dir: Path, *, use_cot: bool) -> PreTrainedTokenizerBase:
     return tokenizer
 
 
-def _image_preprocessor(base_dir: Path) -> ImagePreprocessor:
+def _image_preprocessor(base_dir: Path, geometry: ImageGeometry) -> ImagePreprocessor:
     try:
-        return ImagePreprocessor.from_base_model(base_dir)
+        return ImagePreprocessor.from_base_model(base_dir, geometry)
     except (OSError, ValueError, TypeError) as error:
         raise CheckpointError(f"{base_dir / 'preprocessor_config.json'}: {error}") from None
 

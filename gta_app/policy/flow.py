@@ -58,6 +58,7 @@ def denoise_loop(
     steps: int = DEFAULT_STEPS,
     mask: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
+    attn_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The `steps` head calls of one sample; returns the last clean estimate.
 
@@ -74,7 +75,7 @@ def denoise_loop(
         x_t = noise * t.view(-1, 1, 1) + estimate * (1 - t).view(-1, 1, 1)
         if mask is not None:
             x_t = x_t.masked_fill(mask, 0.0)
-        estimate = head.denoise(x_t, proprio, t, context, domain_id)
+        estimate = head.denoise(x_t, proprio, t, context, domain_id, attn_mask)
     return estimate
 
 
@@ -90,12 +91,15 @@ def sample_actions(
     zeroed_channels: Sequence[int] = (),
     main_features: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
+    aux_token_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """One chunk of raw actions [B, num_actions, dim_action] in the head's dtype.
 
     vlm_features [B, T_vlm, D] (cached reasoning features; truncated to the budget),
     wrist_features [B, T_wrist, D] (merged vision-tower tokens), proprio [B, dim_proprio]
-    (the action space's `normalize_proprio`). Pass the action space's
+    (the action space's `normalize_proprio`). main_features [B, T_main, D] is the current
+    primary view (dual-frequency heads); aux_token_mask [B, T_wrist] is False on the tokens
+    of a missing view (padded with zeros). Pass the action space's
     `zeroed_channels`, then its `postprocess` on the result.
     """
     parameter = next(head.parameters())
@@ -111,4 +115,8 @@ def sample_actions(
     context = head.encode_context(cast(vlm_features), cast(wrist_features), cast(main_features), domain_id)
     noise = draw_noise(head, proprio.shape[0], generator=generator, device=device, dtype=dtype)
     mask = zero_mask(zeroed_channels, head.config.dim_action, device)
-    return denoise_loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id)
+    main_tokens = 0 if main_features is None else main_features.shape[1]
+    vlm_tokens = min(vlm_features.shape[1], head.vlm_token_budget(wrist_features.shape[1], main_tokens))
+    keep = None if aux_token_mask is None else head.attention_mask(aux_token_mask.to(device), vlm_tokens, main_tokens)
+    return denoise_loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id,
+                        attn_mask=keep)

@@ -22,39 +22,44 @@ import torch
 from drivers.piper.kinematics import flange_pose
 from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
-from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint
+from gta_app.policy.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
 from gta_app.policy.cot import CoT, parse_cot
 from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.speculative import DraftStore
 from gta_app.policy.tiny import cached_tiny_checkpoint
-from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
-
-VIEWS = 2  # the primary view (into the VLM) and one wrist view (into the head)
-
+from gta_app.policy.vision import ImageGeometry, VisionEncoder
 
 class Policy:
-    """A loaded GTA-VLA checkpoint with its reasoner and actor."""
+    """A loaded GTA-VLA checkpoint with its reasoner and actor.
 
-    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True) -> None:
-        if loaded.head.config.num_views != VIEWS:
-            raise ValueError(
-                f"the checkpoint was trained with num_views {loaded.head.config.num_views}; this app feeds "
-                f"{VIEWS} (primary + wrist), and the head has no mask for missing views"
-            )
+    What the head is fed follows the reference's `generate_actions` for the checkpoint's
+    configuration: with CoT, the VLM features and the views after the primary one (no
+    view mask; a dual-frequency head gets no visual tokens at all on this path); without
+    CoT, the same plus a mask over missing views, and, for a dual-frequency head, the
+    current primary view through the vision tower. Views the cameras do not provide
+    (`num_views` 3: primary, wrist and a second wrist) are zeros, as the reference pads them.
+    """
+
+    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True,
+                 domain_id: int | None = None) -> None:
+        config = loaded.head.config
         self.loaded = loaded
         self.head = loaded.head
         self.action_space = loaded.action_space
+        self.domain_id = _domain_tensor(loaded, domain_id)
         self.reasoner = Reasoner(
             loaded.vlm, loaded.tokenizer, loaded.image_preprocessor,
             use_cot=loaded.use_cot, cot_max_length=loaded.cot_max_length, layers=loaded.feature_layers,
         )
+        self.preprocessor = loaded.image_preprocessor
         self.wrist_encoder = VisionEncoder(loaded.wrist_visual)
         self.actor_device = next(self.head.parameters()).device
-        blank = np.zeros((MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0], 3), np.uint8)
-        self.image_tokens = loaded.image_preprocessor.num_tokens(loaded.image_preprocessor(blank))
-        self.feature_budget = self.head.vlm_token_budget(aux_tokens=self.image_tokens)
+        # The views the head reads after the primary one; on the CoT path a dual-frequency head reads none.
+        self.aux_views = 0 if (loaded.use_cot and config.use_dual_frequency) else config.aux_views
+        self.needs_primary_frame = config.use_dual_frequency and not loaded.use_cot
+        self.mask_missing_views = not loaded.use_cot
         offsets = self.action_space.action_offsets_s(self.num_actions)
         self._dt = float(offsets[0])  # the training chunk's sample interval (1/30 s for Piper data)
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
@@ -74,19 +79,50 @@ class Policy:
         dtype: torch.dtype | None = None,
         seed: int = 0,
         speculative: bool = True,
+        domain_id: int | None = None,
+        image_size: tuple[int, int] | None = None,
+        image_filter: str | None = None,
     ) -> Policy:
         """Load strictly from local files; raises `CheckpointError` saying what is wrong."""
         loaded = load_checkpoint(checkpoint_dir, base_model_dir, reasoner_device=reasoner_device,
-                                 actor_device=actor_device, dtype=dtype)
-        return cls(loaded, seed=seed, speculative=speculative)
+                                 actor_device=actor_device, dtype=dtype, image_size=image_size,
+                                 image_filter=image_filter)
+        return cls(loaded, seed=seed, speculative=speculative, domain_id=domain_id)
 
     @classmethod
     def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
-             cache_root: str | Path | None = None, speculative: bool = True) -> Policy:
+             cache_root: str | Path | None = None, speculative: bool = True,
+             image_size: tuple[int, int] | None = None, image_filter: str | None = None) -> Policy:
         """The tiny random checkpoint (written once to the user cache), for sims and tests."""
         checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
-        return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device,
-                        actor_device=actor_device, seed=seed, speculative=speculative)
+        return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device, actor_device=actor_device,
+                        seed=seed, speculative=speculative, image_size=image_size, image_filter=image_filter)
+
+    @property
+    def geometry(self) -> ImageGeometry:
+        """How frames are sized for the model (recorded in the episode metadata)."""
+        return self.preprocessor.geometry
+
+    def image_tokens(self, width: int, height: int) -> int:
+        """Tokens one `width` x `height` view becomes."""
+        return self.preprocessor.tokens_for(width, height)
+
+    def feature_budget(self, width: int, height: int) -> int:
+        """VLM feature tokens the head keeps beside views of this size (the rest it truncates)."""
+        tokens = self.image_tokens(width, height)
+        main = tokens if self.needs_primary_frame else 0
+        return self.head.vlm_token_budget(aux_tokens=self.aux_views * tokens, main_tokens=main)
+
+    def check_image_size(self, width: int, height: int) -> None:
+        """Refuse, before anything runs, cameras whose views leave the head no room."""
+        try:
+            self.feature_budget(width, height)
+        except ValueError as error:
+            fed = "x".join(map(str, self.geometry.fed_size(width, height)))
+            raise CheckpointError(
+                f"{width}x{height} views fed as {fed} ({self.image_tokens(width, height)} tokens each): {error}; "
+                "set a smaller policy.image_size"
+            ) from None
 
     @property
     def action_mode(self) -> str:
@@ -111,11 +147,12 @@ class Policy:
 
         `timings` counts `forward_passes` and the `accepted_tokens` of `draft_tokens`.
         """
-        height, width = frame.rgb.shape[:2]
+        width, height = frame.size
         instruction = build_instruction(task, guidance, (width, height))
-        prompt = build_prompt(instruction, self.image_tokens)
+        prompt = build_prompt(instruction, self.image_tokens(width, height))
         draft = self._drafts.draft_for(epoch, prompt) if self.speculative else None
-        thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget, draft=draft)
+        thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget(width, height),
+                                      draft=draft)
         if self.speculative:
             self._drafts.remember(epoch, prompt, thought.token_ids)
         cot = parse_cot(thought.text) if self.reasoner.use_cot else CoT()  # no CoT was trained
@@ -134,20 +171,29 @@ class Policy:
         )
 
     def act(self, wrist_frame: Frame, arm_state: ArmState, reasoning: ReasoningState, *,
-            steps: int = DEFAULT_STEPS) -> ActionChunk:
-        """One chunk from the wrist view, the arm state and the latest reasoning."""
+            steps: int = DEFAULT_STEPS, primary_frame: Frame | None = None) -> ActionChunk:
+        """One chunk from the wrist view, the arm state and the latest reasoning.
+
+        `primary_frame`, the current primary view, is needed when `needs_primary_frame`.
+        """
+        if self.needs_primary_frame and primary_frame is None:
+            raise ValueError("this checkpoint (use_dual_frequency) reads the current primary view: pass primary_frame")
         start = time.perf_counter()
         proprio = torch.from_numpy(self.action_space.normalize_proprio(self._state(arm_state)))
         with self._actor_lock:
-            patches = self.loaded.image_preprocessor(wrist_frame.rgb)
+            patches = [self.preprocessor(wrist_frame.rgb)]
+            if self.needs_primary_frame:
+                patches.append(self.preprocessor(primary_frame.rgb))
             preprocessed = time.perf_counter()
-            wrist = self.wrist_encoder(patches)
+            wrist, *main = (self.wrist_encoder(p) for p in patches)
+            aux, aux_mask = self._aux_views(wrist)
             features = self._actor_features(reasoning)
             self._sync()
             encoded = time.perf_counter()
             raw = sample_actions(
-                self.head, features[None], wrist[None], proprio[None].to(self.actor_device),
+                self.head, features[None], aux[None], proprio[None].to(self.actor_device),
                 steps=steps, generator=self.generator, zeroed_channels=self.action_space.zeroed_channels,
+                main_features=main[0][None] if main else None, domain_id=self.domain_id, aux_token_mask=aux_mask,
             )
             actions = self.action_space.postprocess(raw[0])
         done = time.perf_counter()
@@ -164,6 +210,19 @@ class Policy:
                 "total_ms": (done - start) * 1000.0,
             },
         )
+
+    def _aux_views(self, wrist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The wrist tokens and zeros for each view no camera provides, [T_aux, D], and the mask
+        [1, T_aux] that hides the zeros on the CoT-free path (None when nothing is hidden)."""
+        if self.aux_views == 0:
+            return wrist[:0], None
+        missing = self.aux_views - 1
+        aux = torch.cat([wrist, wrist.new_zeros(missing * wrist.shape[0], wrist.shape[1])])
+        if not (missing and self.mask_missing_views):
+            return aux, None
+        mask = torch.zeros(1, aux.shape[0], dtype=torch.bool, device=aux.device)
+        mask[:, : wrist.shape[0]] = True
+        return aux, mask
 
     def _state(self, arm_state: ArmState) -> np.ndarray:
         """The arm state in the action space's layout (joint: q + gripper; ee6d: flange pose)."""
@@ -187,3 +246,24 @@ class Policy:
         """Wait for this thread's stream only: the reasoner may share the GPU on another stream."""
         if self.actor_device.type == "cuda":
             torch.cuda.current_stream(self.actor_device).synchronize()
+
+
+def _domain_tensor(loaded: LoadedCheckpoint, domain_id: int | None) -> torch.Tensor | None:
+    """The robot domain id as the head takes it, when the head is domain-aware.
+
+    Soft prompts and domain-aware projections (`use_soft_prompt`, `use_hetero_proj`) hold
+    one set of weights per training domain, so there is no safe default.
+    """
+    config = loaded.head.config
+    if not config.needs_domain_id:
+        return None
+    keys = " and ".join(k for k in ("use_soft_prompt", "use_hetero_proj") if getattr(config, k))
+    if domain_id is None:
+        raise CheckpointError(
+            f"{loaded.checkpoint_dir / 'config.json'}: the head is domain-aware ({keys}): set policy.domain_id "
+            f"to the robot domain it was trained with (0..{config.num_domains - 1}), e.g. --set policy.domain_id=0"
+        )
+    if not 0 <= domain_id < config.num_domains:
+        raise CheckpointError(f"policy.domain_id {domain_id} is outside the checkpoint's 0..{config.num_domains - 1}")
+    device = next(loaded.head.parameters()).device
+    return torch.tensor([domain_id], dtype=torch.long, device=device)

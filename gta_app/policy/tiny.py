@@ -14,6 +14,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -133,6 +134,9 @@ def tiny_gtavla_config(action_mode: str = "joint") -> dict[str, Any]:
         "cot_coord_scale": 1000,
         "cot_gripper_future_steps": 5,
         "use_dual_frequency": False,
+        # Views resized to 256x256 (64 tokens, as the data pipeline's meta key does), so the
+        # tiny head's short sequence fits and the CPU runs stay fast.
+        "resize_short_side": 256,
     }
     if action_mode == "joint":
         config["joint_norm_stats"] = TINY_NORM_STATS
@@ -181,10 +185,14 @@ def _write_json(path: Path, value: Any) -> None:
     path.write_text(json.dumps(value, indent=2, sort_keys=True))
 
 
-def write_tiny_checkpoint(out_dir: str | Path, seed: int = 0, *, action_mode: str = "joint") -> tuple[Path, Path]:
+def write_tiny_checkpoint(
+    out_dir: str | Path, seed: int = 0, *, action_mode: str = "joint", overrides: Mapping[str, Any] | None = None
+) -> tuple[Path, Path]:
     """Write `out_dir/ckpt-0` and `out_dir/base-model`; returns (checkpoint_dir, base_model_dir).
 
-    `action_mode` is `joint` (the released Piper layout, with norm stats) or `ee6d`.
+    `action_mode` is `joint` (the released Piper layout, with norm stats) or `ee6d`;
+    `overrides` replace config.json keys (e.g. `use_soft_prompt`, `num_views`), and the
+    weights are made for the result.
     """
     out_dir = Path(out_dir)
     checkpoint_dir, base_dir = out_dir / "ckpt-0", out_dir / "base-model"
@@ -195,16 +203,18 @@ def write_tiny_checkpoint(out_dir: str | Path, seed: int = 0, *, action_mode: st
     vlm_config.save_pretrained(str(base_dir))
     _write_json(base_dir / "preprocessor_config.json", PREPROCESSOR_CONFIG)
     _write_tokenizer(base_dir)
-    config = tiny_gtavla_config(action_mode)
+    config = tiny_gtavla_config(action_mode) | dict(overrides or {})
     _write_json(checkpoint_dir / "config.json", config)
     _write_json(checkpoint_dir / "state.json", {"global_step": 0, "micro_step": 0})
 
     tokenizer = AutoTokenizer.from_pretrained(str(base_dir), local_files_only=True)
-    tokenizer.add_special_tokens({"extra_special_tokens": list(COT_TOKENS)}, replace_extra_special_tokens=False)
+    if config["use_cot_training"]:
+        tokenizer.add_special_tokens({"extra_special_tokens": list(COT_TOKENS)}, replace_extra_special_tokens=False)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         vlm = Qwen3VLForConditionalGeneration(vlm_config)
-        vlm.resize_token_embeddings(len(tokenizer), mean_resizing=False)
+        if config["use_cot_training"]:
+            vlm.resize_token_embeddings(len(tokenizer), mean_resizing=False)
         text = vlm_config.text_config
         head_config = HeadConfig.from_config(
             config, vlm_dim=text.hidden_size, vision_dim=vlm_config.vision_config.out_hidden_size
@@ -212,8 +222,9 @@ def write_tiny_checkpoint(out_dir: str | Path, seed: int = 0, *, action_mode: st
         head = SoftPromptedTransformer(head_config)
         # Small output weights, as the reference initialises its decoder, keep the
         # random head's chunks inside the normalised range instead of saturating.
-        torch.nn.init.normal_(head.action_decoder.weight, std=0.02)
-        torch.nn.init.zeros_(head.action_decoder.bias)
+        decoder = head.action_decoder
+        torch.nn.init.normal_(decoder.fc.weight if head_config.use_soft_prompt else decoder.weight, std=0.02)
+        torch.nn.init.zeros_(decoder.bias.weight if head_config.use_soft_prompt else decoder.bias)
     tensors = {f"vlm.{k}": v for k, v in vlm.state_dict().items() if k != "lm_head.weight"}
     tensors.update({f"transformer.{k}": v for k, v in head.state_dict().items()})
     save_file({k: v.contiguous() for k, v in tensors.items()}, str(checkpoint_dir / "model.safetensors"),

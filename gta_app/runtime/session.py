@@ -77,11 +77,12 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     if p.checkpoint is None:
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
         return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device,
-                           speculative=p.speculative)
+                           speculative=p.speculative, image_size=p.image_size, image_filter=p.image_filter)
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
     return Policy.load(p.checkpoint, p.base_model, reasoner_device=p.reasoner_device,
-                       actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative)
+                       actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative,
+                       domain_id=p.domain_id, image_size=p.image_size, image_filter=p.image_filter)
 
 
 def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
@@ -96,7 +97,7 @@ def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
     mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
     state = ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
     reasoning = policy.reason(primary, task, Guidance(), version=0, epoch=0)
-    policy.act(wrist, state, reasoning)
+    policy.act(wrist, state, reasoning, primary_frame=primary)
 
 
 class Session:
@@ -181,6 +182,7 @@ class Session:
 
         try:
             self.policy = load_policy(config, opts.seed, self.say)
+            self.policy.check_image_size(*self._image_size())
         except (CheckpointError, OSError) as exc:
             raise ConfigError(str(exc)) from exc
         warm_up(self.policy, self._image_size(), opts.task)
@@ -269,6 +271,7 @@ class Session:
             "checkpoint": str(config.policy.checkpoint or "built-in tiny model"),
             "checkpoint_id": self.policy.checkpoint_id,
             "action_mode": self.policy.action_mode,
+            "image_geometry": self.policy.geometry.as_metadata(),
             "seed": opts.seed,
             "serials": {name: cam.serial for name, cam in config.cameras.items()},
         }
@@ -352,6 +355,7 @@ class Session:
             epoch=lambda: self.directives.epoch, steps=self.config.policy.flow_steps, ik=ik,
             gripper_open_m=self.config.limits.gripper_max_m, on_chunk=self.on_chunk, on_event=self.on_event,
             num_threads=threads, crash_at_s=crash.get("actor-crash"),
+            primary_camera=self.cell.cameras["primary"] if self.policy.needs_primary_frame else None,
         )
         for worker in (self.reasoner, self.actor):
             worker.start()

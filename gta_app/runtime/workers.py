@@ -83,7 +83,8 @@ class Reasons(Protocol):
 
 
 class Acts(Protocol):
-    def act(self, wrist_frame: Frame, arm_state: ArmState, reasoning: ReasoningState, *, steps: int) -> ActionChunk: ...
+    def act(self, wrist_frame: Frame, arm_state: ArmState, reasoning: ReasoningState, *, steps: int,
+            primary_frame: Frame | None = None) -> ActionChunk: ...
 
 
 class InjectedFault(RuntimeError):
@@ -250,7 +251,8 @@ class ActorWorker(Worker):
 
     With `ik` set the policy emits ee6d chunks (N x 10), converted here to joint targets
     seeded from the measured joints (IK is too slow for the control tick); the control
-    loop's safety filter then treats them like any joint chunk.
+    loop's safety filter then treats them like any joint chunk. With `primary_camera` set
+    (dual-frequency checkpoints) the newest primary frame is passed too.
     """
 
     name = "actor"
@@ -273,12 +275,14 @@ class ActorWorker(Worker):
         device: str | None = None,
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
+        primary_camera: Camera | None = None,
     ) -> None:
         super().__init__(
             on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event
         )
         self._policy = policy
         self._camera = wrist_camera
+        self._primary = primary_camera
         self._arm = arm
         self._cache = cache
         self._control = control_loop
@@ -300,7 +304,14 @@ class ActorWorker(Worker):
         if frame is None or arm_state is None:
             return
         self._seq = frame.seq
-        chunk = self._timed(lambda: self._policy.act(frame, arm_state, reasoning, steps=self._steps))
+        if self._primary is None:
+            chunk = self._timed(lambda: self._policy.act(frame, arm_state, reasoning, steps=self._steps))
+        else:
+            primary = self._primary.latest()
+            if primary is None:
+                return
+            chunk = self._timed(lambda: self._policy.act(frame, arm_state, reasoning, steps=self._steps,
+                                                         primary_frame=primary))
         if self._ik is not None:
             chunk = self._to_joints(chunk, arm_state)
             if chunk is None:
