@@ -334,7 +334,8 @@ class SoftPromptedTransformer(nn.Module):
         """Everything after the action tokens, projected, with positions and soft prompts.
 
         vlm_features [B, T_vlm, D] (truncated to the budget), aux_visual_inputs
-        [B, T_aux, D], main_visual_inputs [B, T_main, D] in dual-frequency mode.
+        [B, T_aux, D], main_visual_inputs [B, T_main, D] in dual-frequency mode (the
+        reference's CoT path gives such a head none).
         Returns [B, T_ctx, hidden]: constant across denoising steps.
         """
         c = self.config
@@ -344,8 +345,8 @@ class SoftPromptedTransformer(nn.Module):
                         ("main_visual_inputs", main_visual_inputs)):
             if x is not None and (x.ndim != 3 or x.shape[0] != batch or x.shape[2] != c.feature_dim):
                 raise ValueError(f"{name} must be [{batch}, T, {c.feature_dim}], got {tuple(x.shape)}")
-        if c.use_dual_frequency != (main_visual_inputs is not None):
-            raise ValueError("main_visual_inputs must be given exactly when use_dual_frequency is set")
+        if main_visual_inputs is not None and not c.use_dual_frequency:
+            raise ValueError("main_visual_inputs are read only by a use_dual_frequency head")
         main_tokens = 0 if main_visual_inputs is None else main_visual_inputs.shape[1]
         budget = self.vlm_token_budget(aux_visual_inputs.shape[1], main_tokens)
         parts = [self._project(self.vlm_proj, vlm_features[:, :budget], domain_id)]

@@ -179,7 +179,7 @@ class Policy:
         if self.needs_primary_frame and primary_frame is None:
             raise ValueError("this checkpoint (use_dual_frequency) reads the current primary view: pass primary_frame")
         start = time.perf_counter()
-        proprio = torch.from_numpy(self.action_space.normalize_proprio(self._state(arm_state)))
+        proprio = torch.from_numpy(self.proprio(arm_state))
         with self._actor_lock:
             patches = [self.preprocessor(wrist_frame.rgb)]
             if self.needs_primary_frame:
@@ -223,6 +223,10 @@ class Policy:
         mask = torch.zeros(1, aux.shape[0], dtype=torch.bool, device=aux.device)
         mask[:, : wrist.shape[0]] = True
         return aux, mask
+
+    def proprio(self, arm_state: ArmState) -> np.ndarray:
+        """The arm state as the head takes it: in the action space's layout, normalised."""
+        return self.action_space.normalize_proprio(self._state(arm_state))
 
     def _state(self, arm_state: ArmState) -> np.ndarray:
         """The arm state in the action space's layout (joint: q + gripper; ee6d: flange pose)."""
