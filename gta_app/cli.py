@@ -285,6 +285,9 @@ def export(
     format: str = typer.Option("gta-hdf5", "--format", "-f", help="gta-hdf5: the GTA-VLA piper_joint HDF5 layout."),
     output: Path = typer.Option(..., "--output", "-o", help="Directory for the episode files, meta and statistics."),
     compression: str = typer.Option("gzip", "--compression", help="Image storage: gzip (any HDF5 reader), lzf (faster, h5py), none."),
+    resize_short_side: int | None = typer.Option(
+        None, "--resize-short-side", help="Train on views resized to NxN (bilinear; the meta's resize_short_side). "
+        "Default: as recorded (640x480, 300 tokens), which is what gta-app feeds a checkpoint that records no size."),
 ) -> None:
     """Export demonstrations for fine-tuning: 30 Hz HDF5 episodes plus the meta and q01/q99 statistics."""
     from gta_app.export import FORMATS, ExportError, export_gta_hdf5
@@ -292,7 +295,7 @@ def export(
     if format not in FORMATS:
         _usage(f"--format {format!r}: supported formats: {', '.join(FORMATS)}")
     try:
-        report = export_gta_hdf5(recordings, output, compression=compression)
+        report = export_gta_hdf5(recordings, output, compression=compression, resize_short_side=resize_short_side)
     except (ExportError, OSError) as exc:
         _usage(str(exc))
     for episode in report.episodes:
@@ -302,6 +305,10 @@ def export(
     frames = report.joint_norm_stats["num_frames"]
     typer.echo(f"wrote {report.meta} and {report.stats}: joint_norm_stats over {frames} frames of {len(report.episodes)} episode(s); "
                f"train with --train_metas_path {report.meta}")
+    if resize_short_side is not None:
+        typer.echo(f"views are trained at {resize_short_side}x{resize_short_side} (bilinear): run the fine-tuned checkpoint "
+                   f"with --set policy.image_size=[{resize_short_side},{resize_short_side}], or add "
+                   f"\"resize_short_side\": {resize_short_side} to its config.json")
 
 
 def entry() -> None:

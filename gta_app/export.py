@@ -15,7 +15,10 @@ key and the episode files; `train.py` takes `joint_norm_stats` from it, or compu
 `ensure_norm_stats` and caches them in `<meta stem>_norm_stats.json` next to the meta. Both
 are written here, with the statistics computed the way `ensure_norm_stats` does (radians and
 metres, `np.percentile` 1 and 99 over every frame of every episode), so training starts from
-exactly these numbers. Pass the meta file itself as `--train_metas_path` (given a directory,
+exactly these numbers. The meta also names the geometry training feeds the views:
+`resize_short_side` null (frames as recorded, 640x480 = 300 tokens, which is what gta-app
+feeds a checkpoint that records no size) unless `--resize-short-side` asks for a bilinear
+square. Pass the meta file itself as `--train_metas_path` (given a directory,
 `dataset.py` would read every JSON in it as a meta, the statistics file included). Also
 written, beyond what the handler reads: `/timestamps` (seconds of each row since the first)
 and provenance attributes.
@@ -235,12 +238,30 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
     return ExportedEpisode(source, output, len(ticks), instruction), joint_states
 
 
-def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression: str = "gzip") -> ExportReport:
+def dataset_meta(datalist: Sequence[Path], stats: dict, resize_short_side: int | None = None) -> dict:
+    """The meta file `datasets/dataset.py` reads. `resize_short_side` is the geometry the
+    training pipeline feeds (a bilinear square of that side; null: frames as recorded),
+    named always so a reader sees which one the checkpoint will be trained on."""
+    return {
+        "dataset_name": DATASET_NAME,
+        "observation_key": list(CAMERA_KEYS.values()),
+        "language_instruction_key": INSTRUCTION_ATTR,
+        "datalist": [str(Path(p).resolve()) for p in datalist],
+        "joint_norm_stats": stats,
+        "resize_short_side": resize_short_side,
+    }
+
+
+def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression: str = "gzip",
+                    resize_short_side: int | None = None) -> ExportReport:
     """Export every recording (one HDF5 each) plus the meta and statistics files into
     `output_dir`, images stored with `compression` (a COMPRESSIONS key, one frame per chunk).
-    Every recording is checked first; on any failure nothing is left behind."""
+    `resize_short_side` goes into the meta (`dataset_meta`). Every recording is checked
+    first; on any failure nothing is left behind."""
     if not recordings:
         raise ExportError("no recordings given")
+    if resize_short_side is not None and resize_short_side <= 0:
+        raise ExportError(f"resize_short_side must be a positive number of pixels, got {resize_short_side}")
     if compression not in COMPRESSIONS:
         raise ExportError(f"image compression {compression!r}: choose one of {', '.join(COMPRESSIONS)}")
     sources = [Path(r) for r in recordings]
@@ -264,13 +285,7 @@ def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression
             episodes.append(episode)
             arrays.append(joint_states)
         stats = joint_norm_stats(arrays)
-        meta = {
-            "dataset_name": DATASET_NAME,
-            "observation_key": list(CAMERA_KEYS.values()),
-            "language_instruction_key": INSTRUCTION_ATTR,
-            "datalist": [str(e.output.resolve()) for e in episodes],
-            "joint_norm_stats": stats,
-        }
+        meta = dataset_meta([e.output for e in episodes], stats, resize_short_side)
         for path, value in ((stats_path, stats), (meta_path, meta)):
             path.write_text(json.dumps(value, indent=2) + "\n")
             written.append(path)

@@ -42,7 +42,8 @@ sys.path[:0] = [str(REPO), str(REPO / "tests")]
 
 import reference_cases as cases  # noqa: E402
 
-from gta_app.policy.tiny import tiny_vlm_config  # noqa: E402
+from gta_app.export import dataset_meta  # noqa: E402
+from gta_app.policy.tiny import TINY_NORM_STATS, tiny_vlm_config  # noqa: E402
 
 STEPS = 10
 
@@ -197,7 +198,9 @@ def reference_checkpoint(work: Path) -> dict[str, Any]:
             shapes |= {k: list(handle.get_slice(k).get_shape()) for k in handle.keys()}
     diff = float(np.abs(actions - app.actions).max())
     print(f"reference-written checkpoint: {len(shapes)} tensors, max action diff in gta-app {diff:.2e}")
-    return {"config": json.loads((saved / "config.json").read_text()), "tensor_shapes": shapes,
+    saved_config = json.loads((saved / "config.json").read_text())
+    saved_config["qwen3_pretrained"] = config["qwen3_pretrained"]  # not the temporary base directory
+    return {"config": saved_config, "tensor_shapes": shapes,
             "app_max_action_diff": diff, "app_cot_equal": app.cot_text == answer["cot_text"]}
 
 
@@ -226,11 +229,7 @@ def data_pipeline_grids(pipeline: Path, deps: Path | None, work: Path) -> dict[s
     processor = AutoImageProcessor.from_pretrained(str(base_dir))
     grids = {}
     for label, side in (("unresized", None), ("resize_short_side_256", 256)):
-        meta = {"dataset_name": "piper_joint", "observation_key": ["observation/agentview_rgb",
-                "observation/eye_in_hand_rgb"], "optional_view_key": [], "language_instruction_key": "instruction",
-                "datalist": [str(episode)], "joint_norm_stats": json.loads(json.dumps(_stats()))}
-        if side:
-            meta["resize_short_side"] = side
+        meta = dataset_meta([episode], TINY_NORM_STATS, side)  # what `gta-app export` writes
         meta_path = work / f"meta-{label}.json"
         meta_path.write_text(json.dumps(meta))
         random.seed(0)
@@ -241,12 +240,6 @@ def data_pipeline_grids(pipeline: Path, deps: Path | None, work: Path) -> dict[s
                         "pixel_sum": float(sample["image_input"][0].double().sum()),
                         "pixel_abs_sum": float(sample["image_input"][0].double().abs().sum())}
     return grids
-
-
-def _stats() -> dict[str, Any]:
-    from gta_app.policy.tiny import TINY_NORM_STATS
-
-    return TINY_NORM_STATS
 
 
 def main() -> None:

@@ -304,3 +304,18 @@ def test_invalid_head_or_action_config(copy_of):
 def test_bad_device(tiny_checkpoint):
     with pytest.raises(CheckpointError, match="bad device 'gpu0'"):
         load_checkpoint(*tiny_checkpoint, reasoner_device="gpu0")
+
+
+def test_saved_checkpoints_load_back_tensor_for_tensor(tiny_checkpoint, tmp_path):
+    from gta_app.policy.checkpoint import save_checkpoint
+
+    loaded = load_checkpoint(*tiny_checkpoint)
+    saved = save_checkpoint(tmp_path / "ckpt-7", loaded.config, loaded.vlm, loaded.head, step=7)
+    assert json.loads((saved / "state.json").read_text())["global_step"] == 7
+    with safe_open(str(saved / "model.safetensors"), framework="pt") as handle:
+        assert "vlm.lm_head.weight" not in handle.keys()  # tied to the embedding, as save_pretrained leaves it
+    again = load_checkpoint(saved, tiny_checkpoint[1])
+    for module in ("vlm", "head"):
+        before, after = getattr(loaded, module).state_dict(), getattr(again, module).state_dict()
+        assert before.keys() == after.keys()
+        assert all(torch.equal(before[k], after[k]) for k in before)

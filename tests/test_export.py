@@ -136,8 +136,19 @@ def test_statistics_match_numpy_over_the_exported_data_and_the_meta_names_everyt
     assert meta["datalist"] == [str(e.output.resolve()) for e in report.episodes]
     assert all(Path(p).is_absolute() and Path(p).is_file() for p in meta["datalist"])
     assert meta["joint_norm_stats"] == stats
+    # Views as recorded, which is what gta-app feeds a checkpoint that records no size.
+    assert "resize_short_side" in meta and meta["resize_short_side"] is None
     # Short synthetic episodes: training would draw no samples from them, and the report says so.
     assert all(e.warning and "no training samples" in e.warning for e in report.episodes)
+
+
+def test_a_training_geometry_goes_into_the_meta(tmp_path) -> None:
+    write_recording(tmp_path / "ep.mcap", seconds=0.4)
+    report = export_gta_hdf5([tmp_path / "ep.mcap"], tmp_path / "out", resize_short_side=256)
+    assert json.loads(report.meta.read_text())["resize_short_side"] == 256
+    with pytest.raises(ExportError, match="resize_short_side must be a positive number of pixels, got 0"):
+        export_gta_hdf5([tmp_path / "ep.mcap"], tmp_path / "other", resize_short_side=0)
+    assert not (tmp_path / "other").exists()
 
 
 def test_resampling_helpers() -> None:

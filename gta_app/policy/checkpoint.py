@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 from transformers import AutoTokenizer, PreTrainedTokenizerBase, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 from transformers.initialization import no_init_weights
 
@@ -332,6 +333,29 @@ def copy_tensors(
                     targets[key].copy_(handle.get_tensor(key))
         except (SafetensorError, OSError, RuntimeError) as error:
             raise CheckpointError(f"{path}: cannot read its tensors: {error}") from None
+
+
+def save_checkpoint(
+    checkpoint_dir: str | Path,
+    config: Mapping[str, Any],
+    vlm: Qwen3VLForConditionalGeneration,
+    head: SoftPromptedTransformer,
+    *,
+    step: int = 0,
+) -> Path:
+    """Write a checkpoint directory as the reference's `train.py` does: config.json,
+    state.json and one model.safetensors with `vlm.` and `transformer.` tensors (a tied
+    lm_head is left out, as `save_pretrained` leaves it out)."""
+    checkpoint_dir = Path(checkpoint_dir)
+    checkpoint_dir.mkdir(parents=True, exist_ok=True)
+    (checkpoint_dir / "config.json").write_text(json.dumps(dict(config), indent=2, sort_keys=True))
+    (checkpoint_dir / "state.json").write_text(json.dumps({"global_step": step, "micro_step": step}))
+    tied = vlm.config.tie_word_embeddings or vlm.config.text_config.tie_word_embeddings
+    tensors = {f"vlm.{k}": v for k, v in vlm.state_dict().items() if not (tied and k == "lm_head.weight")}
+    tensors.update({f"transformer.{k}": v for k, v in head.state_dict().items()})
+    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()},
+              str(checkpoint_dir / "model.safetensors"), metadata={"format": "pt"})
+    return checkpoint_dir
 
 
 def read_base_config(base_dir: Path) -> Qwen3VLConfig:

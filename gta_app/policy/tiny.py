@@ -19,11 +19,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors.torch import save_file
 from tokenizers import AddedToken, Tokenizer, decoders, models, pre_tokenizers
 from transformers import AutoTokenizer, Qwen3VLConfig, Qwen3VLForConditionalGeneration
 
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer
+from gta_app.policy.checkpoint import save_checkpoint
 from gta_app.policy.cot import COT_TOKENS
 
 FORMAT_VERSION = 1  # bump whenever what `write_tiny_checkpoint` writes changes
@@ -196,7 +196,6 @@ def write_tiny_checkpoint(
     """
     out_dir = Path(out_dir)
     checkpoint_dir, base_dir = out_dir / "ckpt-0", out_dir / "base-model"
-    checkpoint_dir.mkdir(parents=True, exist_ok=True)
     base_dir.mkdir(parents=True, exist_ok=True)
 
     vlm_config = tiny_vlm_config()
@@ -204,8 +203,6 @@ def write_tiny_checkpoint(
     _write_json(base_dir / "preprocessor_config.json", PREPROCESSOR_CONFIG)
     _write_tokenizer(base_dir)
     config = tiny_gtavla_config(action_mode) | dict(overrides or {})
-    _write_json(checkpoint_dir / "config.json", config)
-    _write_json(checkpoint_dir / "state.json", {"global_step": 0, "micro_step": 0})
 
     tokenizer = AutoTokenizer.from_pretrained(str(base_dir), local_files_only=True)
     if config["use_cot_training"]:
@@ -225,10 +222,7 @@ def write_tiny_checkpoint(
         decoder = head.action_decoder
         torch.nn.init.normal_(decoder.fc.weight if head_config.use_soft_prompt else decoder.weight, std=0.02)
         torch.nn.init.zeros_(decoder.bias.weight if head_config.use_soft_prompt else decoder.bias)
-    tensors = {f"vlm.{k}": v for k, v in vlm.state_dict().items() if k != "lm_head.weight"}
-    tensors.update({f"transformer.{k}": v for k, v in head.state_dict().items()})
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(checkpoint_dir / "model.safetensors"),
-              metadata={"format": "pt"})
+    save_checkpoint(checkpoint_dir, config, vlm, head)
     return checkpoint_dir, base_dir
 
 
