@@ -43,6 +43,7 @@ MODEL_CASES: dict[str, dict[str, Any]] = {
     "dual_frequency_cot": {"use_dual_frequency": True},
     "three_views_cot": {"num_views": 3},
     "three_views": {"num_views": 3, "use_cot_training": False},
+    "one_view_cot": {"num_views": 1},
     # Unresized views (300 tokens) and a head long enough to read the whole thought, CoT included.
     "unresized_cot": {"resize_short_side": None, "max_len_seq": 800},
 }

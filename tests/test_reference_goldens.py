@@ -65,6 +65,7 @@ def test_what_the_head_reads_per_configuration():
     assert (models["dual_frequency"]["main_tokens"], models["dual_frequency"]["aux_tokens"]) == (64, 64)
     assert (models["dual_frequency_cot"]["main_tokens"], models["dual_frequency_cot"]["aux_tokens"]) == (0, 0)
     assert models["unresized_cot"]["aux_tokens"] == 300
+    assert models["one_view_cot"]["aux_tokens"] == 0
 
 
 def test_a_checkpoint_the_reference_writes_loads_in_gta_app():
