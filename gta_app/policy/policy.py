@@ -31,6 +31,7 @@ from gta_app.policy.speculative import DraftStore
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import ImageGeometry, VisionEncoder
 
+
 class Policy:
     """A loaded GTA-VLA checkpoint with its reasoner and actor.
 
