@@ -118,6 +118,30 @@ def test_actor_only_acts_on_reasoning_of_the_current_epoch():
     assert seqs == sorted(set(seqs))  # never twice on the same wrist frame
 
 
+def test_actor_passes_the_newest_primary_frame_when_given_the_primary_camera():
+    class DualPolicy(FakePolicy):
+        def act(self, wrist_frame, arm_state, reasoning, *, steps, primary_frame=None):
+            self.primaries.append(primary_frame)
+            return super().act(wrist_frame, arm_state, reasoning, steps=steps)
+
+    primary, wrist, cache, arm = FakeCamera("primary"), FakeCamera("wrist"), ReasoningCache(), FakeArm()
+    cache.publish(ReasoningState(1, 0, wall_ns(), "go", "", None, None))
+    policy, loop = DualPolicy(), Submissions()
+    policy.primaries = []
+    stop = threading.Event()
+    feeders = [feed(primary, stop), feed(wrist, stop)]
+    worker = ActorWorker(policy, wrist, arm, cache, loop, primary_camera=primary)
+    worker.start()
+    assert wait_until(lambda: len(loop.chunks) >= 3)
+    worker.stop()
+    stop.set()
+    for feeder in feeders:
+        feeder.join()
+    assert all(p is not None and p.camera == "primary" for p in policy.primaries)
+    seqs = [p.seq for p in policy.primaries]
+    assert seqs == sorted(seqs)  # always the newest at the time of the call
+
+
 @pytest.mark.parametrize("which", ["reasoner", "actor"])
 def test_a_model_crash_becomes_a_fault_event_and_the_worker_stops(which):
     camera, wrist, cache, arm = FakeCamera("primary"), FakeCamera("wrist"), ReasoningCache(), FakeArm()
