@@ -44,6 +44,9 @@ MODEL_CASES: dict[str, dict[str, Any]] = {
     "three_views_cot": {"num_views": 3},
     "three_views": {"num_views": 3, "use_cot_training": False},
     "one_view_cot": {"num_views": 1},
+    # One layer's features: the CoT path reads the last layer whatever `vlm_hidden_layer` says.
+    "hidden_layer_cot": {"vlm_use_multi_layer": False, "vlm_hidden_layer": -2},
+    "hidden_layer": {"vlm_use_multi_layer": False, "vlm_hidden_layer": -2, "use_cot_training": False},
     # Unresized views (300 tokens) and a head long enough to read the whole thought, CoT included.
     "unresized_cot": {"resize_short_side": None, "max_len_seq": 800},
 }
