@@ -62,7 +62,7 @@ class ImageGeometry:
 def resolve_geometry(
     checkpoint_config: Mapping[str, Any],
     size: tuple[int, int] | None = None,
-    filter: str | None = None,
+    image_filter: str | None = None,
 ) -> ImageGeometry:
     """The setup's size and filter where given, else what the checkpoint records
     (`resize_short_side`: a bilinear square, as its training pipeline made), else unresized."""
@@ -70,10 +70,10 @@ def resolve_geometry(
     if recorded is not None and (isinstance(recorded, bool) or not isinstance(recorded, int) or recorded <= 0):
         raise ValueError(f"config key {RESIZE_KEY!r} must be a positive integer or null, got {recorded!r}")
     if size is not None:
-        return ImageGeometry(tuple(size), filter or "bilinear", "setup (policy.image_size)")
+        return ImageGeometry(tuple(size), image_filter or "bilinear", "setup (policy.image_size)")
     if recorded is not None:
-        return ImageGeometry((recorded, recorded), filter or "bilinear", f"checkpoint ({RESIZE_KEY} {recorded})")
-    return ImageGeometry(None, filter or "bilinear")
+        return ImageGeometry((recorded, recorded), image_filter or "bilinear", f"checkpoint ({RESIZE_KEY} {recorded})")
+    return ImageGeometry(None, image_filter or "bilinear")
 
 
 @dataclass(frozen=True, slots=True)
