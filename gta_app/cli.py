@@ -143,8 +143,9 @@ def run(
         faults = tuple(parse_sim_fault(text) for text in sim_fault)
     except ConfigError as exc:
         _usage(str(exc))
-    values |= {"policy.checkpoint": checkpoint and str(checkpoint), "policy.base_model": base_model and str(base_model),
-               "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device, "policy.seed": seed}
+    policy_flags = {"policy.checkpoint": checkpoint and str(checkpoint), "policy.base_model": base_model and str(base_model),
+                    "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device, "policy.seed": seed}
+    values |= {key: value for key, value in policy_flags.items() if value is not None}  # a flag not given keeps --set's
     setup = load_setup(config, values)
     source = "replay" if replay is not None else "sim" if sim or setup.arm.driver == "sim" else "hardware"
     if faults and any(f.kind in ("can-silence", "camera-freeze") for f in faults) and source != "sim":

@@ -2,13 +2,15 @@
 
 Everything is validated before anything starts. A bad file gets one message that names the
 file, the key and what was expected (`ConfigError`); the CLI turns it into exit code 2.
-Unknown keys are errors too: a typo must never silently fall back to a default.
+Unknown keys are errors too: a typo must never silently fall back to a default, and so are
+values that would switch a protection off (a zero step limit, a NaN anywhere, a watchdog too
+slow to protect the arm).
 """
 
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -23,6 +25,8 @@ Vec2 = Annotated[tuple[float, float], Field()]
 Vec3 = Annotated[tuple[float, float, float], Field()]
 Vec6 = Annotated[tuple[float, float, float, float, float, float], Field()]
 Positive = Annotated[float, Field(gt=0)]
+PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
+Device = Annotated[str, Field(pattern=r"^(cpu|cuda(:[0-9]+)?)$")]
 
 
 class ConfigError(ValueError):
@@ -30,7 +34,9 @@ class ConfigError(ValueError):
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and infinity are refused in every number: a NaN limit compares false with
+    # everything, so it would silently let any step through.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class ArmConfig(Section):
@@ -51,7 +57,7 @@ class LimitsConfig(Section):
     gripper_max_m: Annotated[float, Field(gt=0.0, le=0.1)] = GRIPPER_MAX_M
     max_velocity_rad_s: Vec6 = (1.5,) * 6
     max_gripper_velocity_m_s: Positive = 0.1
-    max_step_rad: Vec6 = (0.01,) * 6  # per control tick, on top of the velocity limit
+    max_step_rad: PositiveVec6 = (0.01,) * 6  # per control tick, on top of the velocity limit
     max_gripper_step_m: Positive = 0.001
 
     @model_validator(mode="after")
@@ -81,10 +87,25 @@ class ControlConfig(Section):
 
 
 class WatchdogConfig(Section):
-    feedback_s: Positive = 0.05
-    frame_s: Positive = 0.2
-    reasoning_s: Positive = 2.0
-    chunk_s: Positive = 1.0
+    """Hold the arm when a source is older than its limit. Each limit has a ceiling beyond
+    which the watchdog no longer protects anything:
+
+    - feedback_s <= 1 s: the Piper reports its joints at 200 Hz, so a second of silence is
+      200 lost reports, a dead bus or arm and never jitter; in that second a joint at the
+      firmware speed limit (3 rad/s) moves 3 rad unobserved.
+    - frame_s <= 1 s: the slowest camera mode streams at 6 fps; a frame a second old shows a
+      scene the arm has already changed, at the joint velocity limit by up to 1.5 rad.
+    - chunk_s <= 3.33 s: the longest action chunk (the joint action space's) plans 3.33 s of
+      motion; past its end the arm runs on no plan at all, so a later limit guards nothing.
+    - reasoning_s <= 10 s: the reasoning locates the object in the primary image; one older
+      than a whole pick-and-place demonstration (about 10 s) points where the object was
+      before the arm moved it.
+    """
+
+    feedback_s: Annotated[float, Field(gt=0, le=1.0)] = 0.05
+    frame_s: Annotated[float, Field(gt=0, le=1.0)] = 0.2
+    reasoning_s: Annotated[float, Field(gt=0, le=10.0)] = 2.0
+    chunk_s: Annotated[float, Field(gt=0, le=3.33)] = 1.0
 
 
 class CalibrationConfig(Section):
@@ -121,8 +142,8 @@ class CameraConfig(Section):
 class PolicyConfig(Section):
     checkpoint: Path | None = None
     base_model: Path | None = None
-    reasoner_device: str = "cpu"
-    actor_device: str = "cpu"
+    reasoner_device: Device = "cpu"
+    actor_device: Device = "cpu"
     dtype: Literal["auto", "float32", "bfloat16", "float16"] = "auto"
     flow_steps: Annotated[int, Field(ge=1, le=100)] = 10
     seed: int = 0
@@ -188,16 +209,22 @@ def _key_path(loc: tuple[int | str, ...]) -> str:
     return ".".join(parts)
 
 
-def _describe(error: ValidationError, source: str) -> str:
+def _describe(error: ValidationError, source: str, overridden: Iterable[str] = ()) -> str:
+    """One line: where the bad value came from (the file, or the --set that replaced it), the
+    key, what was expected and what was found."""
     first = error.errors()[0]
     key = _key_path(first["loc"]) or "(top level)"
+    dotted = next((d for d in overridden if key == d or key.startswith((f"{d}.", f"{d}["))), None)
+    where = f"{source}: {key}" if dotted is None else f"--set {key}"
     got = first.get("input")
     got_text = "" if first["type"] in ("missing", "value_error") or isinstance(got, dict) else f", got {got!r}"
+    if first["loc"][:1] == ("watchdog",) and first["type"] == "less_than_equal":
+        got_text += ": a slower watchdog no longer protects the arm"
     extra = f" (and {error.error_count() - 1} more problem(s))" if error.error_count() > 1 else ""
     message = first["msg"].removeprefix("Value error, ")
     if first["type"] == "extra_forbidden":
         message = "unknown key (check its spelling and section)"
-    return f"{source}: {key}: {message}{got_text}{extra}"
+    return f"{where}: {message}{got_text}{extra}"
 
 
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
@@ -220,6 +247,9 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: no such configuration file") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}); "
+                          "TOML files are UTF-8") from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
 
@@ -232,13 +262,13 @@ def load_config(path: Path | None = None, overrides: Mapping[str, Any] | None = 
     """
     source = path or SIM_SETUP
     tree = read_toml(source)
-    for dotted, value in (overrides or {}).items():
-        if value is not None:
-            _set_dotted(tree, dotted, value)
+    applied = {dotted: value for dotted, value in (overrides or {}).items() if value is not None}
+    for dotted, value in applied.items():
+        _set_dotted(tree, dotted, value)
     try:
         return AppConfig.model_validate(tree)
     except ValidationError as exc:
-        raise ConfigError(_describe(exc, str(source))) from None
+        raise ConfigError(_describe(exc, str(source), applied)) from None
 
 
 def parse_override(text: str) -> tuple[str, Any]:

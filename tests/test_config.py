@@ -113,3 +113,63 @@ def test_parse_override_reads_toml_values():
     assert parse_override("policy.checkpoint=/ckpt/a") == ("policy.checkpoint", "/ckpt/a")
     with pytest.raises(ConfigError, match="expected KEY=VALUE"):
         parse_override("rate_hz")
+
+
+@pytest.mark.parametrize(
+    ("extra", "key", "expected"),
+    [
+        ("[limits]\nmax_step_rad = [0.01, 0.01, 0.0, 0.01, 0.01, 0.01]\n", "limits.max_step_rad[2]", "greater than 0"),
+        ("[limits]\nmax_step_rad = [0.01, -0.01, 0.01, 0.01, 0.01, 0.01]\n", "limits.max_step_rad[1]", "greater than 0"),
+        ("[limits]\nmax_step_rad = [0.01, 0.01, 0.01, nan, 0.01, 0.01]\n", "limits.max_step_rad[3]", "finite number"),
+        ("[limits]\nmax_step_rad = [0.01, 0.01, 0.01, 0.01, inf, 0.01]\n", "limits.max_step_rad[4]", "finite number"),
+        ("[limits]\nmax_gripper_step_m = 0.0\n", "limits.max_gripper_step_m", "greater than 0"),
+        ("[limits]\nmax_gripper_step_m = nan\n", "limits.max_gripper_step_m", "finite number"),
+        ("[limits]\nmax_velocity_rad_s = [1.5, 1.5, nan, 1.5, 1.5, 1.5]\n", "limits.max_velocity_rad_s[2]", "finite number"),
+        ("[limits]\nmax_velocity_rad_s = [1.5, 1.5, 0.0, 1.5, 1.5, 1.5]\n", "limits", "max_velocity_rad_s[2] = 0.0: expected 0 < v"),
+        ("[limits]\nmax_gripper_velocity_m_s = -0.1\n", "limits.max_gripper_velocity_m_s", "greater than 0"),
+        ("[limits]\nmax_gripper_velocity_m_s = inf\n", "limits.max_gripper_velocity_m_s", "finite number"),
+        ("[watchdog]\nfeedback_s = 1e9\n", "watchdog.feedback_s", "no longer protects the arm"),
+        ("[watchdog]\nfeedback_s = 1.5\n", "watchdog.feedback_s", "less than or equal to 1"),
+        ("[watchdog]\nframe_s = 2.0\n", "watchdog.frame_s", "no longer protects the arm"),
+        ("[watchdog]\nchunk_s = 5.0\n", "watchdog.chunk_s", "no longer protects the arm"),
+        ("[watchdog]\nreasoning_s = 60.0\n", "watchdog.reasoning_s", "no longer protects the arm"),
+        ("[watchdog]\nfeedback_s = 0\n", "watchdog.feedback_s", "greater than 0"),
+        ("[watchdog]\nframe_s = nan\n", "watchdog.frame_s", "finite number"),
+        ("[control]\nblend_s = nan\n", "control.blend_s", "finite number"),
+        ("[arm]\nconnect_timeout_s = inf\n", "arm.connect_timeout_s", "finite number"),
+        ("[policy]\nreasoner_device = 'gpu'\n", "policy.reasoner_device", "pattern"),
+    ],
+)
+def test_values_that_switch_a_protection_off_are_refused(tmp_path, extra, key, expected):
+    path = write(tmp_path, CAMERAS + extra)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert str(err.value).startswith(f"{path}: {key}: ")
+    assert expected in str(err.value)
+
+
+def test_calibration_numbers_must_be_finite(tmp_path):
+    with pytest.raises(ConfigError, match=r"cameras.primary.calibration.fx: .*finite number"):
+        load_config(write(tmp_path, CAMERAS.replace("fx = 600.0", "fx = nan")))
+
+
+def test_watchdog_limits_at_their_ceiling_are_accepted(tmp_path):
+    extra = "[watchdog]\nfeedback_s = 1.0\nframe_s = 1.0\nreasoning_s = 10.0\nchunk_s = 3.33\n"
+    config = load_config(write(tmp_path, CAMERAS + extra))
+    assert (config.watchdog.feedback_s, config.watchdog.chunk_s) == (1.0, 3.33)
+
+
+def test_a_bad_override_is_named_as_the_override(tmp_path):
+    path = write(tmp_path, CAMERAS)
+    with pytest.raises(ConfigError) as err:
+        load_config(path, dict([parse_override("watchdog.feedback_s=1e9")]))
+    assert str(err.value).startswith("--set watchdog.feedback_s: ")
+    with pytest.raises(ConfigError, match=r"^--set limits.max_step_rad\[2\]: .*finite number, got nan"):
+        load_config(path, dict([parse_override("limits.max_step_rad=[0.01, 0.01, nan, 0.01, 0.01, 0.01]")]))
+
+
+def test_a_setup_file_that_is_not_utf8_is_one_clear_error(tmp_path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(CAMERAS.replace('driver = "sim"', 'driver = "sim" # caf\xe9', 1).encode("latin-1"))
+    with pytest.raises(ConfigError, match=rf"^{path}: not UTF-8 text \(byte 0xe9 at offset \d+\); TOML files are UTF-8$"):
+        load_config(path)

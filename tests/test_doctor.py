@@ -2,9 +2,11 @@
 
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from gta_app.cli import app
+from gta_app.config import SIM_SETUP
 from gta_app.doctor import can_interfaces
 
 
@@ -45,3 +47,15 @@ def test_doctor_flags_a_bad_config(tmp_path):
     result = CliRunner().invoke(app, ["doctor", "--config", str(bad)])
     assert result.exit_code == 1
     assert "problem" in result.output
+
+
+@pytest.mark.parametrize(("line", "unsafe"), [("feedback_s = 0.05", "feedback_s = 1e9"),
+                                              ("max_gripper_step_m = 0.001", "max_gripper_step_m = nan")])
+def test_doctor_uses_the_safety_validation(tmp_path, line, unsafe):
+    setup = tmp_path / "unsafe.toml"
+    text = SIM_SETUP.read_text()
+    assert line in text
+    setup.write_text(text.replace(line, unsafe))
+    result = CliRunner().invoke(app, ["doctor", "--config", str(setup)])
+    assert result.exit_code == 1
+    assert "problem" in result.output and "valid:" not in result.output
