@@ -172,6 +172,13 @@ def _device(device: str | torch.device) -> torch.device:
         device = torch.device("cuda", 0)
     if device.type not in ("cpu", "cuda"):
         raise CheckpointError(f"device must be 'cpu' or 'cuda:N', got {device}")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "this torch was built without CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
+            raise CheckpointError(f"device {device} is not available: {why} (torch {torch.__version__}); use cpu")
+        if device.index >= torch.cuda.device_count():
+            raise CheckpointError(f"device {device} is not available: this machine has "
+                                  f"{torch.cuda.device_count()} CUDA GPU(s), cuda:0 .. cuda:{torch.cuda.device_count() - 1}")
     return device
 
 

@@ -1,0 +1,97 @@
+"""What `gta-app run` makes of its inputs: --set reaches every key it accepts, and a bad
+device, file or value is one line and a documented exit code, never a traceback."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from gta_app import cli
+from gta_app.runtime import session
+
+APP = [sys.executable, "-m", "gta_app"]
+
+
+def run_app(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([*APP, "run", *args], stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                          timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+
+
+class SessionSpy:
+    """Stands in for the episode: keeps the setup and options `run` built, runs nothing."""
+
+    seen: list[tuple] = []
+
+    def __init__(self, config, options) -> None:
+        SessionSpy.seen.append((config, options))
+
+    def run(self) -> int:
+        return 0
+
+
+@pytest.fixture
+def built(monkeypatch):
+    SessionSpy.seen = []
+    monkeypatch.setattr(session, "Session", SessionSpy)
+
+    def invoke(*args: str):
+        result = CliRunner().invoke(cli.app, ["run", "--task", "pick the red cup", "--sim", "--no-record", *args])
+        assert result.exit_code == 0, result.output
+        return SessionSpy.seen[-1]
+
+    return invoke
+
+
+@pytest.mark.parametrize(
+    ("override", "read"),
+    [
+        ("policy.seed=7", lambda config, options: (config.policy.seed, options.seed) == (7, 7)),
+        ("policy.checkpoint='/ckpt/ckpt-9'", lambda config, options: config.policy.checkpoint == Path("/ckpt/ckpt-9")),
+        ("policy.base_model='/models/qwen'", lambda config, options: config.policy.base_model == Path("/models/qwen")),
+        ("policy.reasoner_device='cuda:1'", lambda config, options: config.policy.reasoner_device == "cuda:1"),
+        ("policy.actor_device='cuda:1'", lambda config, options: config.policy.actor_device == "cuda:1"),
+    ],
+)
+def test_set_reaches_the_keys_that_also_have_flags(built, override, read):
+    config, options = built("--set", override)
+    assert read(config, options)
+
+
+def test_a_flag_given_wins_over_set_and_one_not_given_keeps_it(built):
+    config, options = built("--seed", "3", "--set", "policy.seed=7", "--set", "policy.actor_device='cuda:0'")
+    assert (config.policy.seed, options.seed, config.policy.actor_device) == (3, 3, "cuda:0")
+
+
+def test_set_checkpoint_is_loaded_not_ignored(tmp_path):
+    path = tmp_path / "never.mcap"
+    result = run_app("--task", "pick the red cup", "--sim", "--set", f"policy.checkpoint='{tmp_path / 'absent'}'",
+                     "--set", f"policy.base_model='{tmp_path}'", "--record", str(path))
+    assert result.returncode == 2, result.stderr
+    assert f"checkpoint directory {tmp_path / 'absent'} does not exist" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not path.exists()
+
+
+@pytest.mark.parametrize("override", ["watchdog.feedback_s=1e9", "limits.max_step_rad=[0.01, 0.01, nan, 0.01, 0.01, 0.01]"])
+def test_set_that_switches_a_protection_off_is_refused_before_anything_starts(override):
+    result = CliRunner().invoke(cli.app, ["run", "--task", "pick the red cup", "--sim", "--no-record", "--set", override])
+    assert result.exit_code == 2
+    assert result.output.startswith(f"error: --set {override.split('=')[0]}")
+    assert len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a torch that cannot reach a GPU")
+@pytest.mark.parametrize("flag", ["--reasoner-device", "--actor-device"])
+def test_a_cuda_device_on_a_cpu_only_torch_is_a_usage_error(tmp_path, flag):
+    path = tmp_path / "never.mcap"
+    result = run_app("--task", "pick the red cup", "--sim", flag, "cuda:0", "--record", str(path))
+    assert result.returncode == 2, result.stderr
+    assert "error: device cuda:0 is not available: this torch was built without CUDA" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not path.exists()
