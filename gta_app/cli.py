@@ -9,8 +9,7 @@ from pathlib import Path
 import typer
 
 from gta_app import __version__
-
-EXIT_HARDWARE = 3  # the arm or a camera could not be reached at start
+from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_RECORDING, EXIT_USAGE
 
 app = typer.Typer(
     name="gta-app",
@@ -51,7 +50,7 @@ def doctor(config: Path | None = CONFIG_OPTION) -> None:
         table.add_row(f.area, f.item, f.detail, "[green]ok[/]" if f.ok else "[red]problem[/]")
     Console().print(table)
     if not all(f.ok for f in findings):
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_FAILED)
 
 
 def load_setup(path: Path | None, overrides: dict | None = None):
@@ -62,7 +61,7 @@ def load_setup(path: Path | None, overrides: dict | None = None):
         return load_config(path, overrides)
     except ConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(EXIT_USAGE) from None
 
 
 @app.command()
@@ -78,7 +77,7 @@ def inspect(
         report = inspect_recording(file, gap_threshold_s=gap_ms / 1000.0)
     except (OSError, RecordingError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(EXIT_USAGE) from None
     print_report(report)
 
 
@@ -95,7 +94,7 @@ def recover(
         report = recover_file(source, output)
     except (OSError, RecordingError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(EXIT_USAGE) from None
     cut = report.truncation
     where = "the source was complete" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
     typer.echo(f"wrote {output}: {report.messages} messages on {len(report.per_topic)} topics, "
@@ -167,7 +166,7 @@ def run(
 
 def _usage(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+    raise typer.Exit(EXIT_USAGE)
 
 
 @app.command()
@@ -244,6 +243,7 @@ def record(
         run_session,
         sim_demonstration_cell,
     )
+    from gta_app.recording.writer import RecorderError
 
     setup = load_setup(config)
     if not task.strip():
@@ -257,7 +257,7 @@ def record(
         _usage(str(exc))
     except RuntimeError as exc:  # a camera library that cannot load
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_FAILED) from None
     rec = setup.recording
     options = RecordOptions(
         output_dir=output_dir or rec.directory, duration_s=duration, jpeg_quality=rec.jpeg_quality,
@@ -275,7 +275,10 @@ def record(
                     lines=iter(sys.stdin.readline, ""), say=typer.echo)
     except (DemonstrationError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_FAILED) from None
+    except RecorderError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_RECORDING) from None
     finally:
         cell.stop()
 
@@ -405,7 +408,7 @@ def calibrate(
         raise typer.Exit(EXIT_HARDWARE) from None
     except (CalibrationError, MotionError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_FAILED) from None
     typer.echo(f"{'view':>8} {'board mm':>9} {'board deg':>9} {'reproj px':>9}")
     for view in result.views:
         typer.echo(f"{view.label:>8} {view.board_mm:9.2f} {view.board_deg:9.3f} {view.reprojection_px:9.2f}")

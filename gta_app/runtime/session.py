@@ -21,6 +21,7 @@ import numpy as np
 
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
+from gta_app.exit_codes import EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
 from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
@@ -31,7 +32,6 @@ from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
-EXIT_OK, EXIT_USAGE, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
 FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
 
@@ -111,6 +111,7 @@ class Session:
         self._quit = threading.Event()
         self._teardown: list[Callable[[], None]] = []
         self.recording_path: Path | None = None
+        self.recording_failed = False  # the recording did not close cleanly: the run failed
         self.console: Console | None = None
         self.recorder = None
         self.viewer = None
@@ -165,6 +166,8 @@ class Session:
             finally:
                 if previous is not None:
                     signal.signal(signal.SIGINT, previous)
+        if code == EXIT_OK and self.recording_failed:
+            return EXIT_RECORDING
         return EXIT_INTERRUPTED if interrupted and code == EXIT_OK else code
 
     def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
@@ -416,8 +419,8 @@ class Session:
             try:
                 self.recorder.close()
             except Exception as exc:
-                print(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
-                      f"run `gta-app recover` on it", file=sys.stderr)
+                self.recording_failed = True
+                print(f"error: the recording {self.recording_path} did not close cleanly: {exc}", file=sys.stderr)
             else:
                 stats = self.recorder.stats()
                 print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"

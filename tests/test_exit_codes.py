@@ -1,0 +1,57 @@
+"""Every way a run can end has its documented exit code: a recording the disk refused is a
+failed run, and a replay ends when its recording does."""
+
+from __future__ import annotations
+
+import os
+import resource
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+
+from gta_app.exit_codes import EXIT_RECORDING
+from gta_app.policy.tiny import cached_tiny_checkpoint
+from gta_app.recording.reader import recover
+
+APP = [sys.executable, "-m", "gta_app"]
+
+
+def file_size_limit(limit_bytes: int) -> Callable[[], None]:
+    """In the child: writes beyond `limit_bytes` fail with EFBIG, as on a full disk
+    (SIGXFSZ ignored, so the write returns the error instead of killing the process)."""
+
+    def apply() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+    return apply
+
+
+def test_a_recording_the_disk_refuses_is_a_failed_run(tmp_path):
+    cached_tiny_checkpoint(0)  # written before the limit applies; the run reads it
+    path = tmp_path / "full.mcap"
+    result = subprocess.run(
+        [*APP, "run", "--task", "pick the red cup", "--sim", "--duration", "30", "--record", str(path)],
+        stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=120,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=file_size_limit(1_000_000),
+    )
+    assert result.returncode == EXIT_RECORDING, result.stderr
+    assert f"error: the recording {path} did not close cleanly" in result.stderr
+    assert "File too large" in result.stderr
+    assert "recording failed" in result.stdout  # the episode stopped itself, long before its 30 s
+    assert "Traceback" not in result.stderr
+    report = recover(path, tmp_path / "fixed.mcap")  # what reached the disk is kept
+    assert report.per_topic.get("/events", 0) >= 1
+
+
+def test_a_demonstration_the_disk_refuses_is_a_failed_recording(tmp_path):
+    out = tmp_path / "demos"
+    result = subprocess.run(
+        [*APP, "record", "--sim", "--task", "pick up the red cup", "--duration", "3", "--output-dir", str(out)],
+        input="keep\n", capture_output=True, text=True, timeout=120,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=file_size_limit(1_000_000),
+    )
+    assert result.returncode == EXIT_RECORDING, result.stderr
+    assert "File too large" in result.stderr and "gta-app recover" in result.stderr
+    assert "Traceback" not in result.stderr
