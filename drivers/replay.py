@@ -12,7 +12,7 @@ import bisect
 import collections
 import itertools
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +21,7 @@ from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER
 from gta_app.clock import monotonic_ns, wall_ns
 from gta_app.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
 from gta_app.recording import topics
-from gta_app.recording.reader import RecordedMessage, Recording, open_recording
+from gta_app.recording.reader import RecordedMessage, Recording, RecordingError, open_recording
 from gta_app.runtime.slots import LatestSlot
 
 
@@ -66,6 +66,15 @@ class ReplayClock:
         rec0, _, mono0 = self._require()
         due_mono = mono0 + (recording_ns - rec0) / self.speed
         return (due_mono - monotonic_ns()) / 1e9
+
+
+def check_replayable(path: str | Path, cameras: Iterable[str]) -> None:
+    """Raise RecordingError unless `path` is a gta-app recording with frames of every camera
+    and arm states: checked before anything starts, so a bad file leaves nothing behind."""
+    with open_recording(path) as recording:
+        for topic in (*(topics.image_topic(camera) for camera in cameras), topics.ROBOT_STATE):
+            if next(recording.messages(topic, decode=False), None) is None:
+                raise RecordingError(f"{path} has no messages on {topic}: nothing to replay")
 
 
 def _clock(clock: ReplayClock | None, speed: float) -> ReplayClock:

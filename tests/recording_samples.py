@@ -40,3 +40,24 @@ class SampleCamera:
     intrinsics: Intrinsics
     parent: str
     T_parent_camera: np.ndarray
+
+
+def write_replay_source(path, seconds: float, *, fps: float = 15.0, state_hz: float = 100.0) -> None:
+    """A recording `gta-app run --replay` can run on: both 640x480 cameras, their calibration
+    and arm states, through the real recorder (at most 4 s at 15 fps: the frame queue holds 120)."""
+    import math
+
+    from gta_app.messages import Frame
+    from gta_app.recording.writer import Recorder
+
+    t0 = 1_765_000_000_000_000_000
+    q = np.array([0.0, 1.2, -1.0, 0.0, 0.4, 0.0])
+    with Recorder(path, {"task": "pick the red cup"}) as recorder:
+        for camera, parent in (("primary", "base"), ("wrist", "flange")):
+            recorder.record_calibration(SampleCamera(camera, INTRINSICS, parent, np.eye(4)), t0)
+        for i in range(math.ceil(seconds * state_hz)):
+            recorder.record_state(arm_state(t0 + round(i * 1e9 / state_hz), q))
+        for i in range(math.ceil(seconds * fps)):
+            stamp = t0 + round(i * 1e9 / fps)
+            for camera in ("primary", "wrist"):
+                recorder.record_frame(Frame(camera, stamp, i + 1, textured_image(480, 640, 0.2 * i), INTRINSICS))

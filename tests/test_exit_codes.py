@@ -8,11 +8,13 @@ import resource
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable
 
-from gta_app.exit_codes import EXIT_RECORDING
+from gta_app.exit_codes import EXIT_OK, EXIT_RECORDING
 from gta_app.policy.tiny import cached_tiny_checkpoint
-from gta_app.recording.reader import recover
+from gta_app.recording.reader import open_recording, recover
+from recording_samples import write_replay_source
 
 APP = [sys.executable, "-m", "gta_app"]
 
@@ -55,3 +57,20 @@ def test_a_demonstration_the_disk_refuses_is_a_failed_recording(tmp_path):
     assert result.returncode == EXIT_RECORDING, result.stderr
     assert "File too large" in result.stderr and "gta-app recover" in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_a_replay_ends_when_its_recording_ends(tmp_path):
+    source, path = tmp_path / "source.mcap", tmp_path / "replayed.mcap"
+    write_replay_source(source, seconds=2.0)
+    started = time.monotonic()
+    result = subprocess.run([*APP, "run", "--task", "pick the red cup", "--replay", str(source), "--record", str(path)],
+                            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=90,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert result.returncode == EXIT_OK, result.stderr
+    assert f"the replayed recording {source} ended" in result.stdout
+    assert time.monotonic() - started < 60
+    with open_recording(path) as recording:
+        assert not recording.truncated
+        events = [m.data for m in recording.messages("/events")]
+    ends = [e["message"] for e in events if e["kind"] == "episode_end"]
+    assert ends == [f"the replayed recording {source} ended"]

@@ -95,3 +95,40 @@ def test_a_cuda_device_on_a_cpu_only_torch_is_a_usage_error(tmp_path, flag):
     assert "error: device cuda:0 is not available: this torch was built without CUDA" in result.stderr
     assert "Traceback" not in result.stderr
     assert not path.exists()
+
+
+def foreign_mcap(path: Path) -> None:
+    """A valid MCAP file some other program wrote: one JSON channel, one message."""
+    from mcap.writer import Writer
+
+    with path.open("wb") as f:
+        writer = Writer(f)
+        writer.start(library="someone else")
+        channel = writer.register_channel("/chatter", "json", 0)
+        writer.add_message(channel, 1, b'{"text": "hello"}', 1)
+        writer.finish()
+
+
+def empty_episode(path: Path) -> None:
+    from gta_app.recording.writer import Recorder
+
+    Recorder(path, {"task": "pick the red cup"}).close()
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda path: path.write_bytes(os.urandom(4096)), "is not an MCAP file"),
+        (foreign_mcap, "has no 'episode' metadata: not a gta-app recording"),
+        (empty_episode, "has no messages on /camera/primary/image: nothing to replay"),
+    ],
+)
+def test_a_file_that_cannot_be_replayed_is_one_error_and_records_nothing(tmp_path, make, message):
+    source, path = tmp_path / "source.mcap", tmp_path / "never.mcap"
+    make(source)
+    result = run_app("--task", "pick the red cup", "--replay", str(source), "--record", str(path))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.startswith(f"error: --replay: {source}") and message in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in result.stderr
+    assert not path.exists()

@@ -109,6 +109,12 @@ class Cell:
     _start: Callable[[], None] | None = None
     _stop: Callable[[], None] | None = None
     _inject: Callable[[SimFault], None] | None = None
+    _ended: Callable[[], tuple[str, bool] | None] | None = None
+
+    def ended(self) -> tuple[str, bool] | None:
+        """(why, whether it failed) once the cell has nothing more to serve, as a replay at the
+        end of its recording; None while it serves."""
+        return None if self._ended is None else self._ended()
 
     def start(self) -> None:
         """Connect the arm and start the cameras; raises if the hardware cannot be reached."""
@@ -171,7 +177,15 @@ def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Ce
             camera.stop()
         arm.close()
 
-    return Cell(arm, dict(cameras), camera_models(config), "replay", _start=start, _stop=stop)
+    def ended() -> tuple[str, bool] | None:
+        failed = [f"camera {name}: {camera.error}" for name, camera in cameras.items() if camera.error is not None]
+        if failed:
+            return f"replaying {recording} failed ({'; '.join(failed)})", True
+        if all(camera.finished.is_set() for camera in cameras.values()):
+            return f"the replayed recording {recording} ended", False
+        return None
+
+    return Cell(arm, dict(cameras), camera_models(config), "replay", _start=start, _stop=stop, _ended=ended)
 
 
 def hardware_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None]) -> Cell:

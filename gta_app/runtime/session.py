@@ -21,10 +21,10 @@ import numpy as np
 
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
-from gta_app.exit_codes import EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
+from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
-from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
+from gta_app.runtime.cell import CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
@@ -112,6 +112,7 @@ class Session:
         self._teardown: list[Callable[[], None]] = []
         self.recording_path: Path | None = None
         self.recording_failed = False  # the recording did not close cleanly: the run failed
+        self.source_failed = False  # the replayed recording could not be read to its end
         self.console: Console | None = None
         self.recorder = None
         self.viewer = None
@@ -168,6 +169,8 @@ class Session:
                     signal.signal(signal.SIGINT, previous)
         if code == EXIT_OK and self.recording_failed:
             return EXIT_RECORDING
+        if code == EXIT_OK and self.source_failed:
+            return EXIT_FAILED
         return EXIT_INTERRUPTED if interrupted and code == EXIT_OK else code
 
     def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
@@ -175,6 +178,8 @@ class Session:
 
     def _start(self) -> None:
         config, opts = self.config, self.options
+        if opts.replay is not None:
+            self._check_replay(opts.replay)
         self._open_viewer()
         # The policy loads before anything live starts: loading holds the GIL for seconds,
         # which would starve the CAN and camera threads and trip every watchdog. It also loads
@@ -235,6 +240,15 @@ class Session:
                 timer.daemon = True
                 timer.start()
                 self._teardown.append(timer.cancel)
+
+    def _check_replay(self, path: Path) -> None:
+        from drivers.replay import check_replayable
+        from gta_app.recording.reader import RecordingError
+
+        try:
+            check_replayable(path, CAMERA_NAMES)
+        except (OSError, RecordingError) as exc:
+            raise ConfigError(f"--replay: {exc}") from exc
 
     def _adopt_camera_intrinsics(self) -> None:
         """Wait for each camera's first frame; where the device reports its own intrinsics
@@ -396,6 +410,11 @@ class Session:
                     return False
                 if self.recorder is not None and self.recorder.error is not None:
                     self.event("fault", f"recording failed: {self.recorder.error}; stopping the episode")
+                    return False
+                ended = self.cell.ended() if self.cell is not None else None
+                if ended is not None:
+                    reason, self.source_failed = ended
+                    self.event("fault" if self.source_failed else "episode_end", reason)
                     return False
         except KeyboardInterrupt:
             self.event("episode_end", "interrupted (Ctrl-C)")
