@@ -96,9 +96,10 @@ def recover(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_USAGE) from None
     cut = report.truncation
-    where = "the source was complete" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
+    where = "nothing was cut off" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
+    skipped = "".join(f"; skipped the corrupt chunk at byte {c.offset} ({c.reason})" for c in report.skipped)
     typer.echo(f"wrote {output}: {report.messages} messages on {len(report.per_topic)} topics, "
-               f"{report.metadata} metadata, {report.attachments} attachments; {where}")
+               f"{report.metadata} metadata, {report.attachments} attachments; {where}{skipped}")
 
 
 @app.command()
@@ -292,12 +293,13 @@ def export(
 ) -> None:
     """Export demonstrations for fine-tuning: 30 Hz HDF5 episodes plus the meta and q01/q99 statistics."""
     from gta_app.export import FORMATS, ExportError, export_gta_hdf5
+    from gta_app.recording.reader import RecordingError
 
     if format not in FORMATS:
         _usage(f"--format {format!r}: supported formats: {', '.join(FORMATS)}")
     try:
         report = export_gta_hdf5(recordings, output, compression=compression)
-    except (ExportError, OSError) as exc:
+    except (ExportError, RecordingError, OSError) as exc:
         _usage(str(exc))
     for episode in report.episodes:
         typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}")

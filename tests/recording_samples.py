@@ -61,3 +61,24 @@ def write_replay_source(path, seconds: float, *, fps: float = 15.0, state_hz: fl
             stamp = t0 + round(i * 1e9 / fps)
             for camera in ("primary", "wrist"):
                 recorder.record_frame(Frame(camera, stamp, i + 1, textured_image(480, 640, 0.2 * i), INTRINSICS))
+
+
+def chunk_offsets(path) -> list[tuple[int, int]]:
+    """(offset, length) of every chunk of a finished recording, in file order, from its index."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return sorted((c.chunk_start_offset, c.chunk_length) for c in summary.chunk_indexes)
+
+
+def corrupt_chunk(path, index: int) -> int:
+    """Overwrite 16 bytes in the middle of chunk `index` (its compressed records), as a bad
+    disk sector would; the chunk's framing stays intact. Returns the chunk's offset."""
+    offset, length = chunk_offsets(path)[index]
+    with open(path, "r+b") as f:
+        f.seek(offset + length // 2)
+        original = f.read(16)
+        f.seek(offset + length // 2)
+        f.write(bytes(b ^ 0xFF for b in original))
+    return offset

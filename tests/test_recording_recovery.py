@@ -20,7 +20,7 @@ from gta_app.recording import topics
 from gta_app.recording.inspect import inspect_recording
 from gta_app.recording.reader import RecordingError, open_recording, recover
 from gta_app.recording.writer import Recorder
-from recording_samples import arm_state, textured_image
+from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 
 HERE = Path(__file__).parent
 T0 = 1_765_000_000_000_000_000
@@ -32,7 +32,7 @@ sys.path.insert(0, {here!r})
 from gta_app.clock import wall_ns
 from gta_app.messages import CanFrame, Event, Frame
 from gta_app.recording.writer import Recorder
-from recording_samples import arm_state, textured_image
+from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 
 images = [textured_image(120, 160, k / 5) for k in range(6)]
 rec = Recorder({path!r}, {{"task": "killed mid-episode"}})
@@ -242,3 +242,62 @@ def test_files_without_message_indexes_are_read_in_full(tmp_path):
         assert not recording.truncated
         assert [(m.log_time_ns, m.data["kind"]) for m in recording.messages(topics.EVENTS)] == [
             (T0 + 1, "resume"), (T0 + 2, "hold")]
+
+
+def _messages_by_chunk(path: Path) -> list[list[tuple]]:
+    """Every message of every chunk of a finished file, chunk by chunk in file order."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import breakup_chunk
+
+    with open_recording(path) as recording:
+        topic_of = {cid: ch.topic for cid, ch in recording._channels.items()}
+    chunks = []
+    with open(path, "rb") as f:
+        for offset, _ in chunk_offsets(path):
+            f.seek(offset + 1 + 8)
+            records = breakup_chunk(Chunk.read(ReadDataStream(f)), validate_crc=True)
+            chunks.append([(topic_of[m.channel_id], m.log_time, m.sequence, m.data) for m in records if isinstance(m, Message)])
+    return chunks
+
+
+def test_recover_skips_a_corrupt_chunk_and_keeps_every_intact_chunk_after_it(tmp_path):
+    damaged = tmp_path / "damaged.mcap"
+    _finished_recording(damaged)
+    chunks = _messages_by_chunk(damaged)
+    assert len(chunks) >= 4
+    middle = len(chunks) // 2
+    offset = corrupt_chunk(damaged, middle)
+    report = recover(damaged, tmp_path / "fixed.mcap")
+    assert [(c.offset, c.start_ns) for c in report.skipped] == [(offset, min(m[1] for m in chunks[middle]))]
+    assert report.truncation is None
+    expected = sorted(m for i, chunk in enumerate(chunks) if i != middle for m in chunk)
+    with open_recording(tmp_path / "fixed.mcap") as fixed:
+        assert not fixed.truncated and fixed.metadata["task"] == "cut"
+        kept = sorted((m.topic, m.log_time_ns, m.sequence, m.data) for m in fixed.messages(decode=False))
+    assert kept == expected  # every message of every intact chunk, before and after the corrupt one
+    assert report.messages == len(expected)
+
+
+def test_recover_keeps_the_channels_when_the_first_chunk_is_corrupt(tmp_path):
+    damaged = tmp_path / "damaged.mcap"
+    _finished_recording(damaged)
+    chunks = _messages_by_chunk(damaged)
+    corrupt_chunk(damaged, 0)
+    report = recover(damaged, tmp_path / "fixed.mcap")
+    assert len(report.skipped) == 1 and report.truncation is None
+    assert report.messages == sum(len(chunk) for chunk in chunks[1:])
+
+
+def test_a_corrupt_chunk_is_one_error_in_inspect_and_recover_says_what_it_skipped(tmp_path):
+    damaged = tmp_path / "damaged.mcap"
+    _finished_recording(damaged)
+    offset = corrupt_chunk(damaged, 1)
+    result = CliRunner().invoke(app, ["inspect", str(damaged)])
+    assert result.exit_code == 2
+    assert result.output.startswith(f"error: {damaged}: the chunk at byte {offset} is corrupt (")
+    assert f"gta-app recover {damaged} -o FIXED.mcap" in result.output
+    assert len(result.output.strip().splitlines()) == 1
+    result = CliRunner().invoke(app, ["recover", str(damaged), "-o", str(tmp_path / "fixed.mcap")])
+    assert result.exit_code == 0, result.output
+    assert f"skipped the corrupt chunk at byte {offset}" in result.output

@@ -35,6 +35,10 @@ from gta_app.recording import topics
 _CUT = (McapError, ValueError, struct.error, zstandard.ZstdError, EOFError, UnicodeDecodeError)
 
 
+def _why(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
+
 class RecordingError(ValueError):
     """The file is not a recording this version can read; the message says why."""
 
@@ -119,8 +123,7 @@ def _scan(stream: IO[bytes], file_size: int) -> _Scan:
             elif isinstance(record, Metadata):
                 scan.metadata.append(record)
     except _CUT as exc:
-        reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        scan.truncation = Truncation(offset, file_size, reason, last_time)
+        scan.truncation = Truncation(offset, file_size, _why(exc), last_time)
         return scan
 
 
@@ -228,9 +231,15 @@ class Recording:
         return decoder
 
     def _read_chunk(self, ref: _ChunkRef) -> list[Message]:
-        self._file.seek(ref.offset + 1 + 8)
-        chunk = Chunk.read(ReadDataStream(self._file))
-        return [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
+        try:
+            self._file.seek(ref.offset + 1 + 8)
+            chunk = Chunk.read(ReadDataStream(self._file))
+            return [r for r in breakup_chunk(chunk, validate_crc=True) if isinstance(r, Message)]
+        except _CUT as exc:
+            raise RecordingError(
+                f"{self.path}: the chunk at byte {ref.offset} is corrupt ({_why(exc)}); "
+                f"`gta-app recover {self.path} -o FIXED.mcap` keeps every intact chunk"
+            ) from None
 
     def messages(
         self,
@@ -305,6 +314,16 @@ def open_recording(path: str | Path) -> Recording:
 
 
 @dataclass(frozen=True, slots=True)
+class SkippedChunk:
+    """A chunk `recover` left out because its contents are corrupt; the chunks after it are kept."""
+
+    offset: int
+    reason: str
+    start_ns: int
+    end_ns: int
+
+
+@dataclass(frozen=True, slots=True)
 class RecoveryReport:
     """What `recover` kept from a damaged file and where the damage began."""
 
@@ -318,14 +337,16 @@ class RecoveryReport:
     attachments: int
     truncation: Truncation | None  # None: the source was complete
     last_log_time_ns: int | None
+    skipped: tuple[SkippedChunk, ...] = ()
 
 
 def recover(in_path: str | Path, out_path: str | Path) -> RecoveryReport:
     """Copy every complete record of `in_path` into a new, fully indexed `out_path`.
 
-    Schemas, channels, metadata, attachments and every message of every complete chunk
-    are kept; reading stops at the first incomplete or corrupt record. `out_path` must not
-    exist.
+    Schemas, channels, metadata, attachments and every message of every intact chunk are
+    kept. A chunk whose contents are corrupt (CRC mismatch, undecodable compression) is
+    skipped and reading goes on with the next record; reading stops at the first record
+    whose framing is broken (a cut). `out_path` must not exist.
     """
     in_path, out_path = Path(in_path), Path(out_path)
     with open(in_path, "rb") as source:
@@ -341,6 +362,20 @@ def recover(in_path: str | Path, out_path: str | Path) -> RecoveryReport:
             return _copy(source, size, in_path, out, out_path)
 
 
+def _summary_definitions(source: io.BufferedReader) -> list[Schema | Channel]:
+    """The schemas and channels of a file whose summary is readable, so messages after a
+    corrupt first chunk (where the recorder defined its channels) still have a channel."""
+    try:
+        summary = SeekingReader(source).get_summary()
+    except (*_CUT, OSError):
+        summary = None
+    finally:
+        source.seek(0)
+    if summary is None:
+        return []
+    return [*summary.schemas.values(), *summary.channels.values()]
+
+
 def _copy(source: io.BufferedReader, size: int, in_path: Path, out: IO[bytes], out_path: Path) -> RecoveryReport:
     writer = Writer(out, chunk_size=4 * 1024 * 1024, compression=CompressionType.ZSTD)
     writer.start(library="gta-app recover")
@@ -351,38 +386,55 @@ def _copy(source: io.BufferedReader, size: int, in_path: Path, out: IO[bytes], o
     counts = {"metadata": 0, "attachments": 0}
     last_time: int | None = None
     truncation: Truncation | None = None
-    records = StreamReader(source, validate_crcs=True).records
+    skipped: list[SkippedChunk] = []
+
+    def take(record: Any) -> None:
+        nonlocal last_time
+        if isinstance(record, Schema) and record.id not in schema_ids:
+            schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+        elif isinstance(record, Channel) and record.id not in channel_ids:
+            channel_ids[record.id] = writer.register_channel(
+                record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0), record.metadata
+            )
+            channel_topics[record.id] = record.topic
+        elif isinstance(record, Message):
+            if record.channel_id not in channel_ids:
+                raise McapError(f"message on unknown channel {record.channel_id}")
+            writer.add_message(
+                channel_ids[record.channel_id], record.log_time, record.data, record.publish_time, record.sequence
+            )
+            topic = channel_topics[record.channel_id]
+            per_topic[topic] = per_topic.get(topic, 0) + 1
+            last_time = record.log_time if last_time is None else max(last_time, record.log_time)
+        elif isinstance(record, Metadata):
+            writer.add_metadata(record.name, record.metadata)
+            counts["metadata"] += 1
+        elif isinstance(record, Attachment):
+            writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
+            counts["attachments"] += 1
+
+    for definition in _summary_definitions(source):
+        take(definition)
+    # Chunks are checked one by one (their CRCs), so one corrupt chunk costs only itself.
+    records = StreamReader(source, emit_chunks=True).records
     offset = 0
     try:
         for record in records:
-            if isinstance(record, Schema) and record.id not in schema_ids:
-                schema_ids[record.id] = writer.register_schema(record.name, record.encoding, record.data)
-            elif isinstance(record, Channel) and record.id not in channel_ids:
-                channel_ids[record.id] = writer.register_channel(
-                    record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0), record.metadata
-                )
-                channel_topics[record.id] = record.topic
-            elif isinstance(record, Message):
-                if record.channel_id not in channel_ids:
-                    raise McapError(f"message on unknown channel {record.channel_id}")
-                writer.add_message(
-                    channel_ids[record.channel_id], record.log_time, record.data, record.publish_time, record.sequence
-                )
-                topic = channel_topics[record.channel_id]
-                per_topic[topic] = per_topic.get(topic, 0) + 1
-                last_time = record.log_time if last_time is None else max(last_time, record.log_time)
-            elif isinstance(record, Metadata):
-                writer.add_metadata(record.name, record.metadata)
-                counts["metadata"] += 1
-            elif isinstance(record, Attachment):
-                writer.add_attachment(record.create_time, record.log_time, record.name, record.media_type, record.data)
-                counts["attachments"] += 1
-            elif isinstance(record, (DataEnd, Footer)):
+            if isinstance(record, (DataEnd, Footer)):
                 break
+            if isinstance(record, Chunk):
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except _CUT as exc:
+                    skipped.append(SkippedChunk(offset, _why(exc), record.message_start_time, record.message_end_time))
+                    inner = []
+                for item in inner:
+                    take(item)
+            else:
+                take(record)
             offset = source.tell()
     except _CUT as exc:
-        reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
-        truncation = Truncation(offset, size, reason, last_time)
+        truncation = Truncation(offset, size, _why(exc), last_time)
     writer.finish()
     out.flush()
     os.fsync(out.fileno())
@@ -390,4 +442,5 @@ def _copy(source: io.BufferedReader, size: int, in_path: Path, out: IO[bytes], o
         source=in_path, output=out_path, messages=sum(per_topic.values()), per_topic=per_topic,
         schemas=len(schema_ids), channels=len(channel_ids), metadata=counts["metadata"],
         attachments=counts["attachments"], truncation=truncation, last_log_time_ns=last_time,
+        skipped=tuple(skipped),
     )
