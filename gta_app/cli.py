@@ -290,6 +290,7 @@ def export(
     format: str = typer.Option("gta-hdf5", "--format", "-f", help="gta-hdf5: the GTA-VLA piper_joint HDF5 layout."),
     output: Path = typer.Option(..., "--output", "-o", help="Directory for the episode files, meta and statistics."),
     compression: str = typer.Option("gzip", "--compression", help="Image storage: gzip (any HDF5 reader), lzf (faster, h5py), none."),
+    include_rollouts: bool = typer.Option(False, "--include-rollouts", help="Also export policy rollouts (`run` recordings), not only demonstrations."),
 ) -> None:
     """Export demonstrations for fine-tuning: 30 Hz HDF5 episodes plus the meta and q01/q99 statistics."""
     from gta_app.export import FORMATS, ExportError, export_gta_hdf5
@@ -298,11 +299,12 @@ def export(
     if format not in FORMATS:
         _usage(f"--format {format!r}: supported formats: {', '.join(FORMATS)}")
     try:
-        report = export_gta_hdf5(recordings, output, compression=compression)
+        report = export_gta_hdf5(recordings, output, compression=compression, include_rollouts=include_rollouts)
     except (ExportError, RecordingError, OSError) as exc:
         _usage(str(exc))
     for episode in report.episodes:
-        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}")
+        kind = "" if episode.rollout_of is None else f" (a policy rollout of checkpoint {episode.rollout_of})"
+        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}{kind}")
         if episode.warning:
             typer.echo(f"warning: {episode.warning}", err=True)
     frames = report.joint_norm_stats["num_frames"]

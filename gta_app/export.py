@@ -26,6 +26,11 @@ state at t_k is linearly interpolated between the two recorded follower states a
 arrive at ~200 Hz; the follower's measured state, /robot/state, is what the robot did); each
 image is the recorded frame whose capture stamp is nearest to t_k (images are never blended).
 
+Policy rollouts (`gta-app run` recordings) are refused unless asked for (`include_rollouts`):
+their joint targets are what a policy did, not an expert, and training on them unnoticed
+teaches the policy its own mistakes. Exported ones are named in the report and marked in
+the file (`episode_kind`).
+
 Refused, with a message and nothing written: a truncated recording (a demonstration cut off
 mid-motion teaches the end of a motion that never happened; `gta-app recover` makes a readable
 copy to export deliberately), a recording missing a needed topic or its task, images that are
@@ -37,7 +42,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,12 +79,21 @@ class ExportError(ValueError):
     """A recording cannot be exported as asked; the message names the file and the reason."""
 
 
+def rollout_checkpoint(metadata: Mapping[str, str]) -> str | None:
+    """The checkpoint that drove the arm when the recording is a policy rollout, else None.
+    Recordings of `run` from before the `kind` key are told apart by their checkpoint id."""
+    if metadata.get("kind") == topics.ROLLOUT_KIND or "checkpoint_id" in metadata:
+        return metadata.get("checkpoint_id") or metadata.get("checkpoint") or "unknown checkpoint"
+    return None
+
+
 @dataclass(frozen=True)
 class ExportedEpisode:
     source: Path
     output: Path
     frames: int
     instruction: str
+    rollout_of: str | None = None  # the checkpoint of a policy rollout; None for a demonstration
 
     @property
     def warning(self) -> str | None:
@@ -137,7 +151,7 @@ def _decode_jpeg(data: bytes, where: str) -> np.ndarray:
     return np.ascontiguousarray(bgr[..., ::-1])
 
 
-def check_recording(path: Path) -> None:
+def check_recording(path: Path, *, include_rollouts: bool = False) -> None:
     """Everything that would make `path` unexportable, raised before anything is written."""
     try:
         recording = open_recording(path)
@@ -153,6 +167,10 @@ def check_recording(path: Path) -> None:
             )
         if not recording.metadata.get("task", "").strip():
             raise ExportError(f"{path}: the episode metadata has no task, so there is no instruction to export")
+        checkpoint = rollout_checkpoint(recording.metadata)
+        if checkpoint is not None and not include_rollouts:
+            raise ExportError(f"{path} is a policy rollout (checkpoint {checkpoint}), not a demonstration: its joint "
+                              "targets are what the policy did; pass --include-rollouts to export it anyway")
         spans = _spans(recording)
         missing = [topic for topic in REQUIRED_TOPICS if topic not in spans]
         if missing:
@@ -184,6 +202,7 @@ def _spans(recording: Recording) -> dict[str, tuple[int, int]]:
 def _write_episode(source: Path, output: Path, compression: str) -> tuple[ExportedEpisode, np.ndarray]:
     with open_recording(source) as recording:
         instruction = recording.metadata["task"].strip()
+        rollout_of = rollout_checkpoint(recording.metadata)
         state_ns, values = [], []
         images: dict[str, tuple[list[int], list[bytes]]] = {camera: ([], []) for camera in CAMERA_KEYS}
         image_topics = {topics.image_topic(camera): camera for camera in CAMERA_KEYS}
@@ -224,6 +243,9 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
                     dataset[row] = decoded
             f.attrs[INSTRUCTION_ATTR] = instruction
             f.attrs["source_recording"] = str(source)
+            f.attrs["episode_kind"] = "demonstration" if rollout_of is None else topics.ROLLOUT_KIND
+            if rollout_of is not None:
+                f.attrs["rollout_checkpoint"] = rollout_of
             f.attrs["rate_hz"] = RATE_HZ
             f.attrs["start_ns"] = int(ticks[0])
             f.attrs["joint_units"] = "deg"
@@ -232,13 +254,15 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
         os.replace(partial, output)
     finally:
         partial.unlink(missing_ok=True)
-    return ExportedEpisode(source, output, len(ticks), instruction), joint_states
+    return ExportedEpisode(source, output, len(ticks), instruction, rollout_of), joint_states
 
 
-def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression: str = "gzip") -> ExportReport:
+def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression: str = "gzip",
+                    include_rollouts: bool = False) -> ExportReport:
     """Export every recording (one HDF5 each) plus the meta and statistics files into
-    `output_dir`, images stored with `compression` (a COMPRESSIONS key, one frame per chunk).
-    Every recording is checked first; on any failure nothing is left behind."""
+    `output_dir`, images stored with `compression` (a COMPRESSIONS key, one frame per chunk);
+    policy rollouts only with `include_rollouts`. Every recording is checked first; on any
+    failure nothing is left behind."""
     if not recordings:
         raise ExportError("no recordings given")
     if compression not in COMPRESSIONS:
@@ -253,7 +277,7 @@ def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression
     if existing:
         raise ExportError(f"{', '.join(map(str, existing))} already exist(s); exports never overwrite: choose another -o")
     for source in sources:
-        check_recording(source)
+        check_recording(source, include_rollouts=include_rollouts)
     output_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     try:

@@ -10,13 +10,15 @@ import cv2
 import h5py
 import numpy as np
 import pytest
-from recording_samples import arm_state, textured_image
+from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 from typer.testing import CliRunner
 
 from gta_app.cli import app
 from gta_app.export import ExportError, export_gta_hdf5, nearest, tick_stamps
 from gta_app.messages import Frame
 from gta_app.policy.action_space import JointSpace
+from gta_app.recording import topics
+from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
 
 T0_NS = 1_700_000_000_000_000_000
@@ -197,3 +199,53 @@ def test_every_image_compression_stores_the_same_pixels(tmp_path: Path) -> None:
     with pytest.raises(ExportError, match="image compression 'zip': choose one of gzip, lzf, none"):
         export_gta_hdf5([tmp_path / "ep.mcap"], tmp_path / "zip", compression="zip")
     assert not (tmp_path / "zip").exists()
+
+
+def test_a_corrupt_chunk_is_one_error_and_nothing_is_written(tmp_path: Path) -> None:
+    source = tmp_path / "damaged.mcap"
+    write_recording(source)
+    assert len(chunk_offsets(source)) >= 2
+    offset = corrupt_chunk(source, len(chunk_offsets(source)) - 1)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["export", str(source), "-o", str(out)])
+    assert result.exit_code == 2
+    assert result.output.startswith(f"error: {source}: the chunk at byte {offset} is corrupt (")
+    assert len(result.output.strip().splitlines()) == 1
+    assert not out.exists()
+
+
+def write_rollout(path: Path) -> None:
+    """A recording as `gta-app run` writes it: the policy drove the arm."""
+    write_recording(path)
+    with open_recording(path) as recording:
+        assert recording.metadata["kind"] == "demonstration"
+    rewritten = path.with_name("rollout-" + path.name)
+    with Recorder(rewritten, {"task": "pick up the red cup", "kind": "rollout", "checkpoint_id": "ckpt-7@0123456789ab"},
+                  frame_queue_size=1000) as recorder, open_recording(path) as recording:
+        for message in recording.messages(["/robot/state", "/camera/primary/image", "/camera/wrist/image"]):
+            if message.topic == "/robot/state":
+                recorder.record_state(topics.arm_state_from_message(message.data))
+            else:
+                camera = message.topic.split("/")[2]
+                recorder.record_frame(topics.decode_frame(message.data, camera, message.sequence, stamp_ns=message.log_time_ns))
+    rewritten.replace(path)
+
+
+def test_a_policy_rollout_is_named_and_exported_only_when_asked(tmp_path: Path) -> None:
+    demo, rollout = tmp_path / "demo.mcap", tmp_path / "rollout.mcap"
+    write_recording(demo)
+    write_rollout(rollout)
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["export", str(demo), str(rollout), "-o", str(out)])
+    assert result.exit_code == 2
+    assert (f"error: {rollout} is a policy rollout (checkpoint ckpt-7@0123456789ab), not a demonstration"
+            in result.output) and "--include-rollouts" in result.output
+    assert not out.exists()
+
+    result = CliRunner().invoke(app, ["export", str(demo), str(rollout), "-o", str(out), "--include-rollouts"])
+    assert result.exit_code == 0, result.output
+    assert "rollout.hdf5" in result.output and "(a policy rollout of checkpoint ckpt-7@0123456789ab)" in result.output
+    assert "demo.hdf5: " in result.output and result.output.count("policy rollout") == 1
+    with h5py.File(out / "rollout.hdf5") as f, h5py.File(out / "demo.hdf5") as g:
+        assert (f.attrs["episode_kind"], f.attrs["rollout_checkpoint"]) == ("rollout", "ckpt-7@0123456789ab")
+        assert g.attrs["episode_kind"] == "demonstration" and "rollout_checkpoint" not in g.attrs

@@ -54,6 +54,8 @@ SUPPORTED_SCHEMA_VERSIONS = frozenset({1})
 """Every layout version this code has written and can still read."""
 
 EPISODE_METADATA = "episode"
+ROLLOUT_KIND = "rollout"
+"""The episode metadata `kind` of a `gta-app run` recording: the policy moved the arm."""
 SUMMARY_METADATA = "recorder"
 CAMERAS: tuple[str, ...] = ("primary", "wrist")
 

@@ -23,7 +23,7 @@ from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
 from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
-from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
+from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
 from gta_app.runtime.cell import CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
@@ -280,6 +280,7 @@ class Session:
         path = opts.record_path or default_recording_path(config.recording.directory, opts.task)
         metadata = {
             "task": opts.task,
+            "kind": ROLLOUT_KIND,
             "source": opts.source,
             "replay_of": str(opts.replay) if opts.replay else "",
             "config": config.model_dump(mode="json"),
