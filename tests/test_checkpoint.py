@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import struct
 from pathlib import Path
 
 import pytest
@@ -279,3 +280,25 @@ def test_invalid_head_or_action_config(copy_of):
 def test_bad_device(tiny_checkpoint):
     with pytest.raises(CheckpointError, match="bad device 'gpu0'"):
         load_checkpoint(*tiny_checkpoint, reasoner_device="gpu0")
+
+
+def set_one_weight_in_place(path: Path, key: str, value: float) -> None:
+    """Overwrite the first element of tensor `key` in the file, leaving its header byte-identical."""
+    with path.open("r+b") as f:
+        header_size = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(header_size))
+        assert header[key]["dtype"] == "F32"
+        f.seek(8 + header_size + header[key]["data_offsets"][0])
+        f.write(struct.pack("<f", value))
+
+
+def test_checkpoint_id_hashes_the_weights(copy_of, tiny_checkpoint):
+    first = load_checkpoint(*tiny_checkpoint).checkpoint_id
+    assert load_checkpoint(*copy_of).checkpoint_id == first  # the same weights elsewhere: the same id
+    key, tensor = next((k, t) for k, t in sorted(weights(copy_of[0]).items()) if t.dtype == torch.float32)
+    before = tensor.flatten()[0].item()
+    set_one_weight_in_place(copy_of[0] / "model.safetensors", key, before + 0.5)
+    assert weights(copy_of[0])[key].flatten()[0].item() == pytest.approx(before + 0.5)
+    changed = load_checkpoint(*copy_of).checkpoint_id
+    assert changed != first and changed.startswith("ckpt-0@")
+    assert load_checkpoint(*copy_of).checkpoint_id == changed  # stable across loads

@@ -19,6 +19,7 @@ import copy
 import hashlib
 import json
 from collections.abc import Iterable, Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,6 +96,11 @@ def load_checkpoint(
     config = read_gtavla_config(checkpoint_dir)
     files = weight_files(checkpoint_dir)
     shapes = tensor_shapes(files)
+    # The weights are hashed on another thread while the model is built and filled (hashlib
+    # and file reads release the GIL).
+    hashing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint-id")
+    identity = hashing.submit(checkpoint_id, checkpoint_dir, files)
+    hashing.shutdown(wait=False)
     vlm_config = read_base_config(base_dir)
     tokenizer = load_tokenizer(base_dir, use_cot=bool(config.get("use_cot_training", False)))
     image_preprocessor = _image_preprocessor(base_dir)
@@ -141,7 +147,7 @@ def load_checkpoint(
             parameter.data = parameter.data.to(head_dtype)
     return LoadedCheckpoint(
         checkpoint_dir=checkpoint_dir,
-        checkpoint_id=checkpoint_id(checkpoint_dir, files),
+        checkpoint_id=identity.result(),
         config=config,
         vlm=vlm,
         wrist_visual=wrist_visual,
@@ -364,11 +370,19 @@ def _image_preprocessor(base_dir: Path) -> ImagePreprocessor:
 
 
 def checkpoint_id(checkpoint_dir: Path, files: list[Path]) -> str:
-    """`<dir name>@<hash>` of config.json and the safetensors headers: cheap and content-bound."""
+    """`<dir name>@<hash>`: SHA-256 over config.json and every byte of every weight file, so
+    two checkpoints share an id only when they hold the same weights (provenance).
+
+    Streamed, never read whole. On the loaded 2-core dev machine (SHA-NI) it runs at about
+    0.5 GB/s from the page cache, about 8 s for a 4 GB checkpoint; `load_checkpoint` runs it
+    alongside building and filling the model, before anything live starts.
+    """
     digest = hashlib.sha256((checkpoint_dir / "config.json").read_bytes())
     for path in files:
-        with path.open("rb") as handle:
-            header_size = handle.read(8)
-            digest.update(header_size)
-            digest.update(handle.read(int.from_bytes(header_size, "little")))
+        digest.update(path.name.encode())
+        try:
+            with path.open("rb") as handle:
+                digest.update(hashlib.file_digest(handle, "sha256").digest())
+        except OSError as error:
+            raise CheckpointError(f"{path}: cannot read it to identify the checkpoint: {error}") from None
     return f"{checkpoint_dir.name}@{digest.hexdigest()[:12]}"
