@@ -249,6 +249,8 @@ def record(
     setup = load_setup(config)
     if not task.strip():
         _usage("--task must say what is being demonstrated")
+    if output_dir is not None and output_dir.exists() and not output_dir.is_dir():
+        _usage(f"--output-dir {output_dir} is a file, not a folder")
     sink = EpisodeSink()
     try:
         use_sim = sim or setup.arm.driver == "sim"

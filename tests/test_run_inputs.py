@@ -1,4 +1,4 @@
-"""What `gta-app run` makes of its inputs: --set reaches every key it accepts, and a bad
+"""What the commands make of their inputs: --set reaches every key it accepts, and a bad
 device, file or value is one line and a documented exit code, never a traceback."""
 
 from __future__ import annotations
@@ -132,3 +132,21 @@ def test_a_file_that_cannot_be_replayed_is_one_error_and_records_nothing(tmp_pat
     assert len(result.stderr.strip().splitlines()) == 1
     assert "Traceback" not in result.stderr
     assert not path.exists()
+
+
+def test_a_viewer_file_in_a_missing_folder_is_a_usage_error(tmp_path):
+    path = tmp_path / "never.mcap"
+    result = run_app("--task", "pick the red cup", "--sim", "--viewer", str(tmp_path / "absent" / "view.rrd"),
+                     "--record", str(path))
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip() == f"error: viewer: cannot write {tmp_path / 'absent' / 'view.rrd'}: folder {tmp_path / 'absent'} does not exist"
+    assert not path.exists()
+
+
+def test_record_into_a_file_instead_of_a_folder_is_a_usage_error(tmp_path):
+    target = tmp_path / "a-file"
+    target.write_text("keep me")
+    result = CliRunner().invoke(cli.app, ["record", "--sim", "--task", "pick up the red cup", "--output-dir", str(target)])
+    assert result.exit_code == 2
+    assert result.output.strip() == f"error: --output-dir {target} is a file, not a folder"
+    assert target.read_text() == "keep me"

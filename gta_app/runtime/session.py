@@ -322,10 +322,13 @@ class Session:
         self.recorder.record_annotations(state.source_stamp_ns, **layers)
 
     def _open_viewer(self) -> None:
-        from gta_app.viewer import Viewer
+        from gta_app.viewer import Viewer, ViewerError
 
         sink = self.options.viewer or self.config.viewer.sink
-        self.viewer = Viewer(sink)
+        try:
+            self.viewer = Viewer(sink)
+        except ViewerError as exc:
+            raise ConfigError(f"viewer: {exc}") from exc
         v = self.viewer
         if v.url:
             self.say(f"viewer: {v.url}")
