@@ -11,7 +11,7 @@ import sys
 import time
 from collections.abc import Callable
 
-from gta_app.exit_codes import EXIT_OK, EXIT_RECORDING
+from gta_app.exit_codes import EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.recording.reader import open_recording, recover
 from recording_samples import write_replay_source
@@ -74,3 +74,15 @@ def test_a_replay_ends_when_its_recording_ends(tmp_path):
         events = [m.data for m in recording.messages("/events")]
     ends = [e["message"] for e in events if e["kind"] == "episode_end"]
     assert ends == [f"the replayed recording {source} ended"]
+
+
+def test_a_recovery_the_disk_refuses_leaves_no_half_written_copy(tmp_path):
+    source, output = tmp_path / "source.mcap", tmp_path / "fixed.mcap"
+    write_replay_source(source, seconds=1.0)
+    assert source.stat().st_size > 1_000_000
+    result = subprocess.run([*APP, "recover", str(source), "-o", str(output)], capture_output=True, text=True,
+                            timeout=60, preexec_fn=file_size_limit(200_000))
+    assert result.returncode == EXIT_USAGE, result.stderr
+    assert result.stderr.startswith("error: ") and "File too large" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not output.exists()

@@ -346,7 +346,8 @@ def recover(in_path: str | Path, out_path: str | Path) -> RecoveryReport:
     Schemas, channels, metadata, attachments and every message of every intact chunk are
     kept. A chunk whose contents are corrupt (CRC mismatch, undecodable compression) is
     skipped and reading goes on with the next record; reading stops at the first record
-    whose framing is broken (a cut). `out_path` must not exist.
+    whose framing is broken (a cut). `out_path` must not exist, and is removed again when
+    it cannot be written to the end (a full disk): a half-written copy would pass for a repair.
     """
     in_path, out_path = Path(in_path), Path(out_path)
     with open(in_path, "rb") as source:
@@ -358,8 +359,12 @@ def recover(in_path: str | Path, out_path: str | Path) -> RecoveryReport:
             out = open(out_path, "xb")
         except FileExistsError:
             raise FileExistsError(f"{out_path} already exists; choose another output path") from None
-        with out:
-            return _copy(source, size, in_path, out, out_path)
+        try:
+            with out:
+                return _copy(source, size, in_path, out, out_path)
+        except BaseException:
+            out_path.unlink(missing_ok=True)
+            raise
 
 
 def _summary_definitions(source: io.BufferedReader) -> list[Schema | Channel]:
