@@ -70,11 +70,14 @@ class ReplayClock:
 
 def check_replayable(path: str | Path, cameras: Iterable[str]) -> None:
     """Raise RecordingError unless `path` is a gta-app recording with frames of every camera
-    and arm states: checked before anything starts, so a bad file leaves nothing behind."""
+    and readable arm states (the arm loads them all when it connects): checked before
+    anything starts, so a bad file leaves nothing behind."""
     with open_recording(path) as recording:
         for topic in (*(topics.image_topic(camera) for camera in cameras), topics.ROBOT_STATE):
             if next(recording.messages(topic, decode=False), None) is None:
                 raise RecordingError(f"{path} has no messages on {topic}: nothing to replay")
+        for _ in recording.messages(topics.ROBOT_STATE, decode=False):
+            pass
 
 
 def _clock(clock: ReplayClock | None, speed: float) -> ReplayClock:

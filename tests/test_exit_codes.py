@@ -11,10 +11,10 @@ import sys
 import time
 from collections.abc import Callable
 
-from gta_app.exit_codes import EXIT_OK, EXIT_RECORDING, EXIT_USAGE
+from gta_app.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.recording.reader import open_recording, recover
-from recording_samples import write_replay_source
+from recording_samples import chunk_offsets, corrupt_chunk, write_replay_source
 
 APP = [sys.executable, "-m", "gta_app"]
 
@@ -86,3 +86,32 @@ def test_a_recovery_the_disk_refuses_leaves_no_half_written_copy(tmp_path):
     assert result.stderr.startswith("error: ") and "File too large" in result.stderr
     assert "Traceback" not in result.stderr
     assert not output.exists()
+
+
+def test_a_replay_that_meets_a_corrupt_chunk_holds_and_fails_the_run(tmp_path):
+    source, path = tmp_path / "source.mcap", tmp_path / "replayed.mcap"
+    write_replay_source(source, seconds=3.0)
+    chunks = chunk_offsets(source)
+    assert len(chunks) >= 2
+    offset = corrupt_chunk(source, len(chunks) - 1)  # frames only: the arm states are all in the first chunk
+    result = subprocess.run([*APP, "run", "--task", "pick the red cup", "--replay", str(source), "--record", str(path)],
+                            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=90,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert result.returncode == EXIT_FAILED, result.stderr
+    assert f"the chunk at byte {offset} is corrupt" in result.stdout
+    assert "Traceback" not in result.stderr
+    with open_recording(path) as recording:
+        assert not recording.truncated
+        faults = [m.data["message"] for m in recording.messages("/events") if m.data["kind"] == "fault"]
+    assert any(f.startswith(f"replaying {source} failed (camera ") for f in faults)
+
+
+def test_a_replay_whose_arm_states_are_corrupt_is_refused_before_anything_starts(tmp_path):
+    source, path = tmp_path / "source.mcap", tmp_path / "never.mcap"
+    write_replay_source(source, seconds=3.0)
+    offset = corrupt_chunk(source, 0)
+    result = subprocess.run([*APP, "run", "--task", "pick the red cup", "--replay", str(source), "--record", str(path)],
+                            stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=90)
+    assert result.returncode == EXIT_USAGE, result.stderr
+    assert result.stderr.strip().startswith(f"error: --replay: {source}: the chunk at byte {offset} is corrupt")
+    assert not path.exists()
