@@ -8,11 +8,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
 
 from gta_app import cli
+from gta_app.config import load_config
 from gta_app.runtime import session
 
 APP = [sys.executable, "-m", "gta_app"]
@@ -150,3 +152,16 @@ def test_record_into_a_file_instead_of_a_folder_is_a_usage_error(tmp_path):
     assert result.exit_code == 2
     assert result.output.strip() == f"error: --output-dir {target} is a file, not a folder"
     assert target.read_text() == "keep me"
+
+
+@pytest.mark.parametrize("variant", ["2deg", "legacy"])
+def test_ee6d_chunks_are_solved_with_the_arms_kinematics_variant(variant):
+    from drivers.piper.kinematics import flange_pose
+
+    config = load_config(None, {"arm.fk_variant": variant})
+    q = np.array([0.2, 1.0, -0.9, 0.1, 0.5, -0.3])
+    solved = session.actor_ik(config)(flange_pose(q, variant), q + 0.05)
+    assert solved is not None
+    np.testing.assert_allclose(flange_pose(solved, variant)[:3, 3], flange_pose(q, variant)[:3, 3], atol=2e-4)
+    other = "legacy" if variant == "2deg" else "2deg"
+    assert np.abs(flange_pose(solved, other)[:3, 3] - flange_pose(q, variant)[:3, 3]).max() > 1e-3

@@ -8,6 +8,7 @@ Whatever happens, the arm is left holding (never disabled) and the recording is 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import signal
 import sys
@@ -66,6 +67,14 @@ def safety_filter(config: AppConfig) -> SafetyFilter:
         max_velocity=[*lim.max_velocity_rad_s, lim.max_gripper_velocity_m_s],
     )
     return SafetyFilter(limits, WatchdogConfig(wd.feedback_s, wd.frame_s, wd.reasoning_s, wd.chunk_s))
+
+
+def actor_ik(config: AppConfig) -> Callable[[np.ndarray, np.ndarray], np.ndarray | None]:
+    """IK for ee6d chunks with the arm's own kinematics (`arm.fk_variant`): the poses the model
+    predicts are in the frame the arm reports its flange in."""
+    from drivers.piper.kinematics import inverse_kinematics
+
+    return functools.partial(inverse_kinematics, variant=config.arm.fk_variant)
 
 
 def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
@@ -357,8 +366,6 @@ class Session:
         return cam.width, cam.height
 
     def _start_workers(self) -> None:
-        from drivers.piper.kinematics import inverse_kinematics
-
         assert self.cell is not None
         crash = {f.kind: f.at_s for f in self.options.faults if f.kind in WORKER_FAULTS}
         threads = self.config.policy.torch_threads
@@ -367,7 +374,7 @@ class Session:
             on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=threads,
             crash_at_s=crash.get("reasoner-crash"),
         )
-        ik = inverse_kinematics if self.policy.action_mode == "ee6d" else None
+        ik = actor_ik(self.config) if self.policy.action_mode == "ee6d" else None
         self.actor = ActorWorker(
             self.policy, self.cell.cameras["wrist"], self.cell.arm, self.cache, self.control,
             epoch=lambda: self.directives.epoch, steps=self.config.policy.flow_steps, ik=ik,
