@@ -165,3 +165,9 @@ def test_ee6d_chunks_are_solved_with_the_arms_kinematics_variant(variant):
     np.testing.assert_allclose(flange_pose(solved, variant)[:3, 3], flange_pose(q, variant)[:3, 3], atol=2e-4)
     other = "legacy" if variant == "2deg" else "2deg"
     assert np.abs(flange_pose(solved, other)[:3, 3] - flange_pose(q, variant)[:3, 3]).max() > 1e-3
+
+
+def test_the_dtype_reaches_the_built_in_model_too():
+    config = load_config(None, {"policy.dtype": "bfloat16"})
+    policy = session.load_policy(config, 0, lambda text: None)
+    assert {p.dtype for p in policy.head.parameters()} == {torch.bfloat16}

@@ -82,11 +82,11 @@ class Policy:
 
     @classmethod
     def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
-             cache_root: str | Path | None = None, speculative: bool = True) -> Policy:
+             dtype: torch.dtype | None = None, cache_root: str | Path | None = None, speculative: bool = True) -> Policy:
         """The tiny random checkpoint (written once to the user cache), for sims and tests."""
         checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
         return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device,
-                        actor_device=actor_device, seed=seed, speculative=speculative)
+                        actor_device=actor_device, dtype=dtype, seed=seed, speculative=speculative)
 
     @property
     def action_mode(self) -> str:

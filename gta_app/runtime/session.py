@@ -85,7 +85,7 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     dtype = None if p.dtype == "auto" else getattr(__import__("torch"), p.dtype)
     if p.checkpoint is None:
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
-        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device,
+        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device, dtype=dtype,
                            speculative=p.speculative)
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
