@@ -9,8 +9,7 @@ from pathlib import Path
 import typer
 
 from gta_app import __version__
-
-EXIT_HARDWARE = 3  # the arm or a camera could not be reached at start
+from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_RECORDING, EXIT_USAGE
 
 app = typer.Typer(
     name="gta-app",
@@ -51,7 +50,7 @@ def doctor(config: Path | None = CONFIG_OPTION) -> None:
         table.add_row(f.area, f.item, f.detail, "[green]ok[/]" if f.ok else "[red]problem[/]")
     Console().print(table)
     if not all(f.ok for f in findings):
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_FAILED)
 
 
 def load_setup(path: Path | None, overrides: dict | None = None):
@@ -62,7 +61,7 @@ def load_setup(path: Path | None, overrides: dict | None = None):
         return load_config(path, overrides)
     except ConfigError as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(EXIT_USAGE) from None
 
 
 @app.command()
@@ -78,7 +77,7 @@ def inspect(
         report = inspect_recording(file, gap_threshold_s=gap_ms / 1000.0)
     except (OSError, RecordingError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(EXIT_USAGE) from None
     print_report(report)
 
 
@@ -95,11 +94,12 @@ def recover(
         report = recover_file(source, output)
     except (OSError, RecordingError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2) from None
+        raise typer.Exit(EXIT_USAGE) from None
     cut = report.truncation
-    where = "the source was complete" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
+    where = "nothing was cut off" if cut is None else f"cut at byte {cut.offset} of {cut.file_size} ({cut.reason})"
+    skipped = "".join(f"; skipped the corrupt chunk at byte {c.offset} ({c.reason})" for c in report.skipped)
     typer.echo(f"wrote {output}: {report.messages} messages on {len(report.per_topic)} topics, "
-               f"{report.metadata} metadata, {report.attachments} attachments; {where}")
+               f"{report.metadata} metadata, {report.attachments} attachments; {where}{skipped}")
 
 
 @app.command()
@@ -143,8 +143,9 @@ def run(
         faults = tuple(parse_sim_fault(text) for text in sim_fault)
     except ConfigError as exc:
         _usage(str(exc))
-    values |= {"policy.checkpoint": checkpoint and str(checkpoint), "policy.base_model": base_model and str(base_model),
-               "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device, "policy.seed": seed}
+    policy_flags = {"policy.checkpoint": checkpoint and str(checkpoint), "policy.base_model": base_model and str(base_model),
+                    "policy.reasoner_device": reasoner_device, "policy.actor_device": actor_device, "policy.seed": seed}
+    values |= {key: value for key, value in policy_flags.items() if value is not None}  # a flag not given keeps --set's
     setup = load_setup(config, values)
     source = "replay" if replay is not None else "sim" if sim or setup.arm.driver == "sim" else "hardware"
     if faults and any(f.kind in ("can-silence", "camera-freeze") for f in faults) and source != "sim":
@@ -166,7 +167,7 @@ def run(
 
 def _usage(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+    raise typer.Exit(EXIT_USAGE)
 
 
 @app.command()
@@ -243,10 +244,13 @@ def record(
         run_session,
         sim_demonstration_cell,
     )
+    from gta_app.recording.writer import RecorderError
 
     setup = load_setup(config)
     if not task.strip():
         _usage("--task must say what is being demonstrated")
+    if output_dir is not None and output_dir.exists() and not output_dir.is_dir():
+        _usage(f"--output-dir {output_dir} is a file, not a folder")
     sink = EpisodeSink()
     try:
         use_sim = sim or setup.arm.driver == "sim"
@@ -256,7 +260,7 @@ def record(
         _usage(str(exc))
     except RuntimeError as exc:  # a camera library that cannot load
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_FAILED) from None
     rec = setup.recording
     options = RecordOptions(
         output_dir=output_dir or rec.directory, duration_s=duration, jpeg_quality=rec.jpeg_quality,
@@ -274,7 +278,10 @@ def record(
                     lines=iter(sys.stdin.readline, ""), say=typer.echo)
     except (DemonstrationError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_FAILED) from None
+    except RecorderError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(EXIT_RECORDING) from None
     finally:
         cell.stop()
 
@@ -288,18 +295,22 @@ def export(
     resize_short_side: int | None = typer.Option(
         None, "--resize-short-side", help="Train on views resized to NxN (bilinear; the meta's resize_short_side). "
         "Default: as recorded (640x480, 300 tokens), which is what gta-app feeds a checkpoint that records no size."),
+    include_rollouts: bool = typer.Option(False, "--include-rollouts", help="Also export policy rollouts (`run` recordings), not only demonstrations."),
 ) -> None:
     """Export demonstrations for fine-tuning: 30 Hz HDF5 episodes plus the meta and q01/q99 statistics."""
     from gta_app.export import FORMATS, ExportError, export_gta_hdf5
+    from gta_app.recording.reader import RecordingError
 
     if format not in FORMATS:
         _usage(f"--format {format!r}: supported formats: {', '.join(FORMATS)}")
     try:
-        report = export_gta_hdf5(recordings, output, compression=compression, resize_short_side=resize_short_side)
-    except (ExportError, OSError) as exc:
+        report = export_gta_hdf5(recordings, output, compression=compression, resize_short_side=resize_short_side,
+                                 include_rollouts=include_rollouts)
+    except (ExportError, RecordingError, OSError) as exc:
         _usage(str(exc))
     for episode in report.episodes:
-        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}")
+        kind = "" if episode.rollout_of is None else f" (a policy rollout of checkpoint {episode.rollout_of})"
+        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}{kind}")
         if episode.warning:
             typer.echo(f"warning: {episode.warning}", err=True)
     frames = report.joint_norm_stats["num_frames"]
@@ -411,7 +422,7 @@ def calibrate(
         raise typer.Exit(EXIT_HARDWARE) from None
     except (CalibrationError, MotionError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(1) from None
+        raise typer.Exit(EXIT_FAILED) from None
     typer.echo(f"{'view':>8} {'board mm':>9} {'board deg':>9} {'reproj px':>9}")
     for view in result.views:
         typer.echo(f"{view.label:>8} {view.board_mm:9.2f} {view.board_deg:9.3f} {view.reprojection_px:9.2f}")

@@ -8,6 +8,7 @@ Whatever happens, the arm is left holding (never disabled) and the recording is 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import gc
 import signal
 import sys
@@ -21,9 +22,10 @@ import numpy as np
 
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
+from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
-from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
-from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
+from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
+from gta_app.runtime.cell import CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
@@ -31,7 +33,6 @@ from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
-EXIT_OK, EXIT_USAGE, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
 FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
 
@@ -68,6 +69,14 @@ def safety_filter(config: AppConfig) -> SafetyFilter:
     return SafetyFilter(limits, WatchdogConfig(wd.feedback_s, wd.frame_s, wd.reasoning_s, wd.chunk_s))
 
 
+def actor_ik(config: AppConfig) -> Callable[[np.ndarray, np.ndarray], np.ndarray | None]:
+    """IK for ee6d chunks with the arm's own kinematics (`arm.fk_variant`): the poses the model
+    predicts are in the frame the arm reports its flange in."""
+    from drivers.piper.kinematics import inverse_kinematics
+
+    return functools.partial(inverse_kinematics, variant=config.arm.fk_variant)
+
+
 def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     """The configured checkpoint, or the built-in tiny model with a loud note."""
     from gta_app.policy.policy import Policy
@@ -76,7 +85,7 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     dtype = None if p.dtype == "auto" else getattr(__import__("torch"), p.dtype)
     if p.checkpoint is None:
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
-        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device,
+        return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device, dtype=dtype,
                            speculative=p.speculative, image_size=p.image_size, image_filter=p.image_filter)
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
@@ -112,6 +121,8 @@ class Session:
         self._quit = threading.Event()
         self._teardown: list[Callable[[], None]] = []
         self.recording_path: Path | None = None
+        self.recording_failed = False  # the recording did not close cleanly: the run failed
+        self.source_failed = False  # the replayed recording could not be read to its end
         self.console: Console | None = None
         self.recorder = None
         self.viewer = None
@@ -166,6 +177,10 @@ class Session:
             finally:
                 if previous is not None:
                     signal.signal(signal.SIGINT, previous)
+        if code == EXIT_OK and self.recording_failed:
+            return EXIT_RECORDING
+        if code == EXIT_OK and self.source_failed:
+            return EXIT_FAILED
         return EXIT_INTERRUPTED if interrupted and code == EXIT_OK else code
 
     def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
@@ -173,6 +188,8 @@ class Session:
 
     def _start(self) -> None:
         config, opts = self.config, self.options
+        if opts.replay is not None:
+            self._check_replay(opts.replay)
         self._open_viewer()
         # The policy loads before anything live starts: loading holds the GIL for seconds,
         # which would starve the CAN and camera threads and trip every watchdog. It also loads
@@ -235,6 +252,15 @@ class Session:
                 timer.start()
                 self._teardown.append(timer.cancel)
 
+    def _check_replay(self, path: Path) -> None:
+        from drivers.replay import check_replayable
+        from gta_app.recording.reader import RecordingError
+
+        try:
+            check_replayable(path, CAMERA_NAMES)
+        except (OSError, RecordingError) as exc:
+            raise ConfigError(f"--replay: {exc}") from exc
+
     def _adopt_camera_intrinsics(self) -> None:
         """Wait for each camera's first frame; where the device reports its own intrinsics
         (RealSense, a recording), they replace the setup file's."""
@@ -265,6 +291,7 @@ class Session:
         path = opts.record_path or default_recording_path(config.recording.directory, opts.task)
         metadata = {
             "task": opts.task,
+            "kind": ROLLOUT_KIND,
             "source": opts.source,
             "replay_of": str(opts.replay) if opts.replay else "",
             "config": config.model_dump(mode="json"),
@@ -307,10 +334,13 @@ class Session:
         self.recorder.record_annotations(state.source_stamp_ns, **layers)
 
     def _open_viewer(self) -> None:
-        from gta_app.viewer import Viewer
+        from gta_app.viewer import Viewer, ViewerError
 
         sink = self.options.viewer or self.config.viewer.sink
-        self.viewer = Viewer(sink)
+        try:
+            self.viewer = Viewer(sink)
+        except ViewerError as exc:
+            raise ConfigError(f"viewer: {exc}") from exc
         v = self.viewer
         if v.url:
             self.say(f"viewer: {v.url}")
@@ -339,8 +369,6 @@ class Session:
         return cam.width, cam.height
 
     def _start_workers(self) -> None:
-        from drivers.piper.kinematics import inverse_kinematics
-
         assert self.cell is not None
         crash = {f.kind: f.at_s for f in self.options.faults if f.kind in WORKER_FAULTS}
         threads = self.config.policy.torch_threads
@@ -349,7 +377,7 @@ class Session:
             on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=threads,
             crash_at_s=crash.get("reasoner-crash"),
         )
-        ik = inverse_kinematics if self.policy.action_mode == "ee6d" else None
+        ik = actor_ik(self.config) if self.policy.action_mode == "ee6d" else None
         self.actor = ActorWorker(
             self.policy, self.cell.cameras["wrist"], self.cell.arm, self.cache, self.control,
             epoch=lambda: self.directives.epoch, steps=self.config.policy.flow_steps, ik=ik,
@@ -398,6 +426,11 @@ class Session:
                 if self.recorder is not None and self.recorder.error is not None:
                     self.event("fault", f"recording failed: {self.recorder.error}; stopping the episode")
                     return False
+                ended = self.cell.ended() if self.cell is not None else None
+                if ended is not None:
+                    reason, self.source_failed = ended
+                    self.event("fault" if self.source_failed else "episode_end", reason)
+                    return False
         except KeyboardInterrupt:
             self.event("episode_end", "interrupted (Ctrl-C)")
             return True
@@ -420,8 +453,8 @@ class Session:
             try:
                 self.recorder.close()
             except Exception as exc:
-                print(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
-                      f"run `gta-app recover` on it", file=sys.stderr)
+                self.recording_failed = True
+                print(f"error: the recording {self.recording_path} did not close cleanly: {exc}", file=sys.stderr)
             else:
                 stats = self.recorder.stats()
                 print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
