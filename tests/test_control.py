@@ -201,7 +201,7 @@ class Cell:
             self.camera.push(self.t)
         if reasoning:
             self.version += 1
-            self.cache.publish(ReasoningState(self.version, 0, self.t, "", "", None, None))
+            self.cache.publish(ReasoningState(self.version, 0, self.t, "", "", None, None), now_ns=self.t)
         if chunk:
             self.loop.submit(ramp(self.t, n=60, velocity=np.full(7, 0.01), version=self.version))
 
@@ -216,7 +216,8 @@ class Cell:
     [
         ("arm", 0.05, "watchdog", "arm feedback watchdog: arm feedback is {age} old (limit 50.0 ms)"),
         ("frame", 0.2, "watchdog", "frame watchdog: camera primary frame is {age} old (limit 200.0 ms)"),
-        ("reasoning", 2.0, "watchdog", "reasoning watchdog: newest reasoning is {age} old (limit 2000.0 ms)"),
+        ("reasoning", 2.0, "watchdog",
+         "reasoning watchdog: no reasoning published for {age} (limit 2000.0 ms): the reasoner is stalled"),
         ("chunk", 1.0, "watchdog", "chunk watchdog: newest action chunk is {age} old (limit 1000.0 ms)"),
     ],
 )
@@ -250,6 +251,49 @@ def test_each_watchdog_trips_within_its_period_plus_a_tick_and_clears_only_with_
         cell.tick()
     assert cell.events[-1].kind == "resume" and not cell.loop.stats().holding
     assert not np.allclose(cell.arm.command_array()[-1], held)  # moving again
+
+
+def run_reasoner(cell, cycle_s, seconds, frame_age_s=0.3):
+    """Tick the cell with a reasoner that publishes every `cycle_s`, its frame `frame_age_s` old when taken."""
+    next_publish = cell.t + round(cycle_s * 1e9)
+    end = cell.t + round(seconds * 1e9)
+    while cell.t < end:
+        if cell.t >= next_publish:
+            cell.version += 1
+            source = cell.t - round((cycle_s + frame_age_s) * 1e9)
+            cell.cache.publish(ReasoningState(cell.version, 0, source, "", "", None, None), now_ns=cell.t)
+            next_publish += round(cycle_s * 1e9)
+        cell.tick(reasoning=False)
+
+
+def test_a_healthy_reasoner_never_holds_the_arm_with_the_shipped_limit():
+    cell = Cell()
+    cell.tick()
+    run_reasoner(cell, cycle_s=1.6, seconds=12)  # its frames are up to 3.5 s old, but it publishes every 1.6 s
+    assert cell.events == [] and not cell.loop.stats().holding
+
+
+def test_a_reasoner_slower_than_the_limit_holds_once_naming_its_cycle_and_the_setting():
+    cell = Cell()
+    cell.tick(reasoning=False)
+    run_reasoner(cell, cycle_s=2.5, seconds=2.4)
+    assert cell.events == []  # nothing published yet: not watched
+    run_reasoner(cell, cycle_s=2.5, seconds=12)  # 2.5 s a cycle, from a frame 0.3 s old: 2.8 s each
+    assert [(e.kind, e.message) for e in cell.events] == [("watchdog", (
+        "reasoning watchdog: the reasoner takes 2800.0 ms a cycle, longer than watchdog.reasoning_s (2000.0 ms) "
+        "allows; holding while it stays that slow: set watchdog.reasoning_s = 4.5 (or run the reasoner on a "
+        "faster device)"))]
+    assert cell.loop.stats().holding and cell.loop.resume() is False
+    assert len(cell.loop.stats().hold_reasons) == 1
+
+
+def test_a_reasoner_that_turns_slow_is_held_as_stalled_then_named_slow():
+    cell = Cell()
+    cell.tick()
+    run_reasoner(cell, cycle_s=3.0, seconds=10)
+    assert [e.message.split(":")[1].split(",")[0] for e in cell.events] == [
+        " no reasoning published for 2005.0 ms (limit 2000.0 ms)", " the reasoner takes 3300.0 ms a cycle"]
+    assert cell.loop.stats().holding
 
 
 def arm_last(cell):

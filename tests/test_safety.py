@@ -7,6 +7,7 @@ from hypothesis.extra.numpy import arrays
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from gta_app.messages import ArmState, frozen_array
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig, piper_limits
+from gta_app.runtime.slots import ReasoningPace
 
 LIMITS = piper_limits([1.5] * 6, 0.1)
 LOWER, UPPER = LIMITS.lower, LIMITS.upper
@@ -79,19 +80,21 @@ def test_watchdog_causes_say_which_age_and_limit():
     safety = SafetyFilter(LIMITS, WatchdogConfig())
     now = 10_000_000_000
     fresh = arm_state(now - 10_000_000)
-    assert safety.check(now, fresh, [("primary", now - 100_000_000)], now - 1_000_000_000, now - 500_000_000) == ()
+    healthy = ReasoningPace(now - 1_000_000_000, 1_500_000_000)
+    assert safety.check(now, fresh, [("primary", now - 100_000_000)], healthy, now - 500_000_000) == ()
     causes = safety.check(
         now,
         arm_state(now - 80_000_000, faults=("joint 3 comm error",)),
         [("primary", now - 100_000_000), ("wrist", now - 250_000_000)],
-        now - 2_500_000_000,
+        ReasoningPace(now - 2_500_000_000, 1_000_000_000),
         now - 1_200_000_000,
     )
     assert [(c.key, c.kind, c.message) for c in causes] == [
         ("fault", "fault", "arm fault: joint 3 comm error"),
         ("arm_feedback", "watchdog", "arm feedback watchdog: arm feedback is 80.0 ms old (limit 50.0 ms)"),
         ("frame:wrist", "watchdog", "frame watchdog: camera wrist frame is 250.0 ms old (limit 200.0 ms)"),
-        ("reasoning", "watchdog", "reasoning watchdog: newest reasoning is 2500.0 ms old (limit 2000.0 ms)"),
+        ("reasoning", "watchdog", "reasoning watchdog: no reasoning published for 2500.0 ms (limit 2000.0 ms): "
+                                             "the reasoner is stalled"),
         ("chunk", "watchdog", "chunk watchdog: newest action chunk is 1200.0 ms old (limit 1000.0 ms)"),
     ]
 
@@ -110,3 +113,14 @@ def test_unseen_sources_and_disabled_watchdogs_are_not_watched():
     now = 10_000_000_000
     assert safety.check(now, arm_state(0), [], None, 0) == ()
     assert safety.check(now, None, [], None, None) == ()
+
+
+def test_a_reasoner_slower_than_the_limit_is_named_with_its_cycle_and_the_setting():
+    safety = SafetyFilter(LIMITS, WatchdogConfig())
+    now = 10_000_000_000
+    for age_ns in (0, 1_000_000_000, 2_600_000_000):  # just published, mid-cycle, overdue: one message
+        (cause,) = safety.check(now, None, [], ReasoningPace(now - age_ns, 2_600_000_000), None)
+        assert (cause.key, cause.message) == ("reasoning_pace", (
+            "reasoning watchdog: the reasoner takes 2600.0 ms a cycle, longer than watchdog.reasoning_s (2000.0 ms) "
+            "allows; holding while it stays that slow: set watchdog.reasoning_s = 4 (or run the reasoner on a "
+            "faster device)"))

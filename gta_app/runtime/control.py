@@ -29,7 +29,7 @@ from drivers.base import Arm, Camera
 from gta_app.clock import monotonic_ns, wall_ns
 from gta_app.messages import ActionChunk, ArmState, Event, JointCommand
 from gta_app.runtime.safety import NO_CAUSES, Cause, SafetyFilter
-from gta_app.runtime.slots import ReasoningCache
+from gta_app.runtime.slots import ReasoningCache, ReasoningPace
 from gta_app.runtime.trajectory import Blend, ChunkTrajectory, HoldTrajectory, Trajectory
 
 HISTOGRAM_BIN_US = 10
@@ -279,7 +279,7 @@ class ControlLoop:
                     self._ease_from(state)
                 self._emit("resume", f"resumed; easing in from the measured pose over {self.ease_in_s:g} s")
 
-        causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_stamp(), self._newest_chunk_ns)
+        causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_pace(), self._newest_chunk_ns)
         if causes:  # a cause that went away and came back is a new trip, and says so again
             present = {c.key for c in self._causes}
             for cause in causes:
@@ -367,11 +367,8 @@ class ControlLoop:
                 stamps.append((camera.name, frame.stamp_ns))
         return stamps
 
-    def _reasoning_stamp(self) -> int | None:
-        if self._reasoning is None:
-            return None
-        state = self._reasoning.latest()
-        return None if state is None else state.source_stamp_ns
+    def _reasoning_pace(self) -> ReasoningPace | None:
+        return None if self._reasoning is None else self._reasoning.pace()
 
     def _emit(self, kind: str, message: str) -> None:
         if self._on_event is not None:

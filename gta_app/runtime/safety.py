@@ -9,10 +9,16 @@ the output is inside the limits too (the box is convex); a previous command outs
 
 `SafetyFilter.check` evaluates the watchdogs from stamps the caller already holds, so the
 control loop can run it every tick without touching a camera or a model.
+
+The reasoning watchdog watches the reasoner's pace, not its frame's age: a reasoner that
+publishes nothing for `reasoning_s` is stalled (dead or wedged) and holds the arm; one that
+publishes, but with cycles longer than `reasoning_s`, holds it too, with one message naming
+its measured cycle and the setting to change, for as long as it stays that slow.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -20,6 +26,7 @@ import numpy as np
 
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from gta_app.messages import STATE_NAMES, ArmState
+from gta_app.runtime.slots import ReasoningPace
 
 JOINT_FEEDBACK_IDS: tuple[int, ...] = (0x2A5, 0x2A6, 0x2A7)
 
@@ -88,7 +95,7 @@ class WatchdogConfig:
 class Cause:
     """One reason the arm must hold: which watchdog (key), the event kind and what is wrong."""
 
-    key: str  # arm_feedback, frame:<camera>, reasoning, chunk, fault
+    key: str  # arm_feedback, frame:<camera>, reasoning, reasoning_pace, chunk, fault
     kind: str  # watchdog or fault
     message: str
 
@@ -145,7 +152,7 @@ class SafetyFilter:
         now_ns: int,
         arm: ArmState | None,
         frame_stamps: Iterable[tuple[str, int]],
-        reasoning_stamp_ns: int | None,
+        reasoning: ReasoningPace | None,
         chunk_stamp_ns: int | None,
     ) -> tuple[Cause, ...]:
         """Every hold-worthy condition at `now_ns`; a source never seen yet is not watched."""
@@ -170,14 +177,30 @@ class SafetyFilter:
                 if age > self._frame_ns:
                     message = f"frame watchdog: camera {camera} frame is {_ms(age)} old (limit {_ms(self._frame_ns)})"
                     causes = (causes or []) + [Cause(f"frame:{camera}", "watchdog", message)]
-        if self._reasoning_ns and reasoning_stamp_ns is not None:
-            age = now_ns - reasoning_stamp_ns
-            if age > self._reasoning_ns:
-                message = f"reasoning watchdog: newest reasoning is {_ms(age)} old (limit {_ms(self._reasoning_ns)})"
-                causes = (causes or []) + [Cause("reasoning", "watchdog", message)]
+        if self._reasoning_ns and reasoning is not None:
+            cause = self._reasoning_cause(now_ns, reasoning)
+            if cause is not None:
+                causes = (causes or []) + [cause]
         if self._chunk_ns and chunk_stamp_ns is not None:
             age = now_ns - chunk_stamp_ns
             if age > self._chunk_ns:
                 message = f"chunk watchdog: newest action chunk is {_ms(age)} old (limit {_ms(self._chunk_ns)})"
                 causes = (causes or []) + [Cause("chunk", "watchdog", message)]
         return NO_CAUSES if causes is None else tuple(causes)
+
+    def _reasoning_cause(self, now_ns: int, pace: ReasoningPace) -> Cause | None:
+        """Why the reasoning is not fresh enough, or None. Slow comes before stalled, so a slow
+        reasoner is one cause that stays put between its publishes, not a trip every cycle."""
+        limit = self._reasoning_ns
+        if pace.cycle_ns > limit:
+            suggested = math.ceil(pace.cycle_ns * 3e-9) / 2  # 1.5x the cycle, rounded up to half a second
+            message = (f"reasoning watchdog: the reasoner takes {_ms(pace.cycle_ns)} a cycle, longer than "
+                       f"watchdog.reasoning_s ({_ms(limit)}) allows; holding while it stays that slow: "
+                       f"set watchdog.reasoning_s = {suggested:g} (or run the reasoner on a faster device)")
+            return Cause("reasoning_pace", "watchdog", message)
+        age = now_ns - pace.published_ns
+        if age > limit:
+            message = (f"reasoning watchdog: no reasoning published for {_ms(age)} (limit {_ms(limit)}): "
+                       f"the reasoner is stalled")
+            return Cause("reasoning", "watchdog", message)
+        return None

@@ -47,6 +47,19 @@ class LatestSlot(Generic[T]):
             return self._seq, self._value
 
 
+@dataclass(frozen=True, slots=True)
+class ReasoningPace:
+    """When the newest reasoning was published and how long the cycle that made it took.
+
+    `cycle_ns` runs from its frame's stamp to the publish (the reasoner takes the newest
+    frame when a cycle starts). The reasoning watchdog tells a stalled reasoner (nothing
+    published for a while) from a slow one (publishing, but too seldom) with it.
+    """
+
+    published_ns: int
+    cycle_ns: int
+
+
 class ReasoningCache:
     """The newest ReasoningState, shared by the reasoner (writer) and the actor (reader).
 
@@ -59,6 +72,7 @@ class ReasoningCache:
         self._cond = threading.Condition(threading.Lock())
         self._state: ReasoningState | None = None
         self._published_ns = 0
+        self._pace: ReasoningPace | None = None
         self._next_version = 1
 
     def next_version(self) -> int:
@@ -68,7 +82,9 @@ class ReasoningCache:
             self._next_version += 1
             return version
 
-    def publish(self, state: ReasoningState) -> None:
+    def publish(self, state: ReasoningState, *, now_ns: int | None = None) -> None:
+        """Cache `state`; `now_ns` (default: wall time) is its publish stamp."""
+        now_ns = wall_ns() if now_ns is None else now_ns
         with self._cond:
             current = self._state
             if current is not None and state.version <= current.version:
@@ -76,12 +92,17 @@ class ReasoningCache:
                     f"reasoning version {state.version} is not newer than the cached version {current.version}"
                 )
             self._state = state
-            self._published_ns = wall_ns()
+            self._pace = ReasoningPace(now_ns, now_ns - state.source_stamp_ns)
+            self._published_ns = now_ns
             self._next_version = max(self._next_version, state.version + 1)
             self._cond.notify_all()
 
     def latest(self) -> ReasoningState | None:
         return self._state
+
+    def pace(self) -> ReasoningPace | None:
+        """The newest publish and its cycle time; None before the first."""
+        return self._pace
 
     @property
     def published_ns(self) -> int:
