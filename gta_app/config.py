@@ -127,6 +127,10 @@ class PolicyConfig(Section):
     flow_steps: Annotated[int, Field(ge=1, le=100)] = 10
     seed: int = 0
     speculative: bool = True
+    # On a CUDA device each worker captures its steps as CUDA graphs while warming up (static KV
+    # cache, compiled decode and verification passes, one graph for the denoising loop); a failed
+    # capture falls back to eager with an event. Unused on a CPU.
+    cuda_graphs: bool = True
     # Per worker. On a CPU the two workers share the cores with the control, CAN and camera
     # threads: more torch threads than cores starve those and trip the watchdogs.
     torch_threads: Annotated[int, Field(ge=1)] | None = 1

@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer, timestep_embedding
-from gta_app.policy.flow import denoise_loop, sample_actions
+from gta_app.policy.flow import denoise_loop, max_context_length, pad_context, sample_actions
 
 torch.set_num_threads(1)
 
@@ -254,6 +254,23 @@ def test_sampler_with_soft_prompts_and_zeroed_channels_equals_the_plain_referenc
     torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-9)
     with pytest.raises(ValueError, match="domain_id"):
         sample_actions(head, vlm, wrist, proprio)
+
+
+@pytest.mark.parametrize("vlm_tokens", [1, 20, 60])
+def test_a_context_padded_to_the_full_length_with_its_key_mask_gives_the_same_chunk(vlm_tokens):
+    """What lets one captured loop serve a thought of any length, soft prompts included."""
+    config = dataclasses.replace(TINY, use_soft_prompt=True, len_soft_prompts=3, num_domains=4,
+                                 dim_action=20, dim_proprio=20)
+    head = randomised(config, seed=2)
+    vlm, wrist, _ = inputs(vlm_tokens=vlm_tokens, seed=8)
+    proprio = torch.randn(2, 20, dtype=torch.float64)
+    domain = torch.tensor([1, 3])
+    runs = [sample_actions(head, vlm, wrist, proprio, generator=torch.Generator().manual_seed(9), domain_id=domain,
+                           zeroed_channels=(9, 19), pad=pad) for pad in (False, True)]
+    torch.testing.assert_close(runs[1], runs[0], rtol=1e-9, atol=1e-9)
+    padded, mask = pad_context(torch.ones(2, 7, 3), max_context_length(head))
+    assert padded.shape == (2, config.max_len_seq - config.num_actions + 3, 3) and mask.sum().item() == 14
+    assert not padded[:, 7:].any()
 
 
 def test_sampler_is_deterministic_per_seed_and_float32_matches_float64():

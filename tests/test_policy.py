@@ -2,16 +2,20 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
+from torch._dynamo.testing import CompileCounter
 
 from gta_app.messages import ArmState, Box, Frame, Guidance, Point, ReasoningState
+from gta_app.policy.checkpoint import load_checkpoint
 from gta_app.policy.cot import CoT
-from gta_app.policy.policy import Policy
+from gta_app.policy.policy import Capture, Policy
 from gta_app.policy.tiny import TINY_NORM_STATS, write_tiny_checkpoint
+from gta_app.policy.vision import Patches, VisionEncoder
 
 torch.set_num_threads(1)
 
@@ -125,3 +129,70 @@ def test_checkpoint_with_more_views_than_the_app_feeds_is_refused(tmp_path):
     (checkpoint_dir / "config.json").write_text(json.dumps(config | {"num_views": 3}))
     with pytest.raises(ValueError, match="trained with num_views 3"):
         Policy.load(checkpoint_dir, base_dir)
+
+
+@pytest.mark.compiled
+def test_captured_steps_give_the_eager_tokens_features_and_actions(tiny_checkpoint):
+    """The capture path on the CPU (dynamo's eager backend standing in for CUDA graphs): the
+    reasoner's padded passes over a static cache and the actor's loop over a padded, masked
+    context compile once, whatever the CoT's length, and give what the eager path gives."""
+    eager = Policy(load_checkpoint(*tiny_checkpoint), seed=0)
+    counter = CompileCounter()
+    captured = Policy(load_checkpoint(*tiny_checkpoint), seed=0,
+                      reasoner_capture=Capture(backend=counter, mode=None),
+                      actor_capture=Capture(backend=counter, mode=None))
+    assert captured.execution == {"reasoner": "cuda_graphs", "actor": "cuda_graphs"}
+    assert captured.prepare_reasoner((640, 480), "pick up the red cube").startswith(
+        "reasoner: captured its cached passes of 1, 5, 9 tokens over a static KV cache in ")
+    assert captured.prepare_actor((640, 480), steps=10).startswith(
+        "actor: captured the 10-step denoising loop over a 176-token context in ")
+    compiled = counter.frame_count
+    captured.generator.manual_seed(7)
+    task, guidance = "pick up the red cube", Guidance(point=Point(100, 100))
+    for version, seed in ((1, 0), (2, 0), (3, 1)):  # the second decodes against the first's CoT
+        expected = eager.reason(frame("primary", version, seed), task, guidance, version=version, epoch=0)
+        got = captured.reason(frame("primary", version, seed), task, guidance, version=version, epoch=0)
+        assert got.cot_text == expected.cot_text
+        torch.testing.assert_close(got.features, expected.features, rtol=1e-5, atol=1e-4)
+        for features in (got.features, got.features[:40]):  # the full budget, and a short thought
+            reasoning = dataclasses.replace(got, features=features)
+            eager.generator.manual_seed(version)
+            captured.generator.manual_seed(version)
+            want = eager.act(frame("wrist", 5, seed), arm_state(), reasoning).actions
+            have = captured.act(frame("wrist", 5, seed), arm_state(), reasoning).actions
+            np.testing.assert_allclose(have, want, rtol=1e-5, atol=1e-5)
+    assert got.timings["draft_tokens"] >= 0 and counter.frame_count == compiled  # nothing compiled again
+
+
+def test_a_failed_capture_falls_back_to_eager_and_says_so(tiny_checkpoint, reasoning):
+    def broken(graph, example_inputs):
+        raise RuntimeError("CUDA error: operation not permitted when stream is capturing")
+
+    policy = Policy(load_checkpoint(*tiny_checkpoint), seed=0, reasoner_capture=Capture(backend=broken, mode=None),
+                    actor_capture=Capture(backend=broken, mode=None))
+    note = policy.prepare_reasoner((640, 480), "pick")
+    assert note.startswith("reasoner: CUDA graph capture failed (") and note.endswith("); running eager")
+    assert "operation not permitted when stream is capturing" in note
+    assert policy.prepare_actor((640, 480)).startswith("actor: CUDA graph capture failed (")
+    assert policy.execution == {"reasoner": "eager", "actor": "eager"}
+    state = policy.reason(frame("primary", 9), "pick", Guidance(), version=1, epoch=0)
+    assert policy.act(frame("wrist", 9), arm_state(), state).actions.shape == (32, 7)
+
+
+def test_nothing_is_captured_on_a_cpu(policy):
+    assert policy.execution == {"reasoner": "eager", "actor": "eager"}
+    assert policy.prepare_reasoner((640, 480), "pick") is None and policy.prepare_actor((640, 480)) is None
+
+
+def test_the_vision_towers_grid_inputs_are_computed_once_per_grid_and_change_nothing(tiny_checkpoint):
+    loaded = load_checkpoint(*tiny_checkpoint)
+    encoder = VisionEncoder(loaded.wrist_visual)
+    rng = np.random.default_rng(3)
+    for width, height in ((256, 256), (320, 192), (256, 256)):  # any grid the setup gives
+        rgb = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+        out = loaded.image_preprocessor.processor(images=[rgb], return_tensors="pt")
+        patches = Patches(out["pixel_values"], out["image_grid_thw"].to(torch.long))
+        with torch.inference_mode():
+            expected = loaded.wrist_visual(patches.pixel_values, grid_thw=patches.grid_thw).pooler_output
+        torch.testing.assert_close(encoder(patches), expected, rtol=0, atol=0)
+    assert len(encoder.grid_inputs._entries) == 2

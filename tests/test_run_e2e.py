@@ -8,6 +8,7 @@ finalized recording.
 
 from __future__ import annotations
 
+import json
 import os
 import pty
 import select
@@ -77,6 +78,7 @@ def test_sim_episode_records_every_topic_at_its_rate(sim_episode):
     assert len(by_topic["/policy/reasoning/annotations"]) == len(by_topic["/policy/reasoning"])
     kinds = [e["kind"] for e in events(by_topic)]
     assert kinds.count("episode_start") == 1 and kinds[-2:].count("episode_end") >= 1
+    assert json.loads(open_recording(path).metadata["execution"]) == {"reasoner": "eager", "actor": "eager"}
 
 
 def test_sim_episode_sends_the_flag_guidance_to_the_model(sim_episode):

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from torch._dynamo.testing import CompileCounter
 
 from gta_app.config import SIM_SETUP, load_config
 from gta_app.messages import Box, Frame, Guidance, Point
@@ -261,6 +262,31 @@ def test_static_cache_rollback_is_exact(tiny_checkpoint, compiled):
     plain = plain_reasoner.think(rgb, prompt)
     for draft in (plain.token_ids, edited(plain.token_ids, 1, 200), plain_reasoner.think(image(11), prompt).token_ids):
         assert_same(static.think(rgb, prompt, draft=draft), plain)
+
+
+@pytest.mark.compiled
+def test_captured_passes_are_compiled_once_and_padded_spans_decode_the_greedy_cot(tiny_checkpoint):
+    """Compiled path (dynamo's eager backend, the CPU stand-in for CUDA graphs): after `capture`
+    no draft, span or CoT length compiles again, and the padded passes change no token."""
+    loaded = load_checkpoint(*tiny_checkpoint)
+    plain_reasoner = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor, cot_max_length=COT_MAX,
+                              layers=LAYERS)
+    static = with_span(plain_reasoner, max_span=8)
+    counter = CompileCounter()
+    static.compile_decode(mode=None, backend=counter)
+    assert static.pass_lengths == (1, 5, 9)
+    prompt, rgb = build_prompt(INSTRUCTIONS[1], 64), image(10)
+    static.capture(rgb, prompt)
+    compiled = counter.frame_count
+    assert compiled == 3  # one graph per pass length
+    plain = plain_reasoner.think(rgb, prompt)
+    drafts = (plain.token_ids, edited(plain.token_ids, 1, 200), plain.token_ids[:7],
+              plain_reasoner.think(image(11), prompt).token_ids)
+    for draft in drafts:
+        assert_same(static.think(rgb, prompt, draft=draft), plain)
+    shorter = plain_reasoner.think(rgb, prompt, decode_tokens=5)
+    assert_same(static.think(rgb, prompt, decode_tokens=5, draft=plain.token_ids), shorter)
+    assert counter.frame_count == compiled
 
 
 # ---------------------------------------------------------------- the policy facade

@@ -1,5 +1,8 @@
+import gc
+import io
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -8,10 +11,12 @@ from runtime_fakes import FakeArm, FakeCamera
 
 from drivers.piper.kinematics import flange_pose, inverse_kinematics
 from gta_app.clock import wall_ns
+from gta_app.config import load_config
 from gta_app.messages import ActionChunk, Guidance, Point, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
+from gta_app.runtime.session import RunOptions, Session
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker, ee6d_chunk_to_joints
 
@@ -38,6 +43,7 @@ class FakePolicy:
         self.act_calls.append((wrist_frame.seq, reasoning.version, reasoning.epoch, steps))
         if self.fail_act_at is not None and len(self.act_calls) >= self.fail_act_at:
             raise ValueError("head produced 6 actions, expected 100")
+        time.sleep(0.002)
         start = np.append(arm_state.q, arm_state.gripper_m)
         actions = start + np.arange(30)[:, None] * 0.001
         return ActionChunk(wrist_frame.stamp_ns, reasoning.version, reasoning.epoch, 1 / 30, frozen_array(actions))
@@ -115,7 +121,23 @@ def test_actor_only_acts_on_reasoning_of_the_current_epoch():
     assert {(c.reasoning_version, c.epoch) for c in loop.chunks} == {(2, 1)}
     assert all(call[3] == 7 for call in policy.act_calls)
     seqs = [call[0] for call in policy.act_calls]
-    assert seqs == sorted(set(seqs))  # never twice on the same wrist frame
+    assert seqs == sorted(seqs)  # always the newest wrist frame
+
+
+def test_actor_runs_at_its_own_rate_on_the_newest_wrist_frame():
+    wrist, cache, arm = FakeCamera("wrist"), ReasoningCache(), FakeArm()
+    cache.publish(ReasoningState(1, 0, wall_ns(), "", "", None, None))
+    policy, loop = FakePolicy(), Submissions()
+    worker = ActorWorker(policy, wrist, arm, cache, loop)
+    worker.start()
+    time.sleep(0.05)
+    assert loop.chunks == []  # no wrist frame yet
+    wrist.push()  # one frame and no more: a camera far slower than the actor
+    assert wait_until(lambda: len(loop.chunks) >= 5)
+    wrist.push()
+    assert wait_until(lambda: policy.act_calls[-1][0] == 2)
+    worker.stop()
+    assert {call[0] for call in policy.act_calls} == {1, 2}
 
 
 @pytest.mark.parametrize("which", ["reasoner", "actor"])
@@ -254,3 +276,93 @@ def test_a_worker_that_cannot_set_up_its_device_reports_a_fault():
     worker.start()
     assert wait_until(lambda: not worker.alive)
     assert len(events) == 1 and events[0].kind == "fault" and events[0].message.startswith("reasoner stopped: ")
+
+
+class FakeCuda:
+    """Records the streams made and set, per thread, in place of torch.cuda's."""
+
+    def __init__(self, monkeypatch):
+        self.made, self.current = [], {}
+        fake = self
+
+        class Stream:
+            def __init__(self, device):
+                self.device = device
+                fake.made.append((threading.current_thread().name, device))
+
+            def synchronize(self):
+                pass
+
+        monkeypatch.setattr(torch.cuda, "Stream", Stream)
+        monkeypatch.setattr(torch.cuda, "set_stream", lambda s: self.current.__setitem__(
+            threading.current_thread().name, s))
+
+
+def test_each_worker_warms_up_on_its_own_thread_and_stream_before_its_first_cycle(monkeypatch):
+    cuda = FakeCuda(monkeypatch)
+    camera, cache, events = FakeCamera("primary"), ReasoningCache(), []
+    policy = FakePolicy()
+    warmed = []
+
+    def warm_up():
+        warmed.append((threading.current_thread().name, cuda.current.get("reasoner"), len(policy.reason_calls)))
+        return "reasoner: captured"
+
+    worker = ReasonerWorker(policy, camera, DirectiveHolder("pick"), cache, on_event=events.append,
+                            device="cuda:1", warm_up=warm_up)
+    worker.start()
+    assert worker.ready.wait(2.0)
+    camera.push()
+    assert wait_until(lambda: cache.latest() is not None)
+    worker.stop()
+    assert cuda.made == [("reasoner", "cuda:1")]
+    stream = cuda.current["reasoner"]
+    assert warmed == [("reasoner", stream, 0)]  # on the worker's thread and stream, before any cycle
+    assert [(e.kind, e.message) for e in events] == [("policy", "reasoner: captured")]
+
+
+def test_a_failing_warm_up_ends_the_worker_with_a_fault_and_still_sets_ready():
+    events = []
+
+    def warm_up():
+        raise RuntimeError("out of memory")
+
+    worker = ActorWorker(FakePolicy(), FakeCamera("wrist"), FakeArm(), ReasoningCache(), Submissions(),
+                         on_event=events.append, warm_up=warm_up)
+    worker.start()
+    assert worker.ready.wait(2.0) and wait_until(lambda: not worker.alive)
+    assert [(e.kind, e.message) for e in events] == [("fault", "actor stopped: RuntimeError: out of memory")]
+
+
+class PreparedPolicy(FakePolicy):
+    action_mode = "joint"
+
+    def __init__(self):
+        super().__init__()
+        self.prepared = []
+
+    def prepare_reasoner(self, image_size, task):
+        self.prepared.append(("reasoner", threading.current_thread().name, image_size, task))
+
+    def prepare_actor(self, image_size, *, steps):
+        self.prepared.append(("actor", threading.current_thread().name, image_size, steps))
+
+
+def test_the_session_gives_each_worker_its_device_and_warms_it_up_on_its_thread(monkeypatch):
+    cuda = FakeCuda(monkeypatch)
+    config = load_config(None, {"policy.reasoner_device": "cuda:0", "policy.actor_device": "cuda:1",
+                                "policy.flow_steps": 6})
+    session = Session(config, RunOptions(task="pick"), stdout=io.StringIO())
+    session.policy = PreparedPolicy()
+    session.cell = SimpleNamespace(cameras={"primary": FakeCamera("primary"), "wrist": FakeCamera("wrist")},
+                                   arm=FakeArm())
+    session.directives, session.cache, session.control = DirectiveHolder("pick"), ReasoningCache(), Submissions()
+    try:
+        session._start_workers()  # returns once both have warmed up
+        assert sorted(session.policy.prepared) == [("actor", "actor", (640, 480), 6),
+                                                   ("reasoner", "reasoner", (640, 480), "pick")]
+    finally:
+        session.reasoner.stop()
+        session.actor.stop()
+        gc.unfreeze()
+    assert sorted(cuda.made) == [("actor", "cuda:1"), ("reasoner", "cuda:0")]

@@ -218,11 +218,12 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, dim * 3, bias=True)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`key_mask` [B, 1, 1, L] bool: the keys to attend to (padding is False)."""
         batch, length, dim = x.shape
         qkv = self.qkv(x).view(batch, length, 3, self.num_heads, dim // self.num_heads)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)
-        out = F.scaled_dot_product_attention(q, k, v)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
         return self.proj(out.transpose(1, 2).reshape(batch, length, dim))
 
 
@@ -246,8 +247,8 @@ class TransformerBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x))
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), key_mask)
         return x + self.mlp(self.norm2(x))
 
 
@@ -351,8 +352,13 @@ class SoftPromptedTransformer(nn.Module):
         t: torch.Tensor,
         context: torch.Tensor,
         domain_id: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """One step: noisy action [B, N, A], proprio [B, P], t [B] -> clean estimate [B, N, A]."""
+        """One step: noisy action [B, N, A], proprio [B, P], t [B] -> clean estimate [B, N, A].
+
+        `context_mask` [B, T_ctx] bool marks the real context tokens of a padded context
+        (`flow.pad_context`): padding is never attended to, so the result is the unpadded one.
+        """
         batch, num_actions = action_with_noise.shape[:2]
         time = timestep_embedding(t, self.config.dim_time).unsqueeze(1).expand(batch, num_actions, -1)
         state = proprio.unsqueeze(1).expand(batch, num_actions, proprio.shape[-1])
@@ -363,8 +369,11 @@ class SoftPromptedTransformer(nn.Module):
             x = self.action_encoder(tokens)
         x = x + self.pos_emb[:, :num_actions].to(x.dtype)
         x = torch.cat([x, context], dim=1)
+        key_mask = None
+        if context_mask is not None:
+            key_mask = torch.cat([context_mask.new_ones(batch, num_actions), context_mask], dim=1)[:, None, None]
         for block in self.blocks:
-            x = block(x)
+            x = block(x, key_mask)
         x = self.norm(x[:, :num_actions])
         if self.config.use_soft_prompt:
             return self.action_decoder(x, domain_id)

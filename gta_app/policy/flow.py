@@ -6,17 +6,22 @@ start from a zero estimate, and for i = steps .. 1 with t = i / steps feed
 x_t = t * noise + (1 - t) * estimate to the head; the last estimate is the chunk.
 
 The context (projected VLM and wrist tokens) is computed once per call; `denoise_loop`
-then runs only the transformer, on tensors whose shapes depend on nothing but the
-batch, so it can be captured in a CUDA graph or compiled.
+then runs only the transformer. The context's length follows the thought's (a CoT shorter
+than the head's VLM budget gives fewer tokens), so `pad_context` pads it to one fixed
+length with a key mask: the head never attends to padding, and the loop's shapes depend on
+nothing but the batch, so `denoise_loop` is captured once (a CUDA graph, `policy.py`) and
+replayed for a thought of any length.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
 import torch
 
 from gta_app.policy.action_head import SoftPromptedTransformer
+from gta_app.policy.staging import PinnedStaging
 
 DEFAULT_STEPS = 10
 
@@ -28,25 +33,52 @@ def draw_noise(
     generator: torch.Generator | None,
     device: torch.device,
     dtype: torch.dtype,
+    staging: PinnedStaging | None = None,
 ) -> torch.Tensor:
     """The one noise draw of a call, [B, num_actions, dim_action].
 
-    Drawn in float32 on the generator's device and then moved, so a seed gives the
-    same chunk whether the head runs on the CPU or a GPU.
+    Drawn in float32 on the generator's device and then moved (through `staging` when
+    given), so a seed gives the same chunk whether the head runs on the CPU or a GPU.
     """
     shape = (batch, head.config.num_actions, head.config.dim_action)
     source = generator.device if generator is not None else torch.device("cpu")
     noise = torch.randn(shape, generator=generator, device=source, dtype=torch.float32)
+    if staging is not None and source.type == "cpu":
+        return staging.to_device("noise", noise, dtype)
     return noise.to(device=device, dtype=dtype)
 
 
-def zero_mask(zeroed_channels: Sequence[int], dim_action: int, device: torch.device) -> torch.Tensor | None:
-    """A [dim_action] bool mask of the channels to zero, built before any graph capture."""
-    if not zeroed_channels:
-        return None
+@functools.cache
+def _zero_mask(zeroed_channels: tuple[int, ...], dim_action: int, device: torch.device) -> torch.Tensor:
     mask = torch.zeros(dim_action, dtype=torch.bool)
     mask[list(zeroed_channels)] = True
     return mask.to(device)
+
+
+def zero_mask(zeroed_channels: Sequence[int], dim_action: int, device: torch.device) -> torch.Tensor | None:
+    """A [dim_action] bool mask of the channels to zero: made once per layout and device, not per call."""
+    if not zeroed_channels:
+        return None
+    return _zero_mask(tuple(zeroed_channels), dim_action, device)
+
+
+def pad_context(context: torch.Tensor, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """`context` [B, T, H] zero-padded to [B, length, H], and the [B, length] mask of its real tokens.
+
+    The padding goes last: positions are already in the context (`encode_context`) and
+    attention without a causal mask does not depend on the order of its keys.
+    """
+    batch, tokens, hidden = context.shape
+    if tokens > length:
+        raise ValueError(f"a context of {tokens} tokens does not fit the padded length {length}")
+    padded = torch.cat([context, context.new_zeros(batch, length - tokens, hidden)], dim=1)
+    mask = torch.arange(length, device=context.device).expand(batch, length) < tokens
+    return padded, mask
+
+
+def max_context_length(head: SoftPromptedTransformer) -> int:
+    """The longest context `encode_context` makes: the sequence after the actions, and the soft prompts."""
+    return head.config.max_len_seq - head.config.num_actions + head.config.num_soft_prompts
 
 
 def denoise_loop(
@@ -58,12 +90,14 @@ def denoise_loop(
     steps: int = DEFAULT_STEPS,
     mask: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
+    context_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The `steps` head calls of one sample; returns the last clean estimate.
 
     t is built in the head's dtype as the reference does. Channels set in `mask`
-    (from `zero_mask`) are zero in every x_t (the ee6d space's `preprocess`). Nothing
-    here copies between host and device, so the loop can be captured as a CUDA graph.
+    (from `zero_mask`) are zero in every x_t (the ee6d space's `preprocess`);
+    `context_mask` comes with a padded context (`pad_context`). Nothing here copies
+    between host and device, so the loop can be captured as a CUDA graph.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -74,7 +108,7 @@ def denoise_loop(
         x_t = noise * t.view(-1, 1, 1) + estimate * (1 - t).view(-1, 1, 1)
         if mask is not None:
             x_t = x_t.masked_fill(mask, 0.0)
-        estimate = head.denoise(x_t, proprio, t, context, domain_id)
+        estimate = head.denoise(x_t, proprio, t, context, domain_id, context_mask)
     return estimate
 
 
@@ -90,13 +124,18 @@ def sample_actions(
     zeroed_channels: Sequence[int] = (),
     main_features: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
+    pad: bool = False,
+    loop: Callable[..., torch.Tensor] = denoise_loop,
+    staging: PinnedStaging | None = None,
 ) -> torch.Tensor:
     """One chunk of raw actions [B, num_actions, dim_action] in the head's dtype.
 
     vlm_features [B, T_vlm, D] (cached reasoning features; truncated to the budget),
     wrist_features [B, T_wrist, D] (merged vision-tower tokens), proprio [B, dim_proprio]
     (the action space's `normalize_proprio`). Pass the action space's
-    `zeroed_channels`, then its `postprocess` on the result.
+    `zeroed_channels`, then its `postprocess` on the result. With `pad` the context is
+    padded to `max_context_length` (the same actions), so `loop`, a compiled
+    `denoise_loop`, always sees one shape; `staging` carries the noise to the device.
     """
     parameter = next(head.parameters())
     device, dtype = parameter.device, parameter.dtype
@@ -109,6 +148,10 @@ def sample_actions(
         return None if x is None else x.to(device=device, dtype=dtype)
 
     context = head.encode_context(cast(vlm_features), cast(wrist_features), cast(main_features), domain_id)
-    noise = draw_noise(head, proprio.shape[0], generator=generator, device=device, dtype=dtype)
+    context_mask = None
+    if pad:
+        context, context_mask = pad_context(context, max_context_length(head))
+    noise = draw_noise(head, proprio.shape[0], generator=generator, device=device, dtype=dtype, staging=staging)
     mask = zero_mask(zeroed_channels, head.config.dim_action, device)
-    return denoise_loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id)
+    return loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id,
+                context_mask=context_mask)

@@ -7,6 +7,11 @@ absolute targets. Model output never raises: a malformed CoT is parsed as far as
 and its problems are listed in `ReasoningState.cot.problems`. With `speculative` on,
 `reason` decodes against the previous CoT of the same prompt and epoch (`speculative.py`):
 the same tokens, in far fewer passes when the scene has not changed much.
+
+On CUDA (`policy.cuda_graphs`, on by default) each worker captures its steps as CUDA
+graphs during its warm-up, on its own thread (`prepare_reasoner`, `prepare_actor`): the
+reasoner's cached passes over a static KV cache, the actor's whole denoising loop over a
+context padded to one length. A capture that fails leaves that worker eager and says so.
 """
 
 from __future__ import annotations
@@ -14,30 +19,61 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from drivers.piper.kinematics import flange_pose
+from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, flange_pose
+from gta_app.clock import wall_ns
 from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint
 from gta_app.policy.cot import CoT, parse_cot
-from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
+from gta_app.policy.flow import DEFAULT_STEPS, denoise_loop, max_context_length, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.speculative import DraftStore
+from gta_app.policy.staging import PinnedStaging
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
 
 VIEWS = 2  # the primary view (into the VLM) and one wrist view (into the head)
 
 
+@dataclass(frozen=True)
+class Capture:
+    """How a worker's steps are compiled and captured; on CUDA, inductor with CUDA graphs.
+
+    `calls` per shape during the warm-up: CUDA-graph trees record on the third call.
+    """
+
+    backend: str | Callable = "inductor"
+    mode: str | None = "reduce-overhead"
+    calls: int = 3
+
+
+def cuda_capture(enabled: bool, device: str | torch.device) -> Capture | None:
+    """The capture a worker on `device` gets: CUDA graphs on a GPU when enabled, else none."""
+    return Capture() if enabled and torch.device(device).type == "cuda" else None
+
+
+def warm_up_inputs(image_size: tuple[int, int]) -> tuple[Frame, Frame, ArmState]:
+    """Blank primary and wrist frames of the cameras' size and an arm state mid-range."""
+    width, height = image_size
+    blank = frozen_array(np.zeros((height, width, 3)), np.uint8)
+    now = wall_ns()
+    mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
+    return Frame("primary", now, 0, blank), Frame("wrist", now, 0, blank), ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
+
+
 class Policy:
     """A loaded GTA-VLA checkpoint with its reasoner and actor."""
 
-    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True) -> None:
+    def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True,
+                 reasoner_capture: Capture | None = None, actor_capture: Capture | None = None) -> None:
         if loaded.head.config.num_views != VIEWS:
             raise ValueError(
                 f"the checkpoint was trained with num_views {loaded.head.config.num_views}; this app feeds "
@@ -50,8 +86,9 @@ class Policy:
             loaded.vlm, loaded.tokenizer, loaded.image_preprocessor,
             use_cot=loaded.use_cot, cot_max_length=loaded.cot_max_length, layers=loaded.feature_layers,
         )
-        self.wrist_encoder = VisionEncoder(loaded.wrist_visual)
         self.actor_device = next(self.head.parameters()).device
+        self.staging = PinnedStaging(self.actor_device)
+        self.wrist_encoder = VisionEncoder(loaded.wrist_visual, self.staging)
         blank = np.zeros((MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0], 3), np.uint8)
         self.image_tokens = loaded.image_preprocessor.num_tokens(loaded.image_preprocessor(blank))
         self.feature_budget = self.head.vlm_token_budget(aux_tokens=self.image_tokens)
@@ -62,6 +99,9 @@ class Policy:
         self._features: tuple[int, int, torch.Tensor] | None = None  # (version, epoch, on actor device)
         self.speculative = speculative
         self._drafts = DraftStore()
+        self._reasoner_capture = reasoner_capture
+        self._actor_capture = actor_capture
+        self._loop: Callable[..., torch.Tensor] = denoise_loop  # compiled by `prepare_actor`
 
     @classmethod
     def load(
@@ -74,19 +114,25 @@ class Policy:
         dtype: torch.dtype | None = None,
         seed: int = 0,
         speculative: bool = True,
+        cuda_graphs: bool = True,
     ) -> Policy:
-        """Load strictly from local files; raises `CheckpointError` saying what is wrong."""
+        """Load strictly from local files; raises `CheckpointError` saying what is wrong.
+
+        `cuda_graphs`: capture each worker's steps when its device is a GPU (unused on a CPU).
+        """
         loaded = load_checkpoint(checkpoint_dir, base_model_dir, reasoner_device=reasoner_device,
                                  actor_device=actor_device, dtype=dtype)
-        return cls(loaded, seed=seed, speculative=speculative)
+        return cls(loaded, seed=seed, speculative=speculative,
+                   reasoner_capture=cuda_capture(cuda_graphs, reasoner_device),
+                   actor_capture=cuda_capture(cuda_graphs, actor_device))
 
     @classmethod
     def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
-             cache_root: str | Path | None = None, speculative: bool = True) -> Policy:
+             cache_root: str | Path | None = None, speculative: bool = True, cuda_graphs: bool = True) -> Policy:
         """The tiny random checkpoint (written once to the user cache), for sims and tests."""
         checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
-        return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device,
-                        actor_device=actor_device, seed=seed, speculative=speculative)
+        return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device, actor_device=actor_device,
+                        seed=seed, speculative=speculative, cuda_graphs=cuda_graphs)
 
     @property
     def action_mode(self) -> str:
@@ -105,6 +151,55 @@ class Policy:
     def dt(self) -> float:
         """Seconds between consecutive actions of a chunk."""
         return self._dt
+
+    @property
+    def execution(self) -> dict[str, str]:
+        """How each worker runs its steps: `cuda_graphs` (captured at its warm-up) or `eager`."""
+        return {name: "eager" if capture is None else "cuda_graphs"
+                for name, capture in (("reasoner", self._reasoner_capture), ("actor", self._actor_capture))}
+
+    def prepare_reasoner(self, image_size: tuple[int, int], task: str) -> str | None:
+        """Compile and capture the reasoner's passes, on the thread that will run `reason`.
+
+        Returns what happened, for an event (None when nothing is captured); a failed
+        capture leaves the reasoner eager.
+        """
+        capture = self._reasoner_capture
+        if capture is None:
+            return None
+        primary, _, _ = warm_up_inputs(image_size)
+        prompt = build_prompt(build_instruction(task, Guidance(), image_size), self.image_tokens)
+        start = time.perf_counter()
+        try:
+            self.reasoner.compile_decode(mode=capture.mode, backend=capture.backend)
+            self.reasoner.capture(primary.rgb, prompt, calls=capture.calls)
+        except Exception as error:
+            self.reasoner.eager()
+            self._reasoner_capture = None
+            return f"reasoner: CUDA graph capture failed ({type(error).__name__}: {error}); running eager"
+        lengths = ", ".join(str(n) for n in self.reasoner.pass_lengths)
+        return (f"reasoner: captured its cached passes of {lengths} tokens over a static KV cache "
+                f"in {time.perf_counter() - start:.1f} s")
+
+    def prepare_actor(self, image_size: tuple[int, int], *, steps: int = DEFAULT_STEPS) -> str | None:
+        """Compile and capture the denoising loop, on the thread that will run `act`; as `prepare_reasoner`."""
+        capture = self._actor_capture
+        if capture is None:
+            return None
+        _, wrist, state = warm_up_inputs(image_size)
+        features = torch.zeros(self.feature_budget, self.head.config.feature_dim, device=self.actor_device)
+        reasoning = ReasoningState(-1, -1, wrist.stamp_ns, "", "", CoT(), features)
+        start = time.perf_counter()
+        try:
+            self._loop = torch.compile(denoise_loop, mode=capture.mode, backend=capture.backend, dynamic=False)
+            for _ in range(capture.calls):
+                self.act(wrist, state, reasoning, steps=steps)
+        except Exception as error:
+            self._loop = denoise_loop
+            self._actor_capture = None
+            return f"actor: CUDA graph capture failed ({type(error).__name__}: {error}); running eager"
+        return (f"actor: captured the {steps}-step denoising loop over a {max_context_length(self.head)}-token "
+                f"context in {time.perf_counter() - start:.1f} s")
 
     def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
         """Think about one primary frame. Bad task or guidance input raises ValueError.
@@ -137,7 +232,7 @@ class Policy:
             steps: int = DEFAULT_STEPS) -> ActionChunk:
         """One chunk from the wrist view, the arm state and the latest reasoning."""
         start = time.perf_counter()
-        proprio = torch.from_numpy(self.action_space.normalize_proprio(self._state(arm_state)))
+        proprio = torch.from_numpy(self.action_space.normalize_proprio(self._state(arm_state)))[None]
         with self._actor_lock:
             patches = self.loaded.image_preprocessor(wrist_frame.rgb)
             preprocessed = time.perf_counter()
@@ -146,8 +241,9 @@ class Policy:
             self._sync()
             encoded = time.perf_counter()
             raw = sample_actions(
-                self.head, features[None], wrist[None], proprio[None].to(self.actor_device),
+                self.head, features[None], wrist[None], self.staging.to_device("proprio", proprio),
                 steps=steps, generator=self.generator, zeroed_channels=self.action_space.zeroed_channels,
+                pad=self._loop is not denoise_loop, loop=self._loop, staging=self.staging,
             )
             actions = self.action_space.postprocess(raw[0])
         done = time.perf_counter()

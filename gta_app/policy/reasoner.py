@@ -17,7 +17,10 @@ features for each of them, so a verification pass over several draft tokens foll
 `rollback` (a cache crop) fits the same loop: given the previous cycle's CoT as `draft`,
 `think` decodes speculatively (`speculative.py`) to exactly the same tokens. On a GPU,
 `static_cache` preallocates the KV cache for the whole thought and `compile_decode`
-captures the single-token step (torch.compile, CUDA graphs), which only static shapes allow.
+captures the cached pass (torch.compile, CUDA graphs) for a few fixed lengths only: the
+single-token step and `VERIFY_SPANS` draft tokens. A shorter verification pass is padded
+to the next length and the padding is cropped from the cache at once, so its logits are
+never read and the tokens stay those of plain greedy decoding.
 """
 
 from __future__ import annotations
@@ -31,9 +34,11 @@ import torch
 from transformers import Cache, DynamicCache, PreTrainedTokenizerBase, Qwen3VLForConditionalGeneration, StaticCache
 
 from gta_app.policy.speculative import check_draft, decode_with_draft, default_max_span
-from gta_app.policy.vision import ImagePreprocessor, Patches
+from gta_app.policy.staging import PinnedStaging
+from gta_app.policy.vision import GridInputs, ImagePreprocessor, Patches
 
 STATIC_CACHE_TOKENS = 1536  # one preallocated cache covers a long prompt plus a 768-token CoT
+VERIFY_SPANS = (4, 8, 16, 32)  # draft tokens per captured verification pass (up to `max_span`)
 COT_START = "<|cot_start|>"
 COT_END = "<|cot_end|>"
 DEFAULT_LAYERS = (-4, -3, -2, -1)
@@ -107,8 +112,11 @@ class Reasoner:
         self.layers = list(layers)
         self.static_cache = static_cache
         self._compiled_step: Callable[..., Step] | None = None
+        self.pass_lengths: tuple[int, ...] = ()  # the fed lengths the compiled pass takes, ascending
         self._static: StaticCache | None = None
         self.device = vlm.device
+        self.grid_inputs = GridInputs(vlm.model.visual)
+        self.staging = PinnedStaging(self.device)
         self.max_span = default_max_span(self.device) if max_span is None else max_span
         self.image_token_id = vlm.config.image_token_id
         if use_cot:
@@ -128,10 +136,31 @@ class Reasoner:
             ids.append(self.cot_start_id)
         return Prompt(torch.tensor([ids], device=self.device), patches)
 
-    def compile_decode(self, mode: str = "reduce-overhead", backend: str = "inductor") -> None:
-        """Compile the single-token step; switches to a static cache, whose shapes never change."""
+    def compile_decode(self, mode: str | None = "reduce-overhead", backend: str | Callable = "inductor") -> None:
+        """Compile the cached pass for one token and for `VERIFY_SPANS` drafts (up to `max_span`).
+
+        Switches to a static cache, whose shapes never change. The graphs are made by the
+        first calls (`capture`), on the thread that calls.
+        """
         self.static_cache = True
+        self.pass_lengths = (1, *sorted({1 + min(span, self.max_span) for span in VERIFY_SPANS}))
         self._compiled_step = torch.compile(self._forward, mode=mode, backend=backend, dynamic=False)
+
+    def eager(self) -> None:
+        """Back to the uncompiled pass (after a failed capture); the static cache stays."""
+        self._compiled_step = None
+        self.pass_lengths = ()
+
+    @torch.inference_mode()
+    def capture(self, rgb: np.ndarray, prompt_text: str, *, calls: int = 3) -> None:
+        """Run every compiled pass length `calls` times on one prefilled prompt, so each is
+        compiled and recorded now (CUDA-graph trees record on the third call of a shape)."""
+        decoding, step = self.prefill(self.encode(rgb, prompt_text))
+        token = step.logits[-1].argmax().view(1, 1)
+        for length in self.pass_lengths:
+            for _ in range(calls):
+                self.forward_tokens(token.repeat(1, length), decoding)
+                self.rollback(decoding, length)
 
     def _forward(self, input_ids: torch.Tensor, position_ids: torch.Tensor, cache: Cache,
                  **extra: object) -> Step:
@@ -154,12 +183,14 @@ class Reasoner:
 
         `max_new_tokens` sizes a static cache (default: `cot_max_length`).
         """
-        pixel_values = prompt.patches.pixel_values.to(self.device, self.vlm.dtype)
-        grid = prompt.patches.grid_thw.to(self.device)
-        image = self.vlm.model.get_image_features(pixel_values, grid, return_dict=True)
+        pixel_values = self.staging.to_device("pixel_values", prompt.patches.pixel_values, self.vlm.dtype)
+        grid = prompt.patches.grid_thw  # on the host: the tower's inputs for it are precomputed
+        image = self.vlm.model.get_image_features(pixel_values, grid, return_dict=True, **self.grid_inputs(grid))
         token_types = (prompt.input_ids == self.image_token_id).to(torch.int32)
-        positions, delta = self.vlm.model.get_rope_index(prompt.input_ids, token_types, image_grid_thw=grid)
-        cache = self._new_cache(prompt.input_ids.shape[1] + (max_new_tokens or self.cot_max_length))
+        positions, delta = self.vlm.model.get_rope_index(prompt.input_ids, token_types,
+                                                         image_grid_thw=grid.to(self.device))
+        padding = self.pass_lengths[-1] if self.pass_lengths else 0  # a padded pass writes past the thought
+        cache = self._new_cache(prompt.input_ids.shape[1] + (max_new_tokens or self.cot_max_length) + padding)
         step = self._forward(prompt.input_ids, positions, cache, mm_encoder_outputs={"image": image})
         start = [self.cot_start_id] if self.use_cot else []
         decoding = Decoding(cache=cache, rope_delta=int(delta[0, 0]), token_ids=start, features=[step.features])
@@ -186,13 +217,18 @@ class Reasoner:
         past = decoding.cache.get_seq_length()  # an int, or a 0-d tensor for a static cache
         n = token_ids.shape[1]
         decoding.passes += 1
-        text_positions = torch.arange(n, device=self.device) + (past + decoding.rope_delta)
-        positions = text_positions.view(1, 1, n).expand(3, 1, n)
-        if n == 1 and self._compiled_step is not None:
-            step = self._compiled_step(token_ids, positions, decoding.cache)
-            # CUDA-graph outputs are overwritten by the next replay: keep copies.
-            return Step(logits=step.logits.clone(), features=step.features.clone())
-        return self._forward(token_ids, positions, decoding.cache)
+        compiled = self._compiled_step is not None and n <= self.pass_lengths[-1]
+        length = next(k for k in self.pass_lengths if k >= n) if compiled else n
+        if length > n:  # padding: the last token again, at the next positions; cropped below
+            token_ids = torch.cat([token_ids, token_ids[:, -1:].expand(1, length - n)], dim=1)
+        text_positions = torch.arange(length, device=self.device) + (past + decoding.rope_delta)
+        positions = text_positions.view(1, 1, length).expand(3, 1, length)
+        if not compiled:
+            return self._forward(token_ids, positions, decoding.cache)
+        step = self._compiled_step(token_ids, positions, decoding.cache)
+        self.rollback(decoding, length - n)
+        # CUDA-graph outputs are overwritten by the next replay: keep copies.
+        return Step(logits=step.logits[:n].clone(), features=step.features[:n].clone())
 
     @staticmethod
     def rollback(decoding: Decoding, tokens: int) -> None:

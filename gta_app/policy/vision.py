@@ -15,6 +15,13 @@ import numpy as np
 import torch
 from PIL import Image
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+from transformers.vision_utils import (
+    get_vision_cu_seqlens,
+    get_vision_interpolation_indices_and_weights,
+    get_vision_position_ids,
+)
+
+from gta_app.policy.staging import PinnedStaging
 
 MODEL_IMAGE_SIZE = (256, 256)  # (width, height) every view is resized to, as in training
 
@@ -51,6 +58,48 @@ class ImagePreprocessor:
         return int(patches.grid_thw.prod()) // self.merge_length
 
 
+class GridInputs:
+    """What the vision tower derives from an image grid alone, computed once per grid.
+
+    Left to itself the tower rebuilds its position-embedding taps, rotary position ids and
+    sequence bounds on every call, and its attention reads the bounds back to the host in
+    every block (`.tolist()`: a device sync each on a GPU). Precomputed here, with the bounds
+    kept on the host unless flash attention reads them on the device, a call of a grid seen
+    before only launches kernels. Any grid works: the first call with it computes its entry.
+    """
+
+    def __init__(self, visual: torch.nn.Module) -> None:
+        self.visual = visual
+        self.device = next(visual.parameters()).device
+        self._flash = "flash" in str(visual.config._attn_implementation)
+        self._entries: dict[tuple[int, ...], dict[str, torch.Tensor | int]] = {}
+
+    def __call__(self, grid_thw: torch.Tensor) -> dict[str, torch.Tensor | int]:
+        """The tower's keyword inputs for `grid_thw` [n, 3] (a host tensor)."""
+        key = tuple(int(v) for v in grid_thw.flatten())
+        entry = self._entries.get(key)
+        if entry is None:
+            entry = self._entries[key] = self._compute(grid_thw.to(torch.long))
+        return dict(entry)  # the tower pops what it uses
+
+    def _compute(self, grid_thw: torch.Tensor) -> dict[str, torch.Tensor | int]:
+        v = self.visual
+        grid = grid_thw.to(self.device)
+        indices, weights = get_vision_interpolation_indices_and_weights(
+            grid, num_grid_per_side=v.num_grid_per_side, mode=v.interpolation_mode,
+            align_corners=v.interpolation_align_corners, spatial_merge_size=v.config.spatial_merge_size,
+        )
+        cu_seqlens = get_vision_cu_seqlens(grid_thw)
+        entry: dict[str, torch.Tensor | int] = {
+            "interp_indices": indices, "interp_weights": weights,
+            "position_ids": get_vision_position_ids(grid, v.spatial_merge_size),
+            "cu_seqlens": cu_seqlens.to(self.device) if self._flash else cu_seqlens,
+        }
+        if self._flash:
+            entry["max_seqlen"] = int((cu_seqlens[1:] - cu_seqlens[:-1]).max())
+        return entry
+
+
 class VisionEncoder:
     """Merged patch embeddings of one view (the tower's `pooler_output`, not DeepStack).
 
@@ -58,13 +107,15 @@ class VisionEncoder:
     the actor's device, so the wrist path never waits on the language model.
     """
 
-    def __init__(self, visual: torch.nn.Module) -> None:
+    def __init__(self, visual: torch.nn.Module, staging: PinnedStaging | None = None) -> None:
         self.visual = visual
         self.device = next(visual.parameters()).device
         self.dtype = next(visual.parameters()).dtype
+        self.grid_inputs = GridInputs(visual)
+        self.staging = staging or PinnedStaging(self.device)
 
     @torch.inference_mode()
     def __call__(self, patches: Patches) -> torch.Tensor:
-        pixel_values = patches.pixel_values.to(self.device, self.dtype, non_blocking=True)
-        grid = patches.grid_thw.to(self.device)
-        return self.visual(pixel_values, grid_thw=grid).pooler_output  # [tokens, out_hidden]
+        pixel_values = self.staging.to_device("pixel_values", patches.pixel_values, self.dtype)
+        inputs = self.grid_inputs(patches.grid_thw)
+        return self.visual(pixel_values, grid_thw=patches.grid_thw, **inputs).pooler_output  # [tokens, out_hidden]

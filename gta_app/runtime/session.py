@@ -17,11 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
-
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
+from gta_app.messages import ArmState, Event, Guidance, GuidanceEvent, ReasoningState
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
 from gta_app.runtime.cell import WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
 from gta_app.runtime.console import Console, collect_status
@@ -77,24 +75,20 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     if p.checkpoint is None:
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
         return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device,
-                           speculative=p.speculative)
+                           speculative=p.speculative, cuda_graphs=p.cuda_graphs)
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
     return Policy.load(p.checkpoint, p.base_model, reasoner_device=p.reasoner_device,
-                       actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative)
+                       actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative,
+                       cuda_graphs=p.cuda_graphs)
 
 
 def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
     """One reason + act on a blank view, so first-call costs (lazy imports, allocator growth,
     kernel selection) are paid before the arm and cameras are live."""
-    from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
+    from gta_app.policy.policy import warm_up_inputs
 
-    width, height = image_size
-    blank = frozen_array(np.zeros((height, width, 3)), np.uint8)
-    now = wall_ns()
-    primary, wrist = Frame("primary", now, 0, blank), Frame("wrist", now, 0, blank)
-    mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
-    state = ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
+    primary, wrist, state = warm_up_inputs(image_size)
     reasoning = policy.reason(primary, task, Guidance(), version=0, epoch=0)
     policy.act(wrist, state, reasoning)
 
@@ -219,10 +213,12 @@ class Session:
             cameras=list(self.cell.cameras.values()), reasoning=self.cache,
             epoch=lambda: self.directives.epoch, on_command=self.on_command, on_event=self.on_event,
         )
+        # The workers warm up (on CUDA: capture their graphs) on their own threads before the
+        # control loop starts, so nothing is commanded or watched while the GIL is busy.
+        self._start_workers()
         self.control.start()
         self._teardown.append(self.control.stop)
 
-        self._start_workers()
         self._start_console()
         self._record_flags()
         self.event("episode_start", f"task {opts.task!r} on the {self.cell.kind} cell")
@@ -269,6 +265,7 @@ class Session:
             "checkpoint": str(config.policy.checkpoint or "built-in tiny model"),
             "checkpoint_id": self.policy.checkpoint_id,
             "action_mode": self.policy.action_mode,
+            "execution": self.policy.execution,
             "seed": opts.seed,
             "serials": {name: cam.serial for name, cam in config.cameras.items()},
         }
@@ -340,22 +337,28 @@ class Session:
 
         assert self.cell is not None
         crash = {f.kind: f.at_s for f in self.options.faults if f.kind in WORKER_FAULTS}
-        threads = self.config.policy.torch_threads
+        p = self.config.policy
         self.reasoner = ReasonerWorker(
             self.policy, self.cell.cameras["primary"], self.directives, self.cache,
-            on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=threads,
-            crash_at_s=crash.get("reasoner-crash"),
+            on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=p.torch_threads,
+            device=p.reasoner_device, crash_at_s=crash.get("reasoner-crash"),
+            warm_up=lambda: self.policy.prepare_reasoner(self._image_size(), self.options.task),
         )
         ik = inverse_kinematics if self.policy.action_mode == "ee6d" else None
         self.actor = ActorWorker(
             self.policy, self.cell.cameras["wrist"], self.cell.arm, self.cache, self.control,
-            epoch=lambda: self.directives.epoch, steps=self.config.policy.flow_steps, ik=ik,
+            epoch=lambda: self.directives.epoch, steps=p.flow_steps, ik=ik,
             gripper_open_m=self.config.limits.gripper_max_m, on_chunk=self.on_chunk, on_event=self.on_event,
-            num_threads=threads, crash_at_s=crash.get("actor-crash"),
+            num_threads=p.torch_threads, device=p.actor_device, crash_at_s=crash.get("actor-crash"),
+            warm_up=lambda: self.policy.prepare_actor(self._image_size(), steps=p.flow_steps),
         )
         for worker in (self.reasoner, self.actor):
             worker.start()
             self._teardown.append(worker.stop)
+        for worker in (self.reasoner, self.actor):
+            worker.ready.wait()
+        gc.collect()  # what the captures left behind, out of the collector too
+        gc.freeze()
 
     def _start_console(self) -> None:
         self.console = Console(

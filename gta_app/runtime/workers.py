@@ -102,7 +102,13 @@ class WorkerStats:
 
 
 class Worker:
-    """A stoppable thread that repeats `_cycle`, timing it, and turns a crash into an event."""
+    """A stoppable thread that repeats `_cycle`, timing it, and turns a crash into an event.
+
+    `warm_up` runs on the worker's own thread, on its own stream, before the first cycle:
+    CUDA graphs are captured there, by the thread that replays them; what it returns (what
+    was captured, or why not) becomes a `policy` event. `ready` is set once it has returned
+    (or raised, which ends the worker with a fault event).
+    """
 
     name = "worker"
 
@@ -114,11 +120,14 @@ class Worker:
         device: str | None,
         crash_at_s: float | None,
         stop_event: threading.Event | None,
+        warm_up: Callable[[], str | None] | None = None,
     ) -> None:
         self._on_event = on_event
         self._num_threads = num_threads
         self._device = device
         self._stream: Any = None  # this thread's CUDA stream when `device` is a GPU
+        self._warm_up = warm_up
+        self.ready = threading.Event()
         self._crash_at_s = crash_at_s
         self._stop = stop_event or threading.Event()
         self._thread: threading.Thread | None = None
@@ -151,9 +160,13 @@ class Worker:
         )
 
     def _run(self) -> None:
-        started = time.monotonic()
         try:
             self._set_up_thread()
+            note = self._warm_up() if self._warm_up is not None else None
+            if note is not None:
+                self._emit("policy", note)
+            self.ready.set()
+            started = time.monotonic()
             while not self._stop.is_set():
                 if self._crash_at_s is not None and time.monotonic() - started >= self._crash_at_s:
                     raise InjectedFault(f"injected {self.name} crash at {self._crash_at_s:g} s")
@@ -161,6 +174,8 @@ class Worker:
         except Exception as error:
             self.error = f"{type(error).__name__}: {error}"
             self._emit("fault", f"{self.name} stopped: {self.error}")
+        finally:
+            self.ready.set()
 
     def _set_up_thread(self) -> None:
         """Thread-local torch settings: the intra-op thread budget and this worker's CUDA stream."""
@@ -215,9 +230,11 @@ class ReasonerWorker(Worker):
         device: str | None = None,
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
+        warm_up: Callable[[], str | None] | None = None,
     ) -> None:
         super().__init__(
-            on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event
+            on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event,
+            warm_up=warm_up,
         )
         self._policy = policy
         self._camera = camera
@@ -248,6 +265,10 @@ class ReasonerWorker(Worker):
 class ActorWorker(Worker):
     """Newest wrist frame + arm state + reasoning of the current epoch -> policy.act -> control loop.
 
+    It runs at its own rate on the newest wrist frame there is, never waiting for a newer
+    one: a chunk made from a fresh arm state and a frame a few ms old beats one that waited
+    for the camera.
+
     With `ik` set the policy emits ee6d chunks (N x 10), converted here to joint targets
     seeded from the measured joints (IK is too slow for the control tick); the control
     loop's safety filter then treats them like any joint chunk.
@@ -273,9 +294,11 @@ class ActorWorker(Worker):
         device: str | None = None,
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
+        warm_up: Callable[[], str | None] | None = None,
     ) -> None:
         super().__init__(
-            on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event
+            on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event,
+            warm_up=warm_up,
         )
         self._policy = policy
         self._camera = wrist_camera
@@ -287,7 +310,6 @@ class ActorWorker(Worker):
         self._ik = ik
         self._gripper_open_m = gripper_open_m
         self._on_chunk = on_chunk
-        self._seq = 0
         self._unreachable: str | None = None
 
     def _cycle(self) -> None:
@@ -295,11 +317,10 @@ class ActorWorker(Worker):
         reasoning = self._cache.wait_epoch(epoch, WAIT_S)
         if reasoning is None:
             return
-        frame = self._camera.wait_newer(self._seq, WAIT_S)
+        frame = self._camera.latest() or self._camera.wait_newer(0, WAIT_S)
         arm_state = self._arm.state()
         if frame is None or arm_state is None:
             return
-        self._seq = frame.seq
         chunk = self._timed(lambda: self._policy.act(frame, arm_state, reasoning, steps=self._steps))
         if self._ik is not None:
             chunk = self._to_joints(chunk, arm_state)
