@@ -196,3 +196,14 @@ def test_the_vision_towers_grid_inputs_are_computed_once_per_grid_and_change_not
             expected = loaded.wrist_visual(patches.pixel_values, grid_thw=patches.grid_thw).pooler_output
         torch.testing.assert_close(encoder(patches), expected, rtol=0, atol=0)
     assert len(encoder.grid_inputs._entries) == 2
+
+
+def test_image_patches_by_table_are_the_processors_exactly(tiny_checkpoint):
+    preprocessor = load_checkpoint(*tiny_checkpoint).image_preprocessor
+    rng = np.random.default_rng(5)
+    for height, width in ((256, 256), (192, 320), (250, 250)):  # the last the processor resizes: its own path
+        rgb = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+        expected = preprocessor.processor(images=[rgb], return_tensors="pt")
+        got = preprocessor.patches(rgb)
+        assert torch.equal(got.pixel_values, expected["pixel_values"])
+        assert torch.equal(got.grid_thw, expected["image_grid_thw"])

@@ -3,7 +3,9 @@
 The reference resizes every view to 256x256 with LANCZOS before the Qwen2-VL image
 processor (patch 16, temporal patch 2, merge 2, mean/std 0.5), so a view is a 16x16
 patch grid and 64 tokens after the 2x2 merge. The PIL image processor is used because
-the torchvision-backed one (what `AutoProcessor` builds) is not a dependency.
+the torchvision-backed one (what `AutoProcessor` builds) is not a dependency; where it
+would not resize the image again (a size it accepts as it is), its rescale and normalise
+are one table lookup per pixel instead, then its own `patchify`: the same values.
 """
 
 from __future__ import annotations
@@ -14,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from PIL import Image
-from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil
+from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil, smart_resize
 from transformers.vision_utils import (
     get_vision_cu_seqlens,
     get_vision_interpolation_indices_and_weights,
@@ -40,6 +42,7 @@ class ImagePreprocessor:
     def __init__(self, processor: Qwen2VLImageProcessorPil) -> None:
         self.processor = processor
         self.merge_length = int(processor.merge_size) ** 2
+        self._table = _normalisation_table(processor)
 
     @classmethod
     def from_base_model(cls, base_model_dir: str | Path) -> ImagePreprocessor:
@@ -49,9 +52,22 @@ class ImagePreprocessor:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an HxWx3 uint8 image, got shape {rgb.shape} dtype {rgb.dtype}")
         image = Image.fromarray(rgb).resize(MODEL_IMAGE_SIZE, Image.LANCZOS)
-        out = self.processor(images=[image], return_tensors="pt")
-        grid = out["image_grid_thw"].to(torch.long)
-        return Patches(pixel_values=out["pixel_values"], grid_thw=grid)
+        return self.patches(np.asarray(image))
+
+    def patches(self, rgb: np.ndarray) -> Patches:
+        """The processor's patches of an HxWx3 uint8 image, by table where it would not resize."""
+        p = self.processor
+        height, width = rgb.shape[:2]
+        factor = p.patch_size * p.merge_size
+        if self._table is None or smart_resize(height, width, factor, min_pixels=p.size.shortest_edge,
+                                               max_pixels=p.size.longest_edge) != (height, width):
+            out = p(images=[rgb], return_tensors="pt")
+            return Patches(pixel_values=out["pixel_values"], grid_thw=out["image_grid_thw"].to(torch.long))
+        normalised = self._table[np.arange(3), rgb].transpose(2, 0, 1)  # [3, H, W] float32
+        flat, grid_h, grid_w = p.patchify(normalised, patch_size=p.patch_size, merge_size=p.merge_size,
+                                          temporal_patch_size=p.temporal_patch_size)
+        return Patches(pixel_values=torch.from_numpy(np.ascontiguousarray(flat)),
+                       grid_thw=torch.tensor([[1, grid_h, grid_w]], dtype=torch.long))
 
     def num_tokens(self, patches: Patches) -> int:
         """Language-model tokens a view becomes after the spatial merge."""
@@ -98,6 +114,17 @@ class GridInputs:
         if self._flash:
             entry["max_seqlen"] = int((cu_seqlens[1:] - cu_seqlens[:-1]).max())
         return entry
+
+
+def _normalisation_table(processor: Qwen2VLImageProcessorPil) -> np.ndarray | None:
+    """[3, 256] float32: each channel's rescaled, normalised value of every uint8 level, computed
+    the processor's way; None where it would not rescale and normalise (the table would differ)."""
+    if not (processor.do_rescale and processor.do_normalize and processor.do_resize):
+        return None
+    levels = np.ascontiguousarray(np.broadcast_to(np.arange(256, dtype=np.uint8), (3, 1, 256)))  # channels first
+    rescaled = processor.rescale(levels, processor.rescale_factor)
+    normalised = processor.normalize(rescaled, processor.image_mean, processor.image_std)
+    return np.ascontiguousarray(normalised[:, 0], dtype=np.float32)
 
 
 class VisionEncoder:
