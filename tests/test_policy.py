@@ -143,10 +143,13 @@ def test_captured_steps_give_the_eager_tokens_features_and_actions(tiny_checkpoi
                       actor_capture=Capture(backend=counter, mode=None))
     assert captured.execution == {"reasoner": "cuda_graphs", "actor": "cuda_graphs"}
     assert captured.prepare_reasoner((640, 480), "pick up the red cube").startswith(
-        "reasoner: captured its cached passes of 1, 5, 9 tokens over a static KV cache in ")
+        "reasoner: captured its cached passes of 1, 9 tokens over a static KV cache in ")
     assert captured.prepare_actor((640, 480), steps=10).startswith(
         "actor: captured the 10-step denoising loop over a 176-token context in ")
     compiled = counter.frame_count
+    captured.prepare_reasoner((640, 480), "open the drawer")  # as on another thread: records, compiles nothing
+    captured.prepare_actor((640, 480), steps=10)
+    assert counter.frame_count == compiled
     captured.generator.manual_seed(7)
     task, guidance = "pick up the red cube", Guidance(point=Point(100, 100))
     for version, seed in ((1, 0), (2, 0), (3, 1)):  # the second decodes against the first's CoT

@@ -274,11 +274,11 @@ def test_captured_passes_are_compiled_once_and_padded_spans_decode_the_greedy_co
     static = with_span(plain_reasoner, max_span=8)
     counter = CompileCounter()
     static.compile_decode(mode=None, backend=counter)
-    assert static.pass_lengths == (1, 5, 9)
+    assert static.pass_lengths == (1, 9)
     prompt, rgb = build_prompt(INSTRUCTIONS[1], 64), image(10)
     static.capture(rgb, prompt)
     compiled = counter.frame_count
-    assert compiled == 3  # one graph per pass length
+    assert compiled == 2  # one graph per pass length
     plain = plain_reasoner.think(rgb, prompt)
     drafts = (plain.token_ids, edited(plain.token_ids, 1, 200), plain.token_ids[:7],
               plain_reasoner.think(image(11), prompt).token_ids)

@@ -162,7 +162,8 @@ class Policy:
         """Compile and capture the reasoner's passes, on the thread that will run `reason`.
 
         Returns what happened, for an event (None when nothing is captured); a failed
-        capture leaves the reasoner eager.
+        capture leaves the reasoner eager. Called again on another thread, it records that
+        thread's graphs without compiling again.
         """
         capture = self._reasoner_capture
         if capture is None:
@@ -171,7 +172,8 @@ class Policy:
         prompt = build_prompt(build_instruction(task, Guidance(), image_size), self.image_tokens)
         start = time.perf_counter()
         try:
-            self.reasoner.compile_decode(mode=capture.mode, backend=capture.backend)
+            if not self.reasoner.pass_lengths:  # compiled once; each thread records its own graphs
+                self.reasoner.compile_decode(mode=capture.mode, backend=capture.backend)
             self.reasoner.capture(primary.rgb, prompt, calls=capture.calls)
         except Exception as error:
             self.reasoner.eager()
@@ -191,7 +193,8 @@ class Policy:
         reasoning = ReasoningState(-1, -1, wrist.stamp_ns, "", "", CoT(), features)
         start = time.perf_counter()
         try:
-            self._loop = torch.compile(denoise_loop, mode=capture.mode, backend=capture.backend, dynamic=False)
+            if self._loop is denoise_loop:
+                self._loop = torch.compile(denoise_loop, mode=capture.mode, backend=capture.backend, dynamic=False)
             for _ in range(capture.calls):
                 self.act(wrist, state, reasoning, steps=steps)
         except Exception as error:

@@ -38,7 +38,9 @@ from gta_app.policy.staging import PinnedStaging
 from gta_app.policy.vision import GridInputs, ImagePreprocessor, Patches
 
 STATIC_CACHE_TOKENS = 1536  # one preallocated cache covers a long prompt plus a 768-token CoT
-VERIFY_SPANS = (4, 8, 16, 32)  # draft tokens per captured verification pass (up to `max_span`)
+# Draft tokens per captured verification pass (up to `max_span`). Few, because each is one
+# more compile at start-up; padding a short pass costs little where a pass is memory-bound.
+VERIFY_SPANS = (8, 32)
 COT_START = "<|cot_start|>"
 COT_END = "<|cot_end|>"
 DEFAULT_LAYERS = (-4, -3, -2, -1)
