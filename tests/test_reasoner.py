@@ -163,6 +163,15 @@ def test_multi_token_verification_pass_and_rollback(reasoner, frame, prompt_text
     assert verify.logits[:-1].argmax(-1).tolist() == drafts[1:]
 
 
+def test_a_static_cache_rolls_back_outside_inference_mode(loaded, frame, prompt_text):
+    static = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor, layers=LAYERS, static_cache=True)
+    prompt = static.encode(frame, prompt_text)
+    decoding, _ = static.prefill(prompt)
+    static.forward_tokens(torch.tensor([[5, 6, 7]]), decoding)
+    static.rollback(decoding, 3)  # its length is an inference tensor, updated in place
+    assert int(decoding.cache.get_seq_length()) == prompt.input_ids.shape[1]
+
+
 def test_without_cot_only_the_prompt_is_encoded(loaded, frame, prompt_text):
     plain = Reasoner(loaded.vlm, loaded.tokenizer, loaded.image_preprocessor, use_cot=False, layers=LAYERS)
     thought = plain.think(frame, prompt_text)

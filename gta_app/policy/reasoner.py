@@ -233,6 +233,7 @@ class Reasoner:
         return Step(logits=step.logits[:n].clone(), features=step.features[:n].clone())
 
     @staticmethod
+    @torch.inference_mode()
     def rollback(decoding: Decoding, tokens: int) -> None:
         """Forget the last `tokens` fed tokens (rejected drafts) from the cache."""
         if tokens:
