@@ -6,9 +6,10 @@ on the CPU: what is left of a call is what the host spends launching it, the cos
 cannot hide when the work per kernel is small. Per decoded token, per verification pass
 (1 + 8 draft tokens), per prefill, per vision-tower call, per head chunk (10 steps) and per
 image preprocessing, each eager as the app ran before and as it runs now: the vision
-tower with its grid inputs computed once, the table preprocessing, and the compiled passes
+tower with its grid inputs computed once, the table preprocessing, the compiled passes
 (dynamo's eager backend: the CPU's stand-in for the CUDA graphs, which replay a whole
-captured call as one launch). Ops are counted at the dispatcher, one call each.
+captured call as one launch) and the head's loop on its graph's buffers (a CPU has no
+graph to replay). Ops are counted at the dispatcher, one call each.
 
     .venv/bin/python bench/bench_host.py [--repeats 20]
 """
@@ -27,7 +28,7 @@ from PIL import Image
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from gta_app.messages import Guidance
-from gta_app.policy.flow import denoise_loop, sample_actions
+from gta_app.policy.flow import GraphedLoop, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
@@ -122,10 +123,10 @@ def main() -> None:
     features = torch.zeros(1, budget, head.config.feature_dim)
     wrist = torch.zeros(1, 64, head.config.feature_dim)
     proprio = torch.zeros(1, head.config.dim_proprio)
-    loop = torch.compile(denoise_loop, backend="eager", dynamic=False)
+    loop = GraphedLoop()
     base = measure(lambda: sample_actions(head, features, wrist, proprio), args.repeats)
     row("head chunk (10 steps)", "eager (before)", base, None)
-    row("head chunk (10 steps)", "padded context, compiled loop (dynamo eager)",
+    row("head chunk (10 steps)", "padded context, the graph's buffers (no graph)",
         measure(lambda: sample_actions(head, features, wrist, proprio, pad=True, loop=loop), args.repeats), base)
 
 

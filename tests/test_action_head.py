@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
 
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer, timestep_embedding
-from gta_app.policy.flow import denoise_loop, max_context_length, pad_context, sample_actions
+from gta_app.policy.flow import GraphedLoop, denoise_loop, max_context_length, pad_context, sample_actions
 
 torch.set_num_threads(1)
 
@@ -271,6 +271,22 @@ def test_a_context_padded_to_the_full_length_with_its_key_mask_gives_the_same_ch
     padded, mask = pad_context(torch.ones(2, 7, 3), max_context_length(head))
     assert padded.shape == (2, config.max_len_seq - config.num_actions + 3, 3) and mask.sum().item() == 14
     assert not padded[:, 7:].any()
+
+
+def test_a_graphed_loop_keeps_its_buffers_and_computes_what_the_loop_does():
+    head = randomised(TINY, seed=3)
+    loop = GraphedLoop()
+    outputs = []
+    for vlm_tokens in (20, 7):  # thoughts of two lengths, one padded shape
+        vlm, wrist, proprio = inputs(vlm_tokens=vlm_tokens, seed=vlm_tokens)
+        runs = [sample_actions(head, vlm, wrist, proprio, generator=torch.Generator().manual_seed(4), pad=True,
+                               loop=each) for each in (denoise_loop, loop)]
+        torch.testing.assert_close(runs[1], runs[0], rtol=0, atol=0)
+        outputs.append(runs[1])
+    assert not torch.equal(outputs[0], outputs[1]) and not loop.captured  # the CPU has nothing to capture
+    vlm, wrist, proprio = inputs(batch=1)
+    with pytest.raises(ValueError, match="shapes and settings of its capture"):
+        sample_actions(head, vlm, wrist, proprio, pad=True, loop=loop)
 
 
 def test_sampler_is_deterministic_per_seed_and_float32_matches_float64():

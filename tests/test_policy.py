@@ -13,6 +13,7 @@ from torch._dynamo.testing import CompileCounter
 from gta_app.messages import ArmState, Box, Frame, Guidance, Point, ReasoningState
 from gta_app.policy.checkpoint import load_checkpoint
 from gta_app.policy.cot import CoT
+from gta_app.policy.flow import GraphedLoop
 from gta_app.policy.policy import Capture, Policy
 from gta_app.policy.tiny import TINY_NORM_STATS, write_tiny_checkpoint
 from gta_app.policy.vision import Patches, VisionEncoder
@@ -134,8 +135,9 @@ def test_checkpoint_with_more_views_than_the_app_feeds_is_refused(tmp_path):
 @pytest.mark.compiled
 def test_captured_steps_give_the_eager_tokens_features_and_actions(tiny_checkpoint):
     """The capture path on the CPU (dynamo's eager backend standing in for CUDA graphs): the
-    reasoner's padded passes over a static cache and the actor's loop over a padded, masked
-    context compile once, whatever the CoT's length, and give what the eager path gives."""
+    reasoner's padded passes over a static cache compile once, the actor's loop runs on the
+    static buffers of its graph over a padded, masked context, whatever the CoT's length, and
+    both give what the eager path gives."""
     eager = Policy(load_checkpoint(*tiny_checkpoint), seed=0)
     counter = CompileCounter()
     captured = Policy(load_checkpoint(*tiny_checkpoint), seed=0,
@@ -145,7 +147,8 @@ def test_captured_steps_give_the_eager_tokens_features_and_actions(tiny_checkpoi
     assert captured.prepare_reasoner((640, 480), "pick up the red cube").startswith(
         "reasoner: captured its cached passes of 1, 9 tokens over a static KV cache in ")
     assert captured.prepare_actor((640, 480), steps=10).startswith(
-        "actor: captured the 10-step denoising loop over a 176-token context in ")
+        "actor: captured the 10-step denoising loop on static buffers (not a CUDA device: no graph) over a "
+        "176-token context in ")
     compiled = counter.frame_count
     captured.prepare_reasoner((640, 480), "open the drawer")  # as on another thread: records, compiles nothing
     captured.prepare_actor((640, 480), steps=10)
@@ -167,9 +170,11 @@ def test_captured_steps_give_the_eager_tokens_features_and_actions(tiny_checkpoi
     assert got.timings["draft_tokens"] >= 0 and counter.frame_count == compiled  # nothing compiled again
 
 
-def test_a_failed_capture_falls_back_to_eager_and_says_so(tiny_checkpoint, reasoning):
-    def broken(graph, example_inputs):
+def test_a_failed_capture_falls_back_to_eager_and_says_so(tiny_checkpoint, reasoning, monkeypatch):
+    def broken(*args, **kwargs):
         raise RuntimeError("CUDA error: operation not permitted when stream is capturing")
+
+    monkeypatch.setattr(GraphedLoop, "__call__", broken)
 
     policy = Policy(load_checkpoint(*tiny_checkpoint), seed=0, reasoner_capture=Capture(backend=broken, mode=None),
                     actor_capture=Capture(backend=broken, mode=None))

@@ -9,8 +9,8 @@ The context (projected VLM and wrist tokens) is computed once per call; `denoise
 then runs only the transformer. The context's length follows the thought's (a CoT shorter
 than the head's VLM budget gives fewer tokens), so `pad_context` pads it to one fixed
 length with a key mask: the head never attends to padding, and the loop's shapes depend on
-nothing but the batch, so `denoise_loop` is captured once (a CUDA graph, `policy.py`) and
-replayed for a thought of any length.
+nothing but the batch, so `GraphedLoop` captures it once as one CUDA graph and replays it
+for a thought of any length.
 """
 
 from __future__ import annotations
@@ -110,6 +110,80 @@ def denoise_loop(
             x_t = x_t.masked_fill(mask, 0.0)
         estimate = head.denoise(x_t, proprio, t, context, domain_id, context_mask)
     return estimate
+
+
+class GraphedLoop:
+    """`denoise_loop` replayed from one CUDA graph over buffers it keeps; a drop-in `loop` for `sample_actions`.
+
+    The first call copies its inputs into buffers of its own, runs the loop twice on a side
+    stream (library and allocator warm-up, as capture requires) and captures it; each later
+    call copies its inputs into the same buffers, replays, and returns a copy of the output.
+    No compilation: the graph holds the eager kernels, so it computes what eager does. The
+    shapes and constant arguments must stay those of the capture, which a padded context
+    (`pad_context`) guarantees. On a CPU there is nothing to capture: the loop runs on the
+    same buffers.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: tuple[torch.Tensor, ...] | None = None
+        self._fixed: tuple[object, ...] = ()
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._output: torch.Tensor | None = None
+
+    @property
+    def captured(self) -> bool:
+        return self._graph is not None
+
+    def __call__(
+        self,
+        head: SoftPromptedTransformer,
+        context: torch.Tensor,
+        proprio: torch.Tensor,
+        noise: torch.Tensor,
+        *,
+        steps: int = DEFAULT_STEPS,
+        mask: torch.Tensor | None = None,
+        domain_id: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        inputs = tuple(t for t in (context, proprio, noise, context_mask, domain_id) if t is not None)
+        fixed = (id(head), steps, id(mask), context_mask is None, domain_id is None, *(t.shape for t in inputs))
+        if self._buffers is None:
+            self._buffers, self._fixed = tuple(t.clone() for t in inputs), fixed
+        elif fixed != self._fixed:
+            raise ValueError("a captured denoising loop takes the shapes and settings of its capture only")
+        else:
+            for buffer, value in zip(self._buffers, inputs):
+                buffer.copy_(value)
+        buffers = iter(self._buffers)
+        context, proprio, noise = next(buffers), next(buffers), next(buffers)
+        context_mask = None if context_mask is None else next(buffers)
+        domain_id = None if domain_id is None else next(buffers)
+
+        def run() -> torch.Tensor:
+            return denoise_loop(head, context, proprio, noise, steps=steps, mask=mask, domain_id=domain_id,
+                                context_mask=context_mask)
+
+        if not noise.is_cuda:
+            return run()
+        if self._graph is None:
+            self._graph, self._output = self._capture(run, noise.device)
+        self._graph.replay()
+        return self._output.clone()  # the next replay overwrites it
+
+    @staticmethod
+    def _capture(run, device: torch.device) -> tuple[torch.cuda.CUDAGraph, torch.Tensor]:
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            for _ in range(2):
+                run()
+        torch.cuda.current_stream(device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        # Thread-local: the other worker may be busy on the same GPU while this one captures.
+        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+            output = run()
+        return graph, output
 
 
 @torch.inference_mode()

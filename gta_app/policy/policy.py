@@ -10,8 +10,10 @@ the same tokens, in far fewer passes when the scene has not changed much.
 
 On CUDA (`policy.cuda_graphs`, on by default) each worker captures its steps as CUDA
 graphs during its warm-up, on its own thread (`prepare_reasoner`, `prepare_actor`): the
-reasoner's cached passes over a static KV cache, the actor's whole denoising loop over a
-context padded to one length. A capture that fails leaves that worker eager and says so.
+reasoner's cached passes over a static KV cache, compiled (`torch.compile`, CUDA-graph
+trees), and the actor's whole denoising loop over a context padded to one length, captured
+as it runs eagerly (`GraphedLoop`: no compilation, the same kernels). A capture that fails
+leaves that worker eager and says so.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningSt
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint
 from gta_app.policy.cot import CoT, parse_cot
-from gta_app.policy.flow import DEFAULT_STEPS, denoise_loop, max_context_length, sample_actions
+from gta_app.policy.flow import DEFAULT_STEPS, GraphedLoop, denoise_loop, max_context_length, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.speculative import DraftStore
@@ -45,9 +47,10 @@ VIEWS = 2  # the primary view (into the VLM) and one wrist view (into the head)
 
 @dataclass(frozen=True)
 class Capture:
-    """How a worker's steps are compiled and captured; on CUDA, inductor with CUDA graphs.
+    """How the reasoner's passes are compiled and captured; on CUDA, inductor with CUDA graphs.
 
-    `calls` per shape during the warm-up: CUDA-graph trees record on the third call.
+    `calls` per shape during the warm-up: CUDA-graph trees record on the third call. The
+    actor's loop is captured as it is (`GraphedLoop`) whatever the backend.
     """
 
     backend: str | Callable = "inductor"
@@ -101,7 +104,7 @@ class Policy:
         self._drafts = DraftStore()
         self._reasoner_capture = reasoner_capture
         self._actor_capture = actor_capture
-        self._loop: Callable[..., torch.Tensor] = denoise_loop  # compiled by `prepare_actor`
+        self._loop: Callable[..., torch.Tensor] = denoise_loop  # a GraphedLoop after `prepare_actor`
 
     @classmethod
     def load(
@@ -184,7 +187,7 @@ class Policy:
                 f"in {time.perf_counter() - start:.1f} s")
 
     def prepare_actor(self, image_size: tuple[int, int], *, steps: int = DEFAULT_STEPS) -> str | None:
-        """Compile and capture the denoising loop, on the thread that will run `act`; as `prepare_reasoner`."""
+        """Capture the denoising loop, on the thread that will run `act`; as `prepare_reasoner`."""
         capture = self._actor_capture
         if capture is None:
             return None
@@ -192,16 +195,17 @@ class Policy:
         features = torch.zeros(self.feature_budget, self.head.config.feature_dim, device=self.actor_device)
         reasoning = ReasoningState(-1, -1, wrist.stamp_ns, "", "", CoT(), features)
         start = time.perf_counter()
+        loop = self._loop if isinstance(self._loop, GraphedLoop) else GraphedLoop()
         try:
-            if self._loop is denoise_loop:
-                self._loop = torch.compile(denoise_loop, mode=capture.mode, backend=capture.backend, dynamic=False)
+            self._loop = loop
             for _ in range(capture.calls):
                 self.act(wrist, state, reasoning, steps=steps)
         except Exception as error:
             self._loop = denoise_loop
             self._actor_capture = None
             return f"actor: CUDA graph capture failed ({type(error).__name__}: {error}); running eager"
-        return (f"actor: captured the {steps}-step denoising loop over a {max_context_length(self.head)}-token "
+        what = "as one CUDA graph" if loop.captured else "on static buffers (not a CUDA device: no graph)"
+        return (f"actor: captured the {steps}-step denoising loop {what} over a {max_context_length(self.head)}-token "
                 f"context in {time.perf_counter() - start:.1f} s")
 
     def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
