@@ -125,7 +125,7 @@ class GraphedLoop:
     """
 
     def __init__(self) -> None:
-        self._buffers: tuple[torch.Tensor, ...] | None = None
+        self._buffers: dict[str, torch.Tensor] | None = None
         self._fixed: tuple[object, ...] = ()
         self._graph: torch.cuda.CUDAGraph | None = None
         self._output: torch.Tensor | None = None
@@ -134,36 +134,25 @@ class GraphedLoop:
     def captured(self) -> bool:
         return self._graph is not None
 
-    def __call__(
-        self,
-        head: SoftPromptedTransformer,
-        context: torch.Tensor,
-        proprio: torch.Tensor,
-        noise: torch.Tensor,
-        *,
-        steps: int = DEFAULT_STEPS,
-        mask: torch.Tensor | None = None,
-        domain_id: torch.Tensor | None = None,
-        context_mask: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        inputs = tuple(t for t in (context, proprio, noise, context_mask, domain_id) if t is not None)
-        fixed = (id(head), steps, id(mask), context_mask is None, domain_id is None, *(t.shape for t in inputs))
+    def __call__(self, head: SoftPromptedTransformer, *args: torch.Tensor, steps: int = DEFAULT_STEPS,
+                 mask: torch.Tensor | None = None, **tensors: torch.Tensor | None) -> torch.Tensor:
+        """As `denoise_loop(head, context, proprio, noise, ...)`; every tensor but `mask` goes through a buffer."""
+        named = dict(zip(("context", "proprio", "noise"), args, strict=True))
+        named.update((name, value) for name, value in tensors.items() if value is not None)
+        fixed = (id(head), steps, id(mask), *((name, value.shape) for name, value in named.items()))
         if self._buffers is None:
-            self._buffers, self._fixed = tuple(t.clone() for t in inputs), fixed
+            self._buffers, self._fixed = {name: value.clone() for name, value in named.items()}, fixed
         elif fixed != self._fixed:
             raise ValueError("a captured denoising loop takes the shapes and settings of its capture only")
         else:
-            for buffer, value in zip(self._buffers, inputs):
-                buffer.copy_(value)
-        buffers = iter(self._buffers)
-        context, proprio, noise = next(buffers), next(buffers), next(buffers)
-        context_mask = None if context_mask is None else next(buffers)
-        domain_id = None if domain_id is None else next(buffers)
+            for name, value in named.items():
+                self._buffers[name].copy_(value)
+        buffers = self._buffers
 
         def run() -> torch.Tensor:
-            return denoise_loop(head, context, proprio, noise, steps=steps, mask=mask, domain_id=domain_id,
-                                context_mask=context_mask)
+            return denoise_loop(head, steps=steps, mask=mask, **buffers)
 
+        noise = buffers["noise"]
         if not noise.is_cuda:
             return run()
         if self._graph is None:
