@@ -154,6 +154,10 @@ class PolicyConfig(Section):
     # checkpoint records (resize_short_side, bilinear), else frames as captured.
     image_size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]] | None = None
     image_filter: Literal["bilinear", "lanczos", "bicubic", "nearest"] | None = None
+    # On a CUDA device each worker captures its steps as CUDA graphs while warming up (static KV
+    # cache, compiled decode and verification passes, one graph for the denoising loop); a failed
+    # capture falls back to eager with an event. Unused on a CPU.
+    cuda_graphs: bool = True
     # Per worker. On a CPU the two workers share the cores with the control, CAN and camera
     # threads: more torch threads than cores starve those and trip the watchdogs.
     torch_threads: Annotated[int, Field(ge=1)] | None = 1

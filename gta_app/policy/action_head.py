@@ -218,11 +218,12 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(dim, dim * 3, bias=True)
         self.proj = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`key_mask` [B, 1, 1, L] bool: the keys to attend to (padding is False)."""
         batch, length, dim = x.shape
         qkv = self.qkv(x).view(batch, length, 3, self.num_heads, dim // self.num_heads)
         q, k, v = qkv.permute(2, 0, 3, 1, 4).unbind(0)
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=key_mask)
         return self.proj(out.transpose(1, 2).reshape(batch, length, dim))
 
 
@@ -246,8 +247,8 @@ class TransformerBlock(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
         self.mlp = Mlp(dim, int(dim * mlp_ratio))
 
-    def forward(self, x: torch.Tensor, attn_mask: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.attn(self.norm1(x), attn_mask)
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.norm1(x), key_mask)
         return x + self.mlp(self.norm2(x))
 
 
@@ -308,21 +309,21 @@ class SoftPromptedTransformer(nn.Module):
             )
         return budget
 
-    def attention_mask(self, aux_token_mask: torch.Tensor | None, vlm_tokens: int,
-                       main_tokens: int = 0) -> torch.Tensor | None:
-        """Keys every position may attend to, [B, 1, 1, L] bool, from the wrist tokens' mask.
+    def context_mask(self, aux_token_mask: torch.Tensor | None, vlm_tokens: int,
+                     main_tokens: int = 0) -> torch.Tensor | None:
+        """Context tokens to attend to, [B, T_ctx] bool, from the wrist tokens' mask.
 
         aux_token_mask [B, T_aux] is False on the tokens of a view that is missing (padded
-        with zeros); every action, VLM, main-view and soft-prompt token is kept. `vlm_tokens`
-        is the count after truncation to the budget.
+        with zeros); every VLM, main-view and soft-prompt token is kept. `vlm_tokens` is the
+        count after truncation to the budget.
         """
         if aux_token_mask is None:
             return None
         batch = aux_token_mask.shape[0]
         device = aux_token_mask.device
-        prefix = torch.ones(batch, self.config.num_actions + vlm_tokens + main_tokens, dtype=torch.bool, device=device)
+        prefix = torch.ones(batch, vlm_tokens + main_tokens, dtype=torch.bool, device=device)
         suffix = torch.ones(batch, self.config.num_soft_prompts, dtype=torch.bool, device=device)
-        return torch.cat([prefix, aux_token_mask.to(torch.bool), suffix], dim=1)[:, None, None]
+        return torch.cat([prefix, aux_token_mask.to(torch.bool), suffix], dim=1)
 
     def encode_context(
         self,
@@ -368,11 +369,14 @@ class SoftPromptedTransformer(nn.Module):
         t: torch.Tensor,
         context: torch.Tensor,
         domain_id: torch.Tensor | None = None,
-        attn_mask: torch.Tensor | None = None,
+        context_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """One step: noisy action [B, N, A], proprio [B, P], t [B] -> clean estimate [B, N, A].
 
-        `attn_mask` is `attention_mask(...)` when a view is missing."""
+        `context_mask` [B, T_ctx] bool marks the context tokens to attend to (`context_mask()`
+        when a view is missing; `flow.pad_context` for a padded context): masked tokens are
+        never attended to, so padding leaves the result the unpadded one.
+        """
         batch, num_actions = action_with_noise.shape[:2]
         time = timestep_embedding(t, self.config.dim_time).unsqueeze(1).expand(batch, num_actions, -1)
         state = proprio.unsqueeze(1).expand(batch, num_actions, proprio.shape[-1])
@@ -383,8 +387,11 @@ class SoftPromptedTransformer(nn.Module):
             x = self.action_encoder(tokens)
         x = x + self.pos_emb[:, :num_actions].to(x.dtype)
         x = torch.cat([x, context], dim=1)
+        key_mask = None
+        if context_mask is not None:
+            key_mask = torch.cat([context_mask.new_ones(batch, num_actions), context_mask], dim=1)[:, None, None]
         for block in self.blocks:
-            x = block(x, attn_mask)
+            x = block(x, key_mask)
         x = self.norm(x[:, :num_actions])
         if self.config.use_soft_prompt:
             return self.action_decoder(x, domain_id)
@@ -405,5 +412,5 @@ class SoftPromptedTransformer(nn.Module):
         context = self.encode_context(vlm_features, aux_visual_inputs, main_visual_inputs, domain_id)
         main_tokens = 0 if main_visual_inputs is None else main_visual_inputs.shape[1]
         vlm_tokens = min(vlm_features.shape[1], self.vlm_token_budget(aux_visual_inputs.shape[1], main_tokens))
-        mask = self.attention_mask(aux_token_mask, vlm_tokens, main_tokens)
+        mask = self.context_mask(aux_token_mask, vlm_tokens, main_tokens)
         return self.denoise(action_with_noise, proprio, t, context, domain_id, mask)

@@ -6,17 +6,22 @@ start from a zero estimate, and for i = steps .. 1 with t = i / steps feed
 x_t = t * noise + (1 - t) * estimate to the head; the last estimate is the chunk.
 
 The context (projected VLM and wrist tokens) is computed once per call; `denoise_loop`
-then runs only the transformer, on tensors whose shapes depend on nothing but the
-batch, so it can be captured in a CUDA graph or compiled.
+then runs only the transformer. The context's length follows the thought's (a CoT shorter
+than the head's VLM budget gives fewer tokens), so `pad_context` pads it to one fixed
+length with a key mask: the head never attends to padding, and the loop's shapes depend on
+nothing but the batch, so `GraphedLoop` captures it once as one CUDA graph and replays it
+for a thought of any length.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
 import torch
 
 from gta_app.policy.action_head import SoftPromptedTransformer
+from gta_app.policy.staging import PinnedStaging
 
 DEFAULT_STEPS = 10
 
@@ -28,25 +33,54 @@ def draw_noise(
     generator: torch.Generator | None,
     device: torch.device,
     dtype: torch.dtype,
+    staging: PinnedStaging | None = None,
 ) -> torch.Tensor:
     """The one noise draw of a call, [B, num_actions, dim_action].
 
-    Drawn in float32 on the generator's device and then moved, so a seed gives the
-    same chunk whether the head runs on the CPU or a GPU.
+    Drawn in float32 on the generator's device and then moved (through `staging` when
+    given), so a seed gives the same chunk whether the head runs on the CPU or a GPU.
     """
     shape = (batch, head.config.num_actions, head.config.dim_action)
     source = generator.device if generator is not None else torch.device("cpu")
     noise = torch.randn(shape, generator=generator, device=source, dtype=torch.float32)
+    if staging is not None and source.type == "cpu":
+        return staging.to_device("noise", noise, dtype)
     return noise.to(device=device, dtype=dtype)
 
 
-def zero_mask(zeroed_channels: Sequence[int], dim_action: int, device: torch.device) -> torch.Tensor | None:
-    """A [dim_action] bool mask of the channels to zero, built before any graph capture."""
-    if not zeroed_channels:
-        return None
+@functools.cache
+def _zero_mask(zeroed_channels: tuple[int, ...], dim_action: int, device: torch.device) -> torch.Tensor:
     mask = torch.zeros(dim_action, dtype=torch.bool)
     mask[list(zeroed_channels)] = True
     return mask.to(device)
+
+
+def zero_mask(zeroed_channels: Sequence[int], dim_action: int, device: torch.device) -> torch.Tensor | None:
+    """A [dim_action] bool mask of the channels to zero: made once per layout and device, not per call."""
+    if not zeroed_channels:
+        return None
+    return _zero_mask(tuple(zeroed_channels), dim_action, device)
+
+
+def pad_context(context: torch.Tensor, length: int,
+                mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """`context` [B, T, H] zero-padded to [B, length, H], and the [B, length] mask of the
+    tokens to attend to: `mask` [B, T] (every token when None), then none of the padding.
+
+    The padding goes last: positions are already in the context (`encode_context`) and
+    attention without a causal mask does not depend on the order of its keys.
+    """
+    batch, tokens, hidden = context.shape
+    if tokens > length:
+        raise ValueError(f"a context of {tokens} tokens does not fit the padded length {length}")
+    padded = torch.cat([context, context.new_zeros(batch, length - tokens, hidden)], dim=1)
+    real = torch.ones(batch, tokens, dtype=torch.bool, device=context.device) if mask is None else mask.to(torch.bool)
+    return padded, torch.cat([real, real.new_zeros(batch, length - tokens)], dim=1)
+
+
+def max_context_length(head: SoftPromptedTransformer) -> int:
+    """The longest context `encode_context` makes: the sequence after the actions, and the soft prompts."""
+    return head.config.max_len_seq - head.config.num_actions + head.config.num_soft_prompts
 
 
 def denoise_loop(
@@ -58,13 +92,14 @@ def denoise_loop(
     steps: int = DEFAULT_STEPS,
     mask: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
-    attn_mask: torch.Tensor | None = None,
+    context_mask: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The `steps` head calls of one sample; returns the last clean estimate.
 
     t is built in the head's dtype as the reference does. Channels set in `mask`
-    (from `zero_mask`) are zero in every x_t (the ee6d space's `preprocess`). Nothing
-    here copies between host and device, so the loop can be captured as a CUDA graph.
+    (from `zero_mask`) are zero in every x_t (the ee6d space's `preprocess`);
+    `context_mask` comes with a padded context (`pad_context`). Nothing here copies
+    between host and device, so the loop can be captured as a CUDA graph.
     """
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
@@ -75,8 +110,71 @@ def denoise_loop(
         x_t = noise * t.view(-1, 1, 1) + estimate * (1 - t).view(-1, 1, 1)
         if mask is not None:
             x_t = x_t.masked_fill(mask, 0.0)
-        estimate = head.denoise(x_t, proprio, t, context, domain_id, attn_mask)
+        estimate = head.denoise(x_t, proprio, t, context, domain_id, context_mask)
     return estimate
+
+
+class GraphedLoop:
+    """`denoise_loop` replayed from one CUDA graph over buffers it keeps; a drop-in `loop` for `sample_actions`.
+
+    The first call copies its inputs into buffers of its own, runs the loop twice on a side
+    stream (library and allocator warm-up, as capture requires) and captures it; each later
+    call copies its inputs into the same buffers, replays, and returns a copy of the output.
+    No compilation: the graph holds the eager kernels, so it computes what eager does. The
+    shapes and constant arguments must stay those of the capture, which a padded context
+    (`pad_context`) guarantees. On a CPU there is nothing to capture: the loop runs on the
+    same buffers.
+    """
+
+    def __init__(self) -> None:
+        self._buffers: dict[str, torch.Tensor] | None = None
+        self._fixed: tuple[object, ...] = ()
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._output: torch.Tensor | None = None
+
+    @property
+    def captured(self) -> bool:
+        return self._graph is not None
+
+    def __call__(self, head: SoftPromptedTransformer, *args: torch.Tensor, steps: int = DEFAULT_STEPS,
+                 mask: torch.Tensor | None = None, **tensors: torch.Tensor | None) -> torch.Tensor:
+        """As `denoise_loop(head, context, proprio, noise, ...)`; every tensor but `mask` goes through a buffer."""
+        named = dict(zip(("context", "proprio", "noise"), args, strict=True))
+        named.update((name, value) for name, value in tensors.items() if value is not None)
+        fixed = (id(head), steps, id(mask), *((name, value.shape) for name, value in named.items()))
+        if self._buffers is None:
+            self._buffers, self._fixed = {name: value.clone() for name, value in named.items()}, fixed
+        elif fixed != self._fixed:
+            raise ValueError("a captured denoising loop takes the shapes and settings of its capture only")
+        else:
+            for name, value in named.items():
+                self._buffers[name].copy_(value)
+        buffers = self._buffers
+
+        def run() -> torch.Tensor:
+            return denoise_loop(head, steps=steps, mask=mask, **buffers)
+
+        noise = buffers["noise"]
+        if not noise.is_cuda:
+            return run()
+        if self._graph is None:
+            self._graph, self._output = self._capture(run, noise.device)
+        self._graph.replay()
+        return self._output.clone()  # the next replay overwrites it
+
+    @staticmethod
+    def _capture(run, device: torch.device) -> tuple[torch.cuda.CUDAGraph, torch.Tensor]:
+        side = torch.cuda.Stream(device)
+        side.wait_stream(torch.cuda.current_stream(device))
+        with torch.cuda.stream(side):
+            for _ in range(2):
+                run()
+        torch.cuda.current_stream(device).wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        # Thread-local: the other worker may be busy on the same GPU while this one captures.
+        with torch.cuda.graph(graph, capture_error_mode="thread_local"):
+            output = run()
+        return graph, output
 
 
 @torch.inference_mode()
@@ -92,6 +190,9 @@ def sample_actions(
     main_features: torch.Tensor | None = None,
     domain_id: torch.Tensor | None = None,
     aux_token_mask: torch.Tensor | None = None,
+    pad: bool = False,
+    loop: Callable[..., torch.Tensor] = denoise_loop,
+    staging: PinnedStaging | None = None,
 ) -> torch.Tensor:
     """One chunk of raw actions [B, num_actions, dim_action] in the head's dtype.
 
@@ -99,8 +200,10 @@ def sample_actions(
     wrist_features [B, T_wrist, D] (merged vision-tower tokens), proprio [B, dim_proprio]
     (the action space's `normalize_proprio`). main_features [B, T_main, D] is the current
     primary view (dual-frequency heads); aux_token_mask [B, T_wrist] is False on the tokens
-    of a missing view (padded with zeros). Pass the action space's
-    `zeroed_channels`, then its `postprocess` on the result.
+    of a missing view (padded with zeros). Pass the action space's `zeroed_channels`, then
+    its `postprocess` on the result. With `pad` the context is padded to
+    `max_context_length` (the same actions), so `loop`, a compiled `denoise_loop`, always
+    sees one shape; `staging` carries the noise to the device.
     """
     parameter = next(head.parameters())
     device, dtype = parameter.device, parameter.dtype
@@ -113,10 +216,13 @@ def sample_actions(
         return None if x is None else x.to(device=device, dtype=dtype)
 
     context = head.encode_context(cast(vlm_features), cast(wrist_features), cast(main_features), domain_id)
-    noise = draw_noise(head, proprio.shape[0], generator=generator, device=device, dtype=dtype)
-    mask = zero_mask(zeroed_channels, head.config.dim_action, device)
     main_tokens = 0 if main_features is None else main_features.shape[1]
     vlm_tokens = min(vlm_features.shape[1], head.vlm_token_budget(wrist_features.shape[1], main_tokens))
-    keep = None if aux_token_mask is None else head.attention_mask(aux_token_mask.to(device), vlm_tokens, main_tokens)
-    return denoise_loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id,
-                        attn_mask=keep)
+    context_mask = None if aux_token_mask is None else head.context_mask(aux_token_mask.to(device), vlm_tokens,
+                                                                         main_tokens)
+    if pad:
+        context, context_mask = pad_context(context, max_context_length(head), context_mask)
+    noise = draw_noise(head, proprio.shape[0], generator=generator, device=device, dtype=dtype, staging=staging)
+    mask = zero_mask(zeroed_channels, head.config.dim_action, device)
+    return loop(head, context, cast(proprio), noise, steps=steps, mask=mask, domain_id=domain_id,
+                context_mask=context_mask)

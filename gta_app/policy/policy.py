@@ -7,6 +7,13 @@ absolute targets. Model output never raises: a malformed CoT is parsed as far as
 and its problems are listed in `ReasoningState.cot.problems`. With `speculative` on,
 `reason` decodes against the previous CoT of the same prompt and epoch (`speculative.py`):
 the same tokens, in far fewer passes when the scene has not changed much.
+
+On CUDA (`policy.cuda_graphs`, on by default) each worker captures its steps as CUDA
+graphs during its warm-up, on its own thread (`prepare_reasoner`, `prepare_actor`): the
+reasoner's cached passes over a static KV cache, compiled (`torch.compile`, CUDA-graph
+trees), and the actor's whole denoising loop over a context padded to one length, captured
+as it runs eagerly (`GraphedLoop`: no compilation, the same kernels). A capture that fails
+leaves that worker eager and says so.
 """
 
 from __future__ import annotations
@@ -14,22 +21,53 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from drivers.piper.kinematics import flange_pose
+from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, flange_pose
+from gta_app.clock import wall_ns
 from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.policy.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
 from gta_app.policy.cot import CoT, parse_cot
-from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
+from gta_app.policy.flow import DEFAULT_STEPS, GraphedLoop, denoise_loop, max_context_length, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.speculative import DraftStore
+from gta_app.policy.staging import PinnedStaging
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import ImageGeometry, VisionEncoder
+
+
+@dataclass(frozen=True)
+class Capture:
+    """How the reasoner's passes are compiled and captured; on CUDA, inductor with CUDA graphs.
+
+    `calls` per shape during the warm-up: CUDA-graph trees record on the third call. The
+    actor's loop is captured as it is (`GraphedLoop`) whatever the backend.
+    """
+
+    backend: str | Callable = "inductor"
+    mode: str | None = "reduce-overhead"
+    calls: int = 3
+
+
+def cuda_capture(enabled: bool, device: str | torch.device) -> Capture | None:
+    """The capture a worker on `device` gets: CUDA graphs on a GPU when enabled, else none."""
+    return Capture() if enabled and torch.device(device).type == "cuda" else None
+
+
+def warm_up_inputs(image_size: tuple[int, int]) -> tuple[Frame, Frame, ArmState]:
+    """Blank primary and wrist frames of the cameras' size and an arm state mid-range."""
+    width, height = image_size
+    blank = frozen_array(np.zeros((height, width, 3)), np.uint8)
+    now = wall_ns()
+    mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
+    return Frame("primary", now, 0, blank), Frame("wrist", now, 0, blank), ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
 
 
 class Policy:
@@ -44,7 +82,8 @@ class Policy:
     """
 
     def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True,
-                 domain_id: int | None = None) -> None:
+                 domain_id: int | None = None, reasoner_capture: Capture | None = None,
+                 actor_capture: Capture | None = None) -> None:
         config = loaded.head.config
         self.loaded = loaded
         self.head = loaded.head
@@ -55,8 +94,9 @@ class Policy:
             use_cot=loaded.use_cot, cot_max_length=loaded.cot_max_length, layers=loaded.feature_layers,
         )
         self.preprocessor = loaded.image_preprocessor
-        self.wrist_encoder = VisionEncoder(loaded.wrist_visual)
         self.actor_device = next(self.head.parameters()).device
+        self.staging = PinnedStaging(self.actor_device)
+        self.wrist_encoder = VisionEncoder(loaded.wrist_visual, self.staging)
         # The views the head reads after the primary one; on the CoT path a dual-frequency head reads none.
         self.aux_views = 0 if (loaded.use_cot and config.use_dual_frequency) else config.aux_views
         self.needs_primary_frame = config.use_dual_frequency and not loaded.use_cot
@@ -68,6 +108,9 @@ class Policy:
         self._features: tuple[int, int, torch.Tensor] | None = None  # (version, epoch, on actor device)
         self.speculative = speculative
         self._drafts = DraftStore()
+        self._reasoner_capture = reasoner_capture
+        self._actor_capture = actor_capture
+        self._loop: Callable[..., torch.Tensor] = denoise_loop  # a GraphedLoop after `prepare_actor`
 
     @classmethod
     def load(
@@ -83,21 +126,29 @@ class Policy:
         domain_id: int | None = None,
         image_size: tuple[int, int] | None = None,
         image_filter: str | None = None,
+        cuda_graphs: bool = True,
     ) -> Policy:
-        """Load strictly from local files; raises `CheckpointError` saying what is wrong."""
+        """Load strictly from local files; raises `CheckpointError` saying what is wrong.
+
+        `cuda_graphs`: capture each worker's steps when its device is a GPU (unused on a CPU).
+        """
         loaded = load_checkpoint(checkpoint_dir, base_model_dir, reasoner_device=reasoner_device,
                                  actor_device=actor_device, dtype=dtype, image_size=image_size,
                                  image_filter=image_filter)
-        return cls(loaded, seed=seed, speculative=speculative, domain_id=domain_id)
+        return cls(loaded, seed=seed, speculative=speculative, domain_id=domain_id,
+                   reasoner_capture=cuda_capture(cuda_graphs, reasoner_device),
+                   actor_capture=cuda_capture(cuda_graphs, actor_device))
 
     @classmethod
     def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
              dtype: torch.dtype | None = None, cache_root: str | Path | None = None, speculative: bool = True,
-             image_size: tuple[int, int] | None = None, image_filter: str | None = None) -> Policy:
+             image_size: tuple[int, int] | None = None, image_filter: str | None = None,
+             cuda_graphs: bool = True) -> Policy:
         """The tiny random checkpoint (written once to the user cache), for sims and tests."""
         checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
         return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device, actor_device=actor_device,
-                        dtype=dtype, seed=seed, speculative=speculative, image_size=image_size, image_filter=image_filter)
+                        dtype=dtype, seed=seed, speculative=speculative, image_size=image_size,
+                        image_filter=image_filter, cuda_graphs=cuda_graphs)
 
     @property
     def geometry(self) -> ImageGeometry:
@@ -142,6 +193,61 @@ class Policy:
     def dt(self) -> float:
         """Seconds between consecutive actions of a chunk."""
         return self._dt
+
+    @property
+    def execution(self) -> dict[str, str]:
+        """How each worker runs its steps: `cuda_graphs` (captured at its warm-up) or `eager`."""
+        return {name: "eager" if capture is None else "cuda_graphs"
+                for name, capture in (("reasoner", self._reasoner_capture), ("actor", self._actor_capture))}
+
+    def prepare_reasoner(self, image_size: tuple[int, int], task: str) -> str | None:
+        """Compile and capture the reasoner's passes, on the thread that will run `reason`.
+
+        Returns what happened, for an event (None when nothing is captured); a failed
+        capture leaves the reasoner eager. Called again on another thread, it records that
+        thread's graphs without compiling again.
+        """
+        capture = self._reasoner_capture
+        if capture is None:
+            return None
+        primary, _, _ = warm_up_inputs(image_size)
+        prompt = build_prompt(build_instruction(task, Guidance(), image_size), self.image_tokens(*image_size))
+        start = time.perf_counter()
+        try:
+            if not self.reasoner.pass_lengths:  # compiled once; each thread records its own graphs
+                self.reasoner.compile_decode(mode=capture.mode, backend=capture.backend)
+            self.reasoner.capture(primary.rgb, prompt, calls=capture.calls)
+        except Exception as error:
+            self.reasoner.eager()
+            self._reasoner_capture = None
+            return f"reasoner: CUDA graph capture failed ({type(error).__name__}: {error}); running eager"
+        lengths = ", ".join(str(n) for n in self.reasoner.pass_lengths)
+        return (f"reasoner: captured its cached passes of {lengths} tokens over a static KV cache "
+                f"in {time.perf_counter() - start:.1f} s")
+
+    def prepare_actor(self, image_size: tuple[int, int], *, steps: int = DEFAULT_STEPS) -> str | None:
+        """Capture the denoising loop, on the thread that will run `act`; as `prepare_reasoner`."""
+        capture = self._actor_capture
+        if capture is None:
+            return None
+        primary, wrist, state = warm_up_inputs(image_size)
+        features = torch.zeros(self.feature_budget(*image_size), self.head.config.feature_dim,
+                               device=self.actor_device)
+        reasoning = ReasoningState(-1, -1, wrist.stamp_ns, "", "", CoT(), features)
+        start = time.perf_counter()
+        loop = self._loop if isinstance(self._loop, GraphedLoop) else GraphedLoop()
+        try:
+            self._loop = loop
+            for _ in range(capture.calls):
+                self.act(wrist, state, reasoning, steps=steps,
+                         primary_frame=primary if self.needs_primary_frame else None)
+        except Exception as error:
+            self._loop = denoise_loop
+            self._actor_capture = None
+            return f"actor: CUDA graph capture failed ({type(error).__name__}: {error}); running eager"
+        what = "as one CUDA graph" if loop.captured else "on static buffers (not a CUDA device: no graph)"
+        return (f"actor: captured the {steps}-step denoising loop {what} over a {max_context_length(self.head)}-token "
+                f"context in {time.perf_counter() - start:.1f} s")
 
     def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
         """Think about one primary frame. Bad task or guidance input raises ValueError.
@@ -192,9 +298,10 @@ class Policy:
             self._sync()
             encoded = time.perf_counter()
             raw = sample_actions(
-                self.head, features[None], aux[None], proprio[None].to(self.actor_device),
+                self.head, features[None], aux[None], self.staging.to_device("proprio", proprio[None]),
                 steps=steps, generator=self.generator, zeroed_channels=self.action_space.zeroed_channels,
                 main_features=main[0][None] if main else None, domain_id=self.domain_id, aux_token_mask=aux_mask,
+                pad=self._loop is not denoise_loop, loop=self._loop, staging=self.staging,
             )
             actions = self.action_space.postprocess(raw[0])
         done = time.perf_counter()

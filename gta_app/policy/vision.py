@@ -6,7 +6,9 @@ reference's inference server feeds frames unresized (640x480 becomes a 30x40 pat
 300 tokens after the 2x2 merge); its training pipeline resizes to a square only when the
 dataset meta sets `resize_short_side` (bilinear); its Gradio demo resizes to 256x256
 (LANCZOS). The PIL image processor is used because the torchvision-backed one (what
-`AutoProcessor` builds) is not a dependency.
+`AutoProcessor` builds) is not a dependency; where it would not resize the image again (a
+size it accepts as it is), its rescale and normalise are one table lookup per pixel
+instead, then its own `patchify`: the same values.
 """
 
 from __future__ import annotations
@@ -20,6 +22,13 @@ import numpy as np
 import torch
 from PIL import Image
 from transformers.models.qwen2_vl.image_processing_pil_qwen2_vl import Qwen2VLImageProcessorPil, smart_resize
+from transformers.vision_utils import (
+    get_vision_cu_seqlens,
+    get_vision_interpolation_indices_and_weights,
+    get_vision_position_ids,
+)
+
+from gta_app.policy.staging import PinnedStaging
 
 RESIZE_KEY = "resize_short_side"  # the data pipeline's meta key, also read from a checkpoint's config.json
 FILTERS: dict[str, Image.Resampling] = {
@@ -91,6 +100,7 @@ class ImagePreprocessor:
         self.processor = processor
         self.geometry = geometry
         self.merge_length = int(processor.merge_size) ** 2
+        self._table = _normalisation_table(processor)
 
     @classmethod
     def from_base_model(cls, base_model_dir: str | Path, geometry: ImageGeometry = ImageGeometry()) -> ImagePreprocessor:
@@ -100,9 +110,22 @@ class ImagePreprocessor:
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an HxWx3 uint8 image, got shape {rgb.shape} dtype {rgb.dtype}")
         image = self.geometry.apply(Image.fromarray(rgb))
-        out = self.processor(images=[image], return_tensors="pt")
-        grid = out["image_grid_thw"].to(torch.long)
-        return Patches(pixel_values=out["pixel_values"], grid_thw=grid)
+        return self.patches(np.asarray(image))
+
+    def patches(self, rgb: np.ndarray) -> Patches:
+        """The processor's patches of an HxWx3 uint8 image, by table where it would not resize."""
+        p = self.processor
+        height, width = rgb.shape[:2]
+        factor = p.patch_size * p.merge_size
+        if self._table is None or smart_resize(height, width, factor, min_pixels=p.size.shortest_edge,
+                                               max_pixels=p.size.longest_edge) != (height, width):
+            out = p(images=[rgb], return_tensors="pt")
+            return Patches(pixel_values=out["pixel_values"], grid_thw=out["image_grid_thw"].to(torch.long))
+        normalised = self._table[np.arange(3), rgb].transpose(2, 0, 1)  # [3, H, W] float32
+        flat, grid_h, grid_w = p.patchify(normalised, patch_size=p.patch_size, merge_size=p.merge_size,
+                                          temporal_patch_size=p.temporal_patch_size)
+        return Patches(pixel_values=torch.from_numpy(np.ascontiguousarray(flat)),
+                       grid_thw=torch.tensor([[1, grid_h, grid_w]], dtype=torch.long))
 
     def num_tokens(self, patches: Patches) -> int:
         """Language-model tokens a view becomes after the spatial merge."""
@@ -119,6 +142,59 @@ class ImagePreprocessor:
         return (resized_height // int(p.patch_size)) * (resized_width // int(p.patch_size)) // self.merge_length
 
 
+class GridInputs:
+    """What the vision tower derives from an image grid alone, computed once per grid.
+
+    Left to itself the tower rebuilds its position-embedding taps, rotary position ids and
+    sequence bounds on every call, and its attention reads the bounds back to the host in
+    every block (`.tolist()`: a device sync each on a GPU). Precomputed here, with the bounds
+    kept on the host unless flash attention reads them on the device, a call of a grid seen
+    before only launches kernels. Any grid works: the first call with it computes its entry.
+    """
+
+    def __init__(self, visual: torch.nn.Module) -> None:
+        self.visual = visual
+        self.device = next(visual.parameters()).device
+        self._flash = "flash" in str(visual.config._attn_implementation)
+        self._entries: dict[tuple[int, ...], dict[str, torch.Tensor | int]] = {}
+
+    def __call__(self, grid_thw: torch.Tensor) -> dict[str, torch.Tensor | int]:
+        """The tower's keyword inputs for `grid_thw` [n, 3] (a host tensor)."""
+        key = tuple(int(v) for v in grid_thw.flatten())
+        entry = self._entries.get(key)
+        if entry is None:
+            entry = self._entries[key] = self._compute(grid_thw.to(torch.long))
+        return dict(entry)  # the tower pops what it uses
+
+    def _compute(self, grid_thw: torch.Tensor) -> dict[str, torch.Tensor | int]:
+        v = self.visual
+        grid = grid_thw.to(self.device)
+        indices, weights = get_vision_interpolation_indices_and_weights(
+            grid, num_grid_per_side=v.num_grid_per_side, mode=v.interpolation_mode,
+            align_corners=v.interpolation_align_corners, spatial_merge_size=v.config.spatial_merge_size,
+        )
+        cu_seqlens = get_vision_cu_seqlens(grid_thw)
+        entry: dict[str, torch.Tensor | int] = {
+            "interp_indices": indices, "interp_weights": weights,
+            "position_ids": get_vision_position_ids(grid, v.spatial_merge_size),
+            "cu_seqlens": cu_seqlens.to(self.device) if self._flash else cu_seqlens,
+        }
+        if self._flash:
+            entry["max_seqlen"] = int((cu_seqlens[1:] - cu_seqlens[:-1]).max())
+        return entry
+
+
+def _normalisation_table(processor: Qwen2VLImageProcessorPil) -> np.ndarray | None:
+    """[3, 256] float32: each channel's rescaled, normalised value of every uint8 level, computed
+    the processor's way; None where it would not rescale and normalise (the table would differ)."""
+    if not (processor.do_rescale and processor.do_normalize and processor.do_resize):
+        return None
+    levels = np.ascontiguousarray(np.broadcast_to(np.arange(256, dtype=np.uint8), (3, 1, 256)))  # channels first
+    rescaled = processor.rescale(levels, processor.rescale_factor)
+    normalised = processor.normalize(rescaled, processor.image_mean, processor.image_std)
+    return np.ascontiguousarray(normalised[:, 0], dtype=np.float32)
+
+
 class VisionEncoder:
     """Merged patch embeddings of one view (the tower's `pooler_output`, not DeepStack).
 
@@ -126,13 +202,15 @@ class VisionEncoder:
     the actor's device, so the wrist path never waits on the language model.
     """
 
-    def __init__(self, visual: torch.nn.Module) -> None:
+    def __init__(self, visual: torch.nn.Module, staging: PinnedStaging | None = None) -> None:
         self.visual = visual
         self.device = next(visual.parameters()).device
         self.dtype = next(visual.parameters()).dtype
+        self.grid_inputs = GridInputs(visual)
+        self.staging = staging or PinnedStaging(self.device)
 
     @torch.inference_mode()
     def __call__(self, patches: Patches) -> torch.Tensor:
-        pixel_values = patches.pixel_values.to(self.device, self.dtype, non_blocking=True)
-        grid = patches.grid_thw.to(self.device)
-        return self.visual(pixel_values, grid_thw=grid).pooler_output  # [tokens, out_hidden]
+        pixel_values = self.staging.to_device("pixel_values", patches.pixel_values, self.dtype)
+        inputs = self.grid_inputs(patches.grid_thw)
+        return self.visual(pixel_values, grid_thw=patches.grid_thw, **inputs).pooler_output  # [tokens, out_hidden]

@@ -18,8 +18,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
-
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
 from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
@@ -86,25 +84,22 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
     if p.checkpoint is None:
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
         return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device, dtype=dtype,
-                           speculative=p.speculative, image_size=p.image_size, image_filter=p.image_filter)
+                           speculative=p.speculative, image_size=p.image_size, image_filter=p.image_filter,
+                           cuda_graphs=p.cuda_graphs)
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
     return Policy.load(p.checkpoint, p.base_model, reasoner_device=p.reasoner_device,
                        actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative,
-                       domain_id=p.domain_id, image_size=p.image_size, image_filter=p.image_filter)
+                       domain_id=p.domain_id, image_size=p.image_size, image_filter=p.image_filter,
+                       cuda_graphs=p.cuda_graphs)
 
 
 def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
     """One reason + act on a blank view, so first-call costs (lazy imports, allocator growth,
     kernel selection) are paid before the arm and cameras are live."""
-    from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
+    from gta_app.policy.policy import warm_up_inputs
 
-    width, height = image_size
-    blank = frozen_array(np.zeros((height, width, 3)), np.uint8)
-    now = wall_ns()
-    primary, wrist = Frame("primary", now, 0, blank), Frame("wrist", now, 0, blank)
-    mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
-    state = ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
+    primary, wrist, state = warm_up_inputs(image_size)
     reasoning = policy.reason(primary, task, Guidance(), version=0, epoch=0)
     policy.act(wrist, state, reasoning, primary_frame=primary)
 
@@ -238,10 +233,12 @@ class Session:
             cameras=list(self.cell.cameras.values()), reasoning=self.cache,
             epoch=lambda: self.directives.epoch, on_command=self.on_command, on_event=self.on_event,
         )
+        # The workers warm up (on CUDA: capture their graphs) on their own threads before the
+        # control loop starts, so nothing is commanded or watched while the GIL is busy.
+        self._start_workers()
         self.control.start()
         self._teardown.append(self.control.stop)
 
-        self._start_workers()
         self._start_console()
         self._record_flags()
         self.event("episode_start", f"task {opts.task!r} on the {self.cell.kind} cell")
@@ -299,6 +296,7 @@ class Session:
             "checkpoint_id": self.policy.checkpoint_id,
             "action_mode": self.policy.action_mode,
             "image_geometry": self.policy.geometry.as_metadata(),
+            "execution": self.policy.execution,
             "seed": opts.seed,
             "serials": {name: cam.serial for name, cam in config.cameras.items()},
         }
@@ -371,23 +369,29 @@ class Session:
     def _start_workers(self) -> None:
         assert self.cell is not None
         crash = {f.kind: f.at_s for f in self.options.faults if f.kind in WORKER_FAULTS}
-        threads = self.config.policy.torch_threads
+        p = self.config.policy
         self.reasoner = ReasonerWorker(
             self.policy, self.cell.cameras["primary"], self.directives, self.cache,
-            on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=threads,
-            crash_at_s=crash.get("reasoner-crash"),
+            on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=p.torch_threads,
+            device=p.reasoner_device, crash_at_s=crash.get("reasoner-crash"),
+            warm_up=lambda: self.policy.prepare_reasoner(self._image_size(), self.options.task),
         )
         ik = actor_ik(self.config) if self.policy.action_mode == "ee6d" else None
         self.actor = ActorWorker(
             self.policy, self.cell.cameras["wrist"], self.cell.arm, self.cache, self.control,
-            epoch=lambda: self.directives.epoch, steps=self.config.policy.flow_steps, ik=ik,
+            epoch=lambda: self.directives.epoch, steps=p.flow_steps, ik=ik,
             gripper_open_m=self.config.limits.gripper_max_m, on_chunk=self.on_chunk, on_event=self.on_event,
-            num_threads=threads, crash_at_s=crash.get("actor-crash"),
+            num_threads=p.torch_threads, device=p.actor_device, crash_at_s=crash.get("actor-crash"),
             primary_camera=self.cell.cameras["primary"] if self.policy.needs_primary_frame else None,
+            warm_up=lambda: self.policy.prepare_actor(self._image_size(), steps=p.flow_steps),
         )
         for worker in (self.reasoner, self.actor):
             worker.start()
             self._teardown.append(worker.stop)
+        for worker in (self.reasoner, self.actor):
+            worker.ready.wait()
+        gc.collect()  # what the captures left behind, out of the collector too
+        gc.freeze()
 
     def _start_console(self) -> None:
         self.console = Console(
