@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import time
 import uuid
 from collections import Counter
@@ -258,3 +259,33 @@ def test_inject_rejects_bad_requests(rig: tuple[SimPiper, Host]) -> None:
         sim.inject("comm_error", joint=9)
     with pytest.raises(ValueError, match="fraction"):
         sim.inject("drop", fraction=1.5)
+
+
+def test_a_delayed_firmware_thread_keeps_the_bus_rhythm_in_its_stamps() -> None:
+    """Held off the interpreter for ~40 ms, the firmware sends the cycles it owes at once; their
+    stamps still say when a real arm would have put them on the wire: 5 ms apart, each
+    cycle's frames one frame time apart."""
+    channel = f"sim-{uuid.uuid4().hex}"
+    heard: list[tuple[float, can.Message]] = []
+    bus = can.Bus(interface="virtual", channel=channel)
+    notifier = can.Notifier(bus, [lambda m: heard.append((time.time(), m))], timeout=0.01)
+    interval = sys.getswitchinterval()
+    with SimPiper(channel):
+        time.sleep(0.1)
+        sys.setswitchinterval(0.05)  # this thread keeps the interpreter while it spins
+        try:
+            spin_until = time.perf_counter() + 0.04
+            while time.perf_counter() < spin_until:
+                pass
+        finally:
+            sys.setswitchinterval(interval)
+        time.sleep(0.1)
+    notifier.stop()
+    bus.shutdown()
+    status = [(arrived, m.timestamp) for arrived, m in heard if m.arbitration_id == codec.ARM_STATUS]
+    assert np.diff([arrived for arrived, _ in status]).max() > 0.02  # the firmware really was held off
+    periods = np.diff([stamp for _, stamp in status])
+    np.testing.assert_allclose(periods, 0.005, atol=2e-5)
+    joints = [m.timestamp for _, m in heard if m.arbitration_id in codec.JOINT_FEEDBACK_IDS]
+    spans = np.array(joints[2::3]) - np.array(joints[0::3][:len(joints[2::3])])
+    assert spans.max() < 0.001

@@ -7,6 +7,7 @@ their shared lifecycle (open the bus, run, stop, release), so each keeps only it
 from __future__ import annotations
 
 import threading
+import time
 from typing import Self
 
 import can
@@ -29,7 +30,9 @@ class BusNode:
         """Open the bus, then start the device's thread."""
         if self._thread is not None:
             raise RuntimeError(f"{type(self).__name__} already started")
-        self._bus = can.Bus(interface=self.interface, channel=self.channel)
+        # A virtual bus stamps frames when they are sent unless told to keep the sender's stamp.
+        keep = {"preserve_timestamps": True} if self.interface == "virtual" else {}
+        self._bus = can.Bus(interface=self.interface, channel=self.channel, **keep)
         self._on_open()
         self._running.set()
         self._thread = threading.Thread(target=self._run, name=f"{self.thread_name}-{self.channel}", daemon=True)
@@ -58,7 +61,10 @@ class BusNode:
     def _run(self) -> None:
         raise NotImplementedError
 
-    def _transmit(self, can_id: int, data: bytes) -> None:
+    def _transmit(self, can_id: int, data: bytes, stamp_s: float | None = None) -> None:
+        """Send one frame; `stamp_s` (wall seconds, default now) is when it crossed the wire,
+        which a virtual bus passes on as the reception stamp and a real interface replaces."""
         assert self._bus is not None
-        self._bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
+        stamp = time.time() if stamp_s is None else stamp_s
+        self._bus.send(can.Message(timestamp=stamp, arbitration_id=can_id, data=data, is_extended_id=False))
         self.frames_sent += 1

@@ -5,6 +5,12 @@ It answers the frames the real follower arm answers: motor enable/disable (0x471
 limit queries (0x472 -> 0x473) and the firmware query (0x4AF), and streams feedback at
 the real rates: 0x2A1-0x2A8 and 0x251-0x256 at 200 Hz, 0x261-0x266 at 40 Hz.
 
+Stamps: each cycle's frames carry the times they would cross a 1 Mbit/s bus, from the cycle's
+scheduled start, one frame time apart (never later than now). A real arm keeps its 5 ms
+rhythm and the kernel stamps frames on arrival; a firmware thread that the interpreter
+delays must not stamp a late cycle "now", or several cycles land within a millisecond and
+one cycle's frames spread over the delay.
+
 Motion: each enabled joint follows its (limit-clamped) target with a first-order lag,
 rate-limited to speed percent x 3 rad/s. A target beyond a limit is clamped and raises
 that joint's angle-limit flag (arm status 4). Disabled joints ignore targets; joints 2
@@ -53,6 +59,7 @@ _DROP_SAG_RAD_S = 1.0  # unpowered joints 2 and 3 fall
 _DAMPED_SAG_RAD_S = 0.05  # quick stop: damping, the arm sinks slowly
 _GRIPPER_SPEED_M_S = 0.1
 _REACHED_TOL_RAD = 0.002
+FRAME_WIRE_S = 130e-6  # one 8-byte standard frame with stuffing at 1 Mbit/s
 
 
 @dataclass
@@ -104,12 +111,14 @@ class SimPiper(BusNode):
         self._faults = _Faults()
         self._pending: list[tuple[float, str, dict[str, Any]]] = []
         self._t0 = 0.0
+        self._wall_minus_monotonic = 0.0
         self.frames_received = 0
 
     # ------------------------------------------------------------ lifecycle
 
     def _on_open(self) -> None:
         self._t0 = time.monotonic()
+        self._wall_minus_monotonic = time.time() - self._t0
 
     # ------------------------------------------------------------ ground truth and faults
 
@@ -169,8 +178,9 @@ class SimPiper(BusNode):
                 self._apply_due_faults()
                 self._step(period)
                 frames = self._feedback(tick % self.low_rate_divider == 0)
-            for can_id, data in frames:
-                self._send(can_id, data)
+            start_s = deadline + self._wall_minus_monotonic
+            for k, (can_id, data) in enumerate(frames):
+                self._send(can_id, data, min(start_s + k * FRAME_WIRE_S, time.time()))
             tick += 1
 
     def _apply_due_faults(self) -> None:
@@ -192,12 +202,12 @@ class SimPiper(BusNode):
             elif kind == "drop":
                 self._faults.drop_fraction = float(params["fraction"])
 
-    def _send(self, can_id: int, data: bytes) -> None:
+    def _send(self, can_id: int, data: bytes, stamp_s: float | None = None) -> None:
         if self._faults.silent or (
             self._faults.drop_fraction and self._rng.random() < self._faults.drop_fraction
         ):
             return
-        self._transmit(can_id, data)
+        self._transmit(can_id, data, stamp_s)
 
     # ------------------------------------------------------------ commands
 
