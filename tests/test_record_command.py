@@ -23,6 +23,7 @@ from gta_app.cli import app
 from gta_app.demonstrations import target_object
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
+from gta_app.recording.state_cycles import check_state_cycles
 
 DURATION_S = "4.5"  # the expert's pick lifts the cup about 3.5 s in
 
@@ -125,6 +126,18 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
     assert any("red cup" in e["message"] for e in events if e["kind"] == "success")
     # The follower followed the leader: its final state is the leader's final command.
     np.testing.assert_allclose(states[-1].q, commands[-1].q, atol=0.02)
+
+
+def test_every_recorded_follower_state_is_one_feedback_cycle_never_a_leader_command(session) -> None:
+    _, out, *_ = session
+    (path,) = out.iterdir()
+    with open_recording(path) as recording:
+        report = check_state_cycles(recording)
+        states = list(recording.states())
+    # The leader's 0x155-0x157 share the joint feedback's layout; none may stand in for feedback.
+    assert report is not None and report.wrong == 0, report
+    assert report.checked >= report.states - 2, report  # the first states may precede the leader's listening
+    assert all(a.stamp_ns < b.stamp_ns for a, b in zip(states, states[1:]))
 
 
 def test_the_kept_demonstration_exports_in_degrees_at_30_hz_with_matching_statistics(session, tmp_path: Path) -> None:

@@ -23,6 +23,7 @@ import pytest
 
 from gta_app.config import SIM_SETUP
 from gta_app.recording.reader import open_recording
+from gta_app.recording.state_cycles import check_state_cycles
 
 APP = [sys.executable, "-m", "gta_app"]
 TICK_S = 1 / 200
@@ -77,6 +78,15 @@ def test_sim_episode_records_every_topic_at_its_rate(sim_episode):
     assert len(by_topic["/policy/reasoning/annotations"]) == len(by_topic["/policy/reasoning"])
     kinds = [e["kind"] for e in events(by_topic)]
     assert kinds.count("episode_start") == 1 and kinds[-2:].count("episode_end") >= 1
+
+
+def test_sim_episode_states_are_each_one_feedback_cycle_in_order(sim_episode):
+    _, path = sim_episode
+    with open_recording(path) as recording:
+        report = check_state_cycles(recording)
+        stamps = [m.log_time_ns for m in recording.messages("/robot/state")]
+    assert report is not None and report.wrong == 0 and report.checked == report.states, report
+    assert all(a < b for a, b in zip(stamps, stamps[1:]))
 
 
 def test_sim_episode_sends_the_flag_guidance_to_the_model(sim_episode):

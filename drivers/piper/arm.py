@@ -2,7 +2,11 @@
 
 A python-can Notifier thread decodes every feedback frame into running accumulators;
 `state()` turns them into an immutable ArmState, judging staleness at the time it is
-asked (a silent bus sends no frames to react to). `command()` sends one control cycle:
+asked (a silent bus sends no frames to react to). Joints (0x2A5-0x2A7) and the end pose
+(0x2A2-0x2A4) come three frames to a reading: a state holds only whole readings, each from
+one feedback cycle and stamped with its own frames' time (`feedback_cycle`), so no state
+carries older joints than the one before it. Host commands heard on the bus (a leader arm's
+0x155-0x157 share the joint feedback's layout) are counted, never taken for feedback. `command()` sends one control cycle:
 0x151 (CAN, joint mode, speed %), 0x155-0x157, 0x159. `close()` only stops commanding and
 releases the bus: it never disables motors, resets (0x150=2) or sets zero.
 `listen()` opens the bus for feedback only and sends nothing, for a follower that a
@@ -34,6 +38,7 @@ import can
 import numpy as np
 
 from drivers.piper import codec
+from drivers.piper.feedback_cycle import CycleAssembler
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, pose_from_xyz_rpy
 from gta_app.messages import ArmState, CanFrame, frozen_array
 
@@ -57,6 +62,9 @@ ENABLE_RETRY_S = 0.01
 TX_TIMEOUT_S = 0.002
 _RATE_ALPHA = 0.05
 ERROR_FRAME_HOLD_S = 1.0
+# The three frames of one reading leave the arm back to back (~0.4 ms at 1 Mbit/s); cycles
+# are 5 ms apart, so half a period keeps two cycles from merging when frames are lost.
+CYCLE_SPAN_S = 0.0025
 CAN_ERR_ACK, CAN_ERR_BUSOFF = 0x20, 0x40  # error classes in an error frame's id (linux/can/error.h)
 
 HINTS = (
@@ -112,6 +120,7 @@ class PiperArm:
         self.tx_errors = 0
         self.tap_errors = 0
         self.error_frames = 0
+        self.commands_heard = 0
         self._tx_failed = False
         self._listen_only = False
         self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
@@ -126,6 +135,9 @@ class PiperArm:
         self._last_seen: dict[int, int] = {}
         self._period_s: dict[int, float] = {}
         self._q_stamp_ns = 0
+        span_ns = int(CYCLE_SPAN_S * 1e9)
+        self._joint_cycles = CycleAssembler(span_ns)
+        self._pose_cycles = CycleAssembler(span_ns)
         self._firmware = bytearray()
         self._motor_limits: dict[int, codec.MotorLimits] = {}
         self._error_class = 0
@@ -332,6 +344,9 @@ class PiperArm:
             return
         if msg.is_remote_frame:
             return
+        if can_id in codec.COMMAND_IDS:
+            self.commands_heard += 1
+            return
         try:
             value = codec.decode_frame(can_id, data)
         except codec.MalformedFrame:
@@ -349,9 +364,10 @@ class PiperArm:
                 self._period_s[can_id] = dt if period is None else period + _RATE_ALPHA * (dt - period)
             match value:
                 case codec.JointPair(pair=k):
-                    self._q[2 * k] = value.first_rad
-                    self._q[2 * k + 1] = value.second_rad
-                    self._q_stamp_ns = max(self._q_stamp_ns, stamp_ns)
+                    reading = self._joint_cycles.add(k, stamp_ns, value.first_rad, value.second_rad)
+                    if reading is not None:
+                        self._q[:] = reading.values
+                        self._q_stamp_ns = reading.stamp_ns
                 case codec.MotorHighSpeed(joint=j):
                     self._qd[j - 1] = value.speed_rad_s
                 case codec.MotorLowSpeed(joint=j):
@@ -361,15 +377,23 @@ class PiperArm:
                 case codec.GripperFeedback():
                     self._gripper = value
                 case codec.PosePair(part=k):
-                    self._pose[2 * k] = value.first
-                    self._pose[2 * k + 1] = value.second
+                    reading = self._pose_cycles.add(k, stamp_ns, value.first, value.second)
+                    if reading is not None:
+                        self._pose[:] = reading.values
                 case codec.FirmwareChunk():
                     self._firmware += value.data
                 case codec.MotorLimits(motor=motor):
                     self._motor_limits[motor] = value
 
+    @property
+    def incomplete_cycles(self) -> int:
+        """Joint or pose readings discarded because a frame of their cycle was lost or late."""
+        with self._lock:
+            return self._joint_cycles.incomplete + self._pose_cycles.incomplete
+
     def state(self) -> ArmState | None:
-        """The latest feedback with faults judged now; None before joint feedback arrived."""
+        """The latest feedback with faults judged now; None before a whole joint reading arrived.
+        `stamp_ns` is that reading's time."""
         now_ns = time.time_ns()
         with self._lock:
             if not self._q_stamp_ns:

@@ -37,6 +37,11 @@ GRIPPER_COMMAND = 0x159
 LEADER_FOLLOWER = 0x470
 MOTOR_ENABLE = 0x471
 MOTOR_QUERY = 0x472
+# Host -> arm ids another node (a leader arm, a second host) may put on the bus: never feedback.
+COMMAND_IDS = frozenset({
+    MOTION_CTRL_1, MOTION_CTRL_2, *POSE_TARGET_IDS, *JOINT_TARGET_IDS, GRIPPER_COMMAND,
+    LEADER_FOLLOWER, MOTOR_ENABLE, MOTOR_QUERY,
+})
 
 # 0x150 b0
 STOP_NONE, STOP_QUICK, STOP_RESUME = 0, 1, 2

@@ -60,7 +60,7 @@ class FramePump(threading.Thread):
 
 
 class StatePump(threading.Thread):
-    """The state of a bus-less (replayed) arm, whenever its stamp moves, polled at `rate_hz`."""
+    """The state of a bus-less (replayed) arm, whenever its stamp moves on, polled at `rate_hz`."""
 
     def __init__(self, arm: Arm, sink: Callable[[Any], Any], rate_hz: float) -> None:
         super().__init__(name="pump-arm", daemon=True)
@@ -71,7 +71,7 @@ class StatePump(threading.Thread):
         last = 0
         while not self._halt.wait(self.period_s):
             state = self.arm.state()
-            if state is not None and state.stamp_ns != last:
+            if state is not None and state.stamp_ns > last:
                 last = state.stamp_ns
                 self.sink(state)
 
@@ -84,12 +84,17 @@ class StatePump(threading.Thread):
 def state_on_status_frame(arm: Callable[[], Arm], sink: Callable[[Any], Any]) -> Callable[[CanFrame], None]:
     """A CAN tap passing the arm's state on once per feedback cycle, at each arm-status frame
     (0x2A1, 200 Hz) heard: driven by the frames themselves, so a busy machine loses none.
+    Only a state newer than the last one passed goes on: after a cycle whose joint frames were
+    lost the driver still holds the previous reading, which was already passed.
     `arm` is a callable because the tap is made before the driver that calls it."""
+    last_ns = 0
 
     def tap(frame: CanFrame) -> None:
+        nonlocal last_ns
         if frame.arbitration_id == ARM_STATUS and frame.direction == "rx":
             state = arm().state()
-            if state is not None:
+            if state is not None and state.stamp_ns > last_ns:
+                last_ns = state.stamp_ns
                 sink(state)
 
     return tap
