@@ -29,7 +29,9 @@ image is the recorded frame whose capture stamp is nearest to t_k (images are ne
 Refused, with a message and nothing written: a truncated recording (a demonstration cut off
 mid-motion teaches the end of a motion that never happened; `gta-app recover` makes a readable
 copy to export deliberately), a recording missing a needed topic or its task, images that are
-not 640x480, and output files that already exist.
+not 640x480, follower states that are not each their own feedback cycle as /can/rx shows it
+(a driver that mixed cycles or took a leader's commands for feedback recorded states that go
+back in time, and they would become wrong targets), and output files that already exist.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ import numpy as np
 
 from gta_app.recording import topics
 from gta_app.recording.reader import Recording, RecordingError, open_recording
+from gta_app.recording.state_cycles import check_state_cycles
 
 FORMATS = ("gta-hdf5",)
 DATASET_NAME = "piper_joint"
@@ -163,6 +166,10 @@ def check_recording(path: Path) -> None:
         if last - first < _TICK_NS:
             raise ExportError(f"{path}: the state and both cameras overlap for {(last - first) / 1e9:.3f} s, "
                               f"less than one {RATE_HZ:g} Hz step")
+        cycles = check_state_cycles(recording)
+        problem = cycles.problem(recording.start_ns or 0) if cycles is not None else None
+        if problem is not None:
+            raise ExportError(f"{path}: {problem}")
         for camera in CAMERA_KEYS:
             topic = topics.image_topic(camera)
             message = next(recording.messages(topic))

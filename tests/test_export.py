@@ -13,9 +13,10 @@ import pytest
 from recording_samples import arm_state, textured_image
 from typer.testing import CliRunner
 
+from drivers.piper import codec
 from gta_app.cli import app
 from gta_app.export import ExportError, export_gta_hdf5, nearest, tick_stamps
-from gta_app.messages import Frame
+from gta_app.messages import CanFrame, Frame
 from gta_app.policy.action_space import JointSpace
 from gta_app.recording.writer import Recorder
 
@@ -34,16 +35,46 @@ def joint_path(t_s: np.ndarray) -> np.ndarray:
     return np.column_stack([q, gripper])
 
 
+def on_the_wire(q: np.ndarray) -> np.ndarray:
+    """Joints as 0x2A5-0x2A7 carry them (0.001 deg) and the driver decodes them."""
+    pairs = [codec.decode_frame(i, data) for i, data in zip(codec.JOINT_FEEDBACK_IDS, codec.encode_joints(q))]
+    return np.array([v for pair in pairs for v in (pair.first_rad, pair.second_rad)])
+
+
+def record_feedback_cycle(recorder: Recorder, stamp_ns: int, q: np.ndarray) -> None:
+    """The three joint frames of one cycle on /can/rx, the last of them at `stamp_ns`."""
+    for pair, data in enumerate(codec.encode_joints(q)):
+        recorder.record_can(CanFrame(stamp_ns - (2 - pair) * 130_000, codec.JOINT_FEEDBACK_IDS[pair], data, "rx"))
+
+
 def write_recording(path: Path, *, seconds: float = 1.2, task: str = "pick up the red cup", cameras=("primary", "wrist"),
-                    size: tuple[int, int] = (480, 640)) -> dict[str, list[tuple[int, np.ndarray]]]:
-    """A recording like `record` writes: 200 Hz follower states and frames from both cameras."""
+                    size: tuple[int, int] = (480, 640), feedback: str | None = None) -> dict[str, list[tuple[int, np.ndarray]]]:
+    """A recording like `record` writes: 200 Hz follower states and frames from both cameras.
+    `feedback` adds the follower's joint frames on /can/rx: "own" (each state is its own cycle,
+    as the driver records), "leader" (states stamped with and holding a leader's 0x157
+    command, as a driver that took commands for feedback recorded) or "stale" (one state
+    holds the joints of six cycles before)."""
     frames: dict[str, list[tuple[int, np.ndarray]]] = {camera: [] for camera in cameras}
     texture = textured_image(*size)
-    with Recorder(path, {"task": task, "kind": "demonstration"}, cameras=cameras, frame_queue_size=1000) as recorder:
+    with Recorder(path, {"task": task, "kind": "demonstration"}, cameras=cameras, frame_queue_size=1000,
+                  queue_size=100_000) as recorder:
+        history: list[np.ndarray] = []
         for k in range(int(seconds * 1e9 / STATE_PERIOD_NS) + 1):
             stamp = T0_NS + k * STATE_PERIOD_NS
             value = joint_path(np.array([(stamp - T0_NS) / 1e9]))[0]
-            recorder.record_state(arm_state(stamp, value[:6], float(value[6])))
+            q = value[:6]
+            if feedback is not None:
+                q = on_the_wire(q)
+                history.append(q)
+                record_feedback_cycle(recorder, stamp, q)
+            if feedback == "leader":  # the leader's target leads the measured joints
+                command = q + 0.03
+                stamp += 1_000_000
+                recorder.record_can(CanFrame(stamp, codec.JOINT_TARGET_IDS[2], codec.encode_joints(command)[2], "rx"))
+                q = np.concatenate([q[:4], command[4:]])
+            if feedback == "stale" and k == 40:
+                q = history[k - 6]
+            recorder.record_state(arm_state(stamp, q, float(value[6])))
         for camera in cameras:
             seq = 0
             while (stamp := T0_NS + FRAME_OFFSET_NS[camera] + seq * FRAME_PERIOD_NS[camera]) <= T0_NS + seconds * 1e9:
@@ -170,6 +201,25 @@ def test_missing_topics_task_and_wrong_image_size_are_refused_by_name(tmp_path: 
     with pytest.raises(ExportError, match=r"/camera/primary/image images are 320x240; .* needs 640x480"):
         export_gta_hdf5([tmp_path / "small.mcap"], tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_states_that_are_not_their_own_feedback_cycle_are_refused(tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    write_recording(tmp_path / "own.mcap", seconds=0.5, feedback="own")
+    assert export_gta_hdf5([tmp_path / "own.mcap"], out).episodes[0].frames == 15
+    for kind, reason in (("leader", "stamped with a joint frame that completes no feedback cycle"),
+                         ("stale", "its joints differ from the cycle completed at its stamp")):
+        write_recording(tmp_path / f"{kind}.mcap", seconds=0.5, feedback=kind)
+        target = tmp_path / f"out-{kind}"
+        with pytest.raises(ExportError) as error:
+            export_gta_hdf5([tmp_path / f"{kind}.mcap"], target)
+        wrong = "101 of 101" if kind == "leader" else "1 of 101"
+        assert f"{kind}.mcap: {wrong} /robot/state samples hold joints that are not their own feedback cycle's" in str(error.value)
+        assert reason in str(error.value) and "re-record" in str(error.value)
+        assert not target.exists()
+    result = CliRunner().invoke(app, ["export", str(tmp_path / "stale.mcap"), "--format", "gta-hdf5", "-o", str(out / "x")])
+    assert result.exit_code == 2 and "not their own feedback cycle" in result.output
+    assert not (out / "x").exists()
 
 
 def test_existing_outputs_and_unknown_formats_are_refused(tmp_path: Path) -> None:
