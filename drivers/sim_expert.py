@@ -29,7 +29,7 @@ import numpy as np
 from drivers.piper import codec
 from drivers.piper.bus_node import BusNode
 from drivers.piper.kinematics import GRIPPER_MAX_M, inverse_kinematics
-from drivers.sim_scene import FINGER_CENTER_Z_M, ArmStateSource, SimScene
+from drivers.sim_scene import FINGER_CENTER_Z_M, ArmStateSource, SceneObject, SimScene
 
 RATE_HZ = 200.0
 TILT_RAD = math.radians(30.0)
@@ -69,6 +69,13 @@ class _Segment:
     @property
     def end_s(self) -> float:
         return self.start_s + self.duration_s
+
+
+def grasp_point(obj: SceneObject, table_height_m: float) -> np.ndarray:
+    """Where the expert closes the fingers on `obj` standing where the setup puts it: over
+    its centre, half its height up (at least 2.5 cm, the fingers' reach over the table)."""
+    x, y = obj.position_m
+    return np.array([x, y, table_height_m + max(obj.height_m / 2.0, 0.025)])
 
 
 def grasp_pose(x: float, y: float, tcp_z: float) -> np.ndarray:
@@ -148,9 +155,7 @@ class SimExpert(BusNode):
 
     def _plan(self, target: str, q_now: np.ndarray) -> list[_Segment]:
         obj = self.scene.objects[target]
-        x, y = obj.position_m
-        table = self.scene.table_height_m
-        grasp_z = table + max(obj.height_m / 2.0, 0.025)
+        x, y, grasp_z = (float(c) for c in grasp_point(obj, self.scene.table_height_m))
         seed = REACH_SEED.copy()
         seed[0] = math.atan2(y, x)
         above = self._ik(x, y, grasp_z + ABOVE_M, seed, target)

@@ -310,7 +310,8 @@ def export(
         _usage(str(exc))
     for episode in report.episodes:
         kind = "" if episode.rollout_of is None else f" (a policy rollout of checkpoint {episode.rollout_of})"
-        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}{kind}")
+        cot = ", chains of thought from the simulator" if episode.annotated else ""
+        typer.echo(f"wrote {episode.output}: {episode.frames} frames at 30 Hz, {episode.instruction!r}{kind}{cot}")
         if episode.warning:
             typer.echo(f"warning: {episode.warning}", err=True)
     frames = report.joint_norm_stats["num_frames"]

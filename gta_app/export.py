@@ -29,6 +29,12 @@ state at t_k is linearly interpolated between the two recorded follower states a
 arrive at ~200 Hz; the follower's measured state, /robot/state, is what the robot did); each
 image is the recorded frame whose capture stamp is nearest to t_k (images are never blended).
 
+Recordings of the simulated cell also get chains of thought from simulator truth
+(`gta_app.sim_cot`): `/gripper_position` and `attrs["gripper_2d_valid"]` in the episode file
+and `annotations/<episode stem>.json`, in the layout the reference's CoT handlers read, with
+`annotation_dir` in the meta naming that folder. Other recordings have no truth to draw
+from and get none; the meta names `annotation_dir` when any episode has one.
+
 Policy rollouts (`gta-app run` recordings) are refused unless asked for (`include_rollouts`):
 their joint targets are what a policy did, not an expert, and training on them unnoticed
 teaches the policy its own mistakes. Exported ones are named in the report and marked in
@@ -55,6 +61,7 @@ import numpy as np
 
 from gta_app.recording import topics
 from gta_app.recording.reader import Recording, RecordingError, open_recording
+from gta_app.sim_cot import episode_annotation, pick_target, scene_truth
 
 FORMATS = ("gta-hdf5",)
 DATASET_NAME = "piper_joint"
@@ -62,6 +69,8 @@ JOINT_STATES = "joint_states"
 CAMERA_KEYS = {"primary": "observation/agentview_rgb", "wrist": "observation/eye_in_hand_rgb"}
 INSTRUCTION_ATTR = "instruction"
 TIMESTAMPS = "timestamps"
+GRIPPER_2D = "gripper_position"  # [T, 2] primary-image pixels of the flange (the CoT handlers' gripper track)
+ANNOTATION_DIR = "annotations"
 RATE_HZ = 30.0
 IMAGE_SHAPE = (480, 640, 3)
 META_FILE = f"{DATASET_NAME}_meta.json"
@@ -97,6 +106,7 @@ class ExportedEpisode:
     frames: int
     instruction: str
     rollout_of: str | None = None  # the checkpoint of a policy rollout; None for a demonstration
+    annotated: bool = False  # a CoT annotation was written (recordings of the simulated cell)
 
     @property
     def warning(self) -> str | None:
@@ -170,6 +180,12 @@ def check_recording(path: Path, *, include_rollouts: bool = False) -> None:
             )
         if not recording.metadata.get("task", "").strip():
             raise ExportError(f"{path}: the episode metadata has no task, so there is no instruction to export")
+        truth = scene_truth(recording.metadata)
+        if truth is not None:
+            try:
+                pick_target(truth, recording.metadata["task"])
+            except ValueError as exc:
+                raise ExportError(f"{path}: no chain of thought can be written: {exc}") from None
         checkpoint = rollout_checkpoint(recording.metadata)
         if checkpoint is not None and not include_rollouts:
             raise ExportError(f"{path} is a policy rollout (checkpoint {checkpoint}), not a demonstration: its joint "
@@ -202,10 +218,11 @@ def _spans(recording: Recording) -> dict[str, tuple[int, int]]:
     return spans
 
 
-def _write_episode(source: Path, output: Path, compression: str) -> tuple[ExportedEpisode, np.ndarray]:
+def _write_episode(source: Path, output: Path, compression: str) -> tuple[ExportedEpisode, np.ndarray, dict | None]:
     with open_recording(source) as recording:
         instruction = recording.metadata["task"].strip()
         rollout_of = rollout_checkpoint(recording.metadata)
+        truth = scene_truth(recording.metadata)
         state_ns, values = [], []
         images: dict[str, tuple[list[int], list[bytes]]] = {camera: ([], []) for camera in CAMERA_KEYS}
         image_topics = {topics.image_topic(camera): camera for camera in CAMERA_KEYS}
@@ -228,6 +245,9 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
     at = (ticks - ticks[0]).astype(np.float64)
     rel = (state_stamps - ticks[0]).astype(np.float64)
     joint_states = np.column_stack([np.interp(at, rel, state_values[:, i]) for i in range(7)])
+    annotation = None
+    if truth is not None:  # the simulated cell: chains of thought from its truth
+        annotation, gripper_2d = episode_annotation(truth, instruction, joint_states, output)
     joint_states[:, :6] *= DEG_PER_RAD
 
     partial = output.with_name(output.name + ".partial")
@@ -244,6 +264,9 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
                     if index != decoded_index:  # a frame nearest to several ticks is decoded once
                         decoded_index, decoded = index, _decode_jpeg(jpegs[index], f"{source} {camera}")
                     dataset[row] = decoded
+            if annotation is not None:
+                f.create_dataset(GRIPPER_2D, data=gripper_2d, dtype=np.float64)
+                f.attrs["gripper_2d_valid"] = True
             f.attrs[INSTRUCTION_ATTR] = instruction
             f.attrs["source_recording"] = str(source)
             f.attrs["episode_kind"] = "demonstration" if rollout_of is None else topics.ROLLOUT_KIND
@@ -257,14 +280,16 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
         os.replace(partial, output)
     finally:
         partial.unlink(missing_ok=True)
-    return ExportedEpisode(source, output, len(ticks), instruction, rollout_of), joint_states
+    return ExportedEpisode(source, output, len(ticks), instruction, rollout_of, annotation is not None), joint_states, annotation
 
 
-def dataset_meta(datalist: Sequence[Path], stats: dict, resize_short_side: int | None = None) -> dict:
+def dataset_meta(datalist: Sequence[Path], stats: dict, resize_short_side: int | None = None,
+                 annotation_dir: Path | None = None) -> dict:
     """The meta file `datasets/dataset.py` reads. `resize_short_side` is the geometry the
     training pipeline feeds (a bilinear square of that side; null: frames as recorded),
-    named always so a reader sees which one the checkpoint will be trained on."""
-    return {
+    named always so a reader sees which one the checkpoint will be trained on.
+    `annotation_dir` holds the episodes' CoT annotations, when there are any."""
+    meta = {
         "dataset_name": DATASET_NAME,
         "observation_key": list(CAMERA_KEYS.values()),
         "language_instruction_key": INSTRUCTION_ATTR,
@@ -272,6 +297,14 @@ def dataset_meta(datalist: Sequence[Path], stats: dict, resize_short_side: int |
         "joint_norm_stats": stats,
         "resize_short_side": resize_short_side,
     }
+    if annotation_dir is not None:
+        meta["annotation_dir"] = str(Path(annotation_dir).resolve())
+    return meta
+
+
+def annotation_path(output_dir: Path, episode: Path) -> Path:
+    """Where the reference's CoT handlers look for an episode's annotation."""
+    return output_dir / ANNOTATION_DIR / f"{episode.stem}.json"
 
 
 def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression: str = "gzip",
@@ -292,7 +325,9 @@ def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression
     if clashes:
         raise ExportError(f"two recordings would both be exported as {', '.join(clashes)}; export them separately")
     meta_path, stats_path = output_dir / META_FILE, output_dir / STATS_FILE
-    existing = [p for p in (*(output_path(s, output_dir) for s in sources), meta_path, stats_path) if p.exists()]
+    outputs = [output_path(s, output_dir) for s in sources]
+    existing = [p for p in (*outputs, *(annotation_path(output_dir, o) for o in outputs), meta_path, stats_path)
+                if p.exists()]
     if existing:
         raise ExportError(f"{', '.join(map(str, existing))} already exist(s); exports never overwrite: choose another -o")
     for source in sources:
@@ -300,14 +335,21 @@ def export_gta_hdf5(recordings: Sequence[Path], output_dir: Path, *, compression
     output_dir.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     try:
-        episodes, arrays = [], []
+        episodes, arrays, annotations = [], [], {}
         for source in sources:
-            episode, joint_states = _write_episode(source, output_path(source, output_dir), compression)
+            episode, joint_states, annotation = _write_episode(source, output_path(source, output_dir), compression)
             written.append(episode.output)
             episodes.append(episode)
             arrays.append(joint_states)
+            if annotation is not None:
+                annotations[annotation_path(output_dir, episode.output)] = annotation
+        for path, annotation in annotations.items():
+            path.parent.mkdir(exist_ok=True)
+            path.write_text(json.dumps(annotation) + "\n")
+            written.append(path)
         stats = joint_norm_stats(arrays)
-        meta = dataset_meta([e.output for e in episodes], stats, resize_short_side)
+        meta = dataset_meta([e.output for e in episodes], stats, resize_short_side,
+                            output_dir / ANNOTATION_DIR if annotations else None)
         for path, value in ((stats_path, stats), (meta_path, meta)):
             path.write_text(json.dumps(value, indent=2) + "\n")
             written.append(path)

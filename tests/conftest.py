@@ -13,3 +13,22 @@ def tiny_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Pat
     from gta_app.policy.tiny import write_tiny_checkpoint
 
     return write_tiny_checkpoint(tmp_path_factory.mktemp("tiny-checkpoint"))
+
+
+@pytest.fixture(scope="session")
+def sim_export(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The meta file of one `record --sim` demonstration ("pick up the red cup", 4.5 s,
+    past the lift) exported by `export` (lzf), annotations included."""
+    from typer.testing import CliRunner
+
+    from gta_app.cli import app
+
+    base = tmp_path_factory.mktemp("sim-export")
+    runner = CliRunner()
+    recorded = runner.invoke(app, ["record", "--sim", "--task", "pick up the red cup", "--duration", "4.5",
+                                   "--output-dir", str(base / "rec")], input="keep\n")
+    assert recorded.exit_code == 0, recorded.output
+    exported = runner.invoke(app, ["export", *map(str, sorted((base / "rec").glob("*.mcap"))), "-o", str(base / "out"),
+                                   "--compression", "lzf"])
+    assert exported.exit_code == 0, exported.output
+    return base / "out" / "piper_joint_meta.json"
