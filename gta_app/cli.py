@@ -323,6 +323,68 @@ def export(
                    f"\"resize_short_side\": {resize_short_side} to its config.json")
 
 
+@app.command()
+def train(
+    data: list[Path] = typer.Argument(..., help="`gta-app export` directories (or their piper_joint_meta.json) to train on."),
+    output: Path = typer.Option(..., "--output", "-o", help="Run directory: base-model/, ckpt-<step>/ and train.json."),
+    steps: int = typer.Option(3000, "--steps", help="Optimizer steps in all (with --resume: up to this many)."),
+    batch_size: int = typer.Option(4, "--batch-size", help="Samples per step."),
+    lr: float = typer.Option(1e-3, "--lr", help="Peak learning rate (AdamW; linear warm-up, cosine decay to a tenth)."),
+    save_every: int = typer.Option(500, "--save-every", help="Write a checkpoint every N steps (and at the end)."),
+    seed: int = typer.Option(0, "--seed", help="Seeds the initial weights, sample order, augmentation and noise."),
+    resize_short_side: int | None = typer.Option(
+        None, "--resize-short-side", help="Train on views resized to NxN (bilinear; recorded in the checkpoint). "
+        "Default: the export meta's resize_short_side."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in DIR from its newest checkpoint."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
+    threads: int | None = typer.Option(None, "--threads", help="CPU threads for torch (default: torch's; 1 is "
+                                        "fastest on a machine shared with other work)."),
+) -> None:
+    """Train the policy on exported demonstrations: CoT cross-entropy plus flow matching, as the reference does."""
+    import torch
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from gta_app.policy.checkpoint import CheckpointError
+    from gta_app.training.data import DataError, TrainingData
+    from gta_app.training.loop import NUM_ACTIONS, RUN_FILE, TrainError, TrainSettings, check_run_dir, train as train_run
+
+    if min(steps, batch_size, save_every) < 1 or not lr > 0:
+        _usage("--steps, --batch-size, --save-every and --lr must be positive")
+    if output.exists() and (output / RUN_FILE).is_file() != resume:
+        _usage(f"{output} holds a run: pass --resume to continue it, or choose another -o" if not resume
+               else f"{output} holds no run to resume")
+    if threads is not None:
+        if threads < 1:
+            _usage("--threads must be at least 1")
+        torch.set_num_threads(threads)
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dataset = TrainingData(data, num_actions=NUM_ACTIONS)
+        settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, save_every=save_every, seed=seed)
+        side = resize_short_side if resize_short_side is not None else dataset.resize_short_side
+        check_run_dir(output, dataset, settings, side)
+        typer.echo(f"training on {len(dataset)} samples of {len(dataset.episodes)} episode(s), {device}")
+        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("loss {task.fields[loss]} (cot {task.fields[cot]}, action {task.fields[action]})"),
+                   TextColumn("{task.fields[rate]} steps/s"), TimeRemainingColumn())
+        with Progress(*columns) as progress:
+            bar = progress.add_task("train", total=steps, loss="-", cot="-", action="-", rate="-")
+
+            def on_step(p) -> None:
+                task = progress.tasks[0]
+                if task.completed == 0 and p.step > 1:  # resumed: the rate counts from here
+                    progress.reset(bar, total=steps, completed=p.step - 1)
+                rate = f"{task.speed:.2f}" if task.speed else "-"
+                progress.update(bar, completed=p.step, loss=f"{p.losses['loss']:.3f}", cot=f"{p.losses['cot_loss']:.3f}",
+                                action=f"{p.losses['action_loss']:.3f}", rate=rate)
+
+            last = train_run(dataset, output, settings, resize_short_side=side, device=device, on_step=on_step)
+    except (DataError, TrainError, CheckpointError, OSError) as exc:
+        _usage(str(exc))
+    typer.echo(f"wrote {last}; run it with --checkpoint {last} --base-model {output / 'base-model'}")
+
+
 def entry() -> None:
     """The console script: the command runs, then the process ends without native teardown.
 

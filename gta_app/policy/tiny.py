@@ -186,19 +186,20 @@ def _write_json(path: Path, value: Any) -> None:
 
 
 def write_tiny_checkpoint(
-    out_dir: str | Path, seed: int = 0, *, action_mode: str = "joint", overrides: Mapping[str, Any] | None = None
+    out_dir: str | Path, seed: int = 0, *, action_mode: str = "joint", overrides: Mapping[str, Any] | None = None,
+    vlm_config: Qwen3VLConfig | None = None,
 ) -> tuple[Path, Path]:
     """Write `out_dir/ckpt-0` and `out_dir/base-model`; returns (checkpoint_dir, base_model_dir).
 
     `action_mode` is `joint` (the released Piper layout, with norm stats) or `ee6d`;
     `overrides` replace config.json keys (e.g. `use_soft_prompt`, `num_views`), and the
-    weights are made for the result.
+    weights are made for the result; `vlm_config` replaces `tiny_vlm_config()` (same tokens).
     """
     out_dir = Path(out_dir)
     checkpoint_dir, base_dir = out_dir / "ckpt-0", out_dir / "base-model"
     base_dir.mkdir(parents=True, exist_ok=True)
 
-    vlm_config = tiny_vlm_config()
+    vlm_config = vlm_config or tiny_vlm_config()
     vlm_config.save_pretrained(str(base_dir))
     _write_json(base_dir / "preprocessor_config.json", PREPROCESSOR_CONFIG)
     _write_tokenizer(base_dir)

@@ -1,0 +1,157 @@
+"""Training samples from `gta-app export` output, drawn as the reference's piper_joint handler draws them.
+
+Per episode (an HDF5 file of the meta's `datalist`, its annotation in `annotation_dir`):
+frames 0 .. T - 101 are candidates (`index_candidates`); at frame k the proprio is the
+normalised state at k / 30 s and the chunk is `num_actions` states evenly spaced over the
+next 3.33 s (linear interpolation, clamped to the last frame), the gripper channel clipped
+to [-1, 1], the right-arm half zeros (`build_left_right`, `action_slice`); a frame whose
+first step does not move is skipped, as the handler skips static segments. The CoT is the
+frame's chain of thought from the annotation (`sim_cot.frame_cot`).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+from gta_app.export import CAMERA_KEYS, DATASET_NAME, GRIPPER_2D, INSTRUCTION_ATTR, JOINT_STATES, RAD_PER_DEG, RATE_HZ, \
+    TRAINING_HORIZON
+from gta_app.policy.action_space import ACTION_DIMS, JointSpace
+from gta_app.policy.cot import format_cot
+from gta_app.sim_cot import frame_cot
+
+STATIC_EPS = 1e-5  # the handler's "skip static segments" threshold
+
+
+class DataError(ValueError):
+    """Training data that cannot be used; the message names the file and the reason."""
+
+
+@dataclass(frozen=True)
+class Episode:
+    path: Path
+    instruction: str
+    states: np.ndarray  # [T, 7] physical (rad, m)
+    annotation: dict
+    gripper_2d: np.ndarray | None  # [T, 2] primary-image pixels, None when not valid
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One training example before tokenisation and image preprocessing."""
+
+    episode: int
+    frame: int
+    task: str
+    cot_text: str
+    primary: np.ndarray  # [H, W, 3] uint8
+    wrist: np.ndarray
+    proprio: np.ndarray  # [dim_action] float32, normalised
+    action: np.ndarray  # [num_actions, dim_action] float32, normalised
+
+
+def meta_path(path: Path) -> Path:
+    """An export directory or its meta file -> the meta file."""
+    path = Path(path)
+    return path / f"{DATASET_NAME}_meta.json" if path.is_dir() else path
+
+
+def _read_meta(path: Path) -> dict:
+    if not path.is_file():
+        raise DataError(f"{path}: no such export meta; pass an `gta-app export` directory or its {DATASET_NAME}_meta.json")
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"{path}: not a readable JSON meta file ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("dataset_name") != DATASET_NAME:
+        name = meta.get("dataset_name") if isinstance(meta, dict) else None
+        raise DataError(f"{path}: dataset_name is {name!r}; `gta-app train` reads {DATASET_NAME!r} exports of `gta-app export`")
+    if not meta.get("annotation_dir"):
+        raise DataError(f"{path} has no annotation_dir: its episodes have no chains of thought to train on "
+                        "(export recordings of the simulated cell)")
+    return meta
+
+
+def _read_episode(path: Path, annotation_dir: Path, meta: Path) -> Episode:
+    annotation_path = annotation_dir / f"{path.stem}.json"
+    if not annotation_path.is_file():
+        raise DataError(f"{meta}: episode {path.name} has no annotation {annotation_path}")
+    try:
+        annotation = json.loads(annotation_path.read_text())
+        with h5py.File(path, "r") as f:
+            missing = [key for key in (JOINT_STATES, *CAMERA_KEYS.values()) if key not in f]
+            if missing:
+                raise DataError(f"{path}: not a {DATASET_NAME} episode (no {', '.join(missing)})")
+            joints = f[JOINT_STATES][()]
+            instruction = str(f.attrs.get(INSTRUCTION_ATTR, "")).strip()
+            valid = bool(f.attrs.get("gripper_2d_valid", False)) and GRIPPER_2D in f
+            gripper_2d = f[GRIPPER_2D][()] if valid else None
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DataError(f"{path}: cannot read ({exc})") from None
+    if joints.ndim != 2 or joints.shape[1] != 7:
+        raise DataError(f"{path}: {JOINT_STATES} is {joints.shape}, expected [T, 7]")
+    states = joints.astype(np.float64)
+    states[:, :6] *= RAD_PER_DEG
+    return Episode(path, instruction, states, annotation, gripper_2d)
+
+
+class TrainingData:
+    """The episodes of one or more exports, as (episode, frame) samples."""
+
+    def __init__(self, exports: list[Path], num_actions: int, chunk_seconds: float = JointSpace.chunk_seconds) -> None:
+        if not exports:
+            raise DataError("no training data given")
+        self.num_actions, self.chunk_seconds = num_actions, chunk_seconds
+        self.metas = [meta_path(p) for p in exports]
+        self.episodes: list[Episode] = []
+        stats = None
+        for path in self.metas:
+            meta = _read_meta(path)
+            if stats is not None and any(meta["joint_norm_stats"][k] != stats[k] for k in ("q01", "q99")):
+                raise DataError(f"{path}: its joint_norm_stats differ from {self.metas[0]}'s; export all recordings "
+                                "together so one normalisation covers them")
+            stats = meta["joint_norm_stats"]
+            for episode in meta["datalist"]:
+                self.episodes.append(_read_episode(Path(episode), Path(meta["annotation_dir"]), path))
+        self.joint_norm_stats: dict = stats  # type: ignore[assignment]
+        self.resize_short_side: int | None = meta.get("resize_short_side")
+        self.space = JointSpace.from_stats(stats)
+        self.index = [(e, k) for e, episode in enumerate(self.episodes) for k in self._frames(episode)]
+        if not self.index:
+            raise DataError(f"{', '.join(map(str, self.metas))}: no episode is longer than {TRAINING_HORIZON} frames "
+                            f"({TRAINING_HORIZON / RATE_HZ:.1f} s) with motion, so there is nothing to train on")
+
+    def _frames(self, episode: Episode) -> list[int]:
+        frames = []
+        for k in range(max(0, len(episode.states) - TRAINING_HORIZON)):
+            first_step = self.trajectory(episode, k)[:2]
+            if np.abs(first_step[1] - first_step[0]).max() >= STATIC_EPS:
+                frames.append(k)
+        return frames
+
+    def trajectory(self, episode: Episode, frame: int) -> np.ndarray:
+        """[num_actions + 1, dim_action]: normalised states from frame's time over the chunk."""
+        times = np.arange(len(episode.states)) / RATE_HZ
+        now = times[frame]
+        at = np.linspace(now, min(now + self.chunk_seconds, times[-1]), self.num_actions + 1)
+        left = np.column_stack([np.interp(at, times, column) for column in self.space.normalize(episode.states).T])
+        left[:, -1] = np.clip(left[:, -1], -1.0, 1.0)
+        out = np.zeros((len(at), ACTION_DIMS["joint"]), np.float32)
+        out[:, self.space.joint_indices] = left
+        return out
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def sample(self, i: int) -> Sample:
+        e, frame = self.index[i]
+        episode = self.episodes[e]
+        with h5py.File(episode.path, "r") as f:
+            primary, wrist = (f[CAMERA_KEYS[c]][frame] for c in ("primary", "wrist"))
+        cot = frame_cot(episode.annotation, frame, episode.gripper_2d, gripper_2d_valid=episode.gripper_2d is not None)
+        trajectory = self.trajectory(episode, frame)
+        return Sample(e, frame, episode.instruction, format_cot(cot), primary, wrist, trajectory[0], trajectory[1:])

@@ -1,0 +1,206 @@
+"""The training loop: a seeded run into DIR, checkpoints in the official layout, resumable.
+
+DIR holds `train.json` (the run's data and settings), `base-model/` (the Qwen3-VL base
+files the checkpoints were trained from) and `ckpt-<step>/` directories, each a GTA-VLA
+checkpoint written by `save_checkpoint` (config.json, state.json, model.safetensors) plus
+`training_state.pt` (optimizer, schedule step, every random generator), so
+`Policy.load(DIR/ckpt-N, DIR/base-model)` runs it and `--resume` continues from the
+newest one exactly as if the run had not stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+from transformers import Qwen3VLConfig
+
+from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
+from gta_app.policy.tiny import tiny_gtavla_config, tiny_vlm_config, write_tiny_checkpoint
+from gta_app.training.augment import augment
+from gta_app.training.data import TrainingData
+from gta_app.training.objective import Objective, encode
+
+RUN_FILE = "train.json"
+RUN_FORMAT = "gta-app-train/1"
+STATE_FILE = "training_state.pt"
+BASE_MODEL = "base-model"
+NUM_ACTIONS = tiny_gtavla_config()["num_actions"]  # actions per chunk, over the chunk's 3.33 s
+
+
+class TrainError(ValueError):
+    """A run that cannot start or continue as asked; the message says why."""
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    steps: int = 3000
+    batch_size: int = 4
+    lr: float = 1e-3
+    warmup_steps: int = 100
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    save_every: int = 500
+    seed: int = 0
+
+
+@dataclass
+class Progress:
+    """What the loop reports after each step."""
+
+    step: int
+    losses: dict[str, float] = field(default_factory=dict)
+
+
+def small_vlm_config() -> Qwen3VLConfig:
+    """The tiny Qwen3-VL widened to 128 (2 layers more) with a standard 0.02 initialisation:
+    small enough to learn the simulated cell's CoT on two CPU cores within an hour."""
+    config = tiny_vlm_config()
+    text = config.text_config
+    text.hidden_size, text.intermediate_size, text.num_hidden_layers, text.head_dim = 128, 256, 6, 32
+    text.rope_parameters["mrope_section"] = [4, 6, 6]  # sums to head_dim / 2
+    text.initializer_range = 0.02
+    config.vision_config.out_hidden_size = 128
+    return config
+
+
+def small_gtavla_config(data: TrainingData, resize_short_side: int | None) -> dict:
+    """The checkpoint's config.json: the tiny head at width 128, a context long enough for
+    the instruction with guidance, a CoT budget for the byte tokenizer's whole CoT, and the
+    data's normalisation and view geometry."""
+    return tiny_gtavla_config() | {
+        "hidden_size": 128,
+        "depth": 4,
+        "proj_hidden_size": 192,
+        "max_len_seq": 512,
+        "cot_max_length": 768,
+        "joint_norm_stats": data.joint_norm_stats,
+        "resize_short_side": resize_short_side,
+    }
+
+
+def lr_at(step: int, settings: TrainSettings) -> float:
+    """Linear warm-up, then cosine decay to a tenth."""
+    if step < settings.warmup_steps:
+        return settings.lr * (step + 1) / settings.warmup_steps
+    progress = (step - settings.warmup_steps) / max(1, settings.steps - settings.warmup_steps)
+    return settings.lr * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def checkpoints(out_dir: Path) -> list[Path]:
+    """The run's complete checkpoints, oldest first."""
+    found = [p for p in out_dir.glob("ckpt-*") if (p / STATE_FILE).is_file() and p.name[5:].isdigit()]
+    return sorted(found, key=lambda p: int(p.name[5:]))
+
+
+def _run_record(data: TrainingData, settings: TrainSettings, resize_short_side: int | None) -> dict:
+    return {"format": RUN_FORMAT, "data": [str(p.resolve()) for p in data.metas], "settings": asdict(settings),
+            "resize_short_side": resize_short_side}
+
+
+def check_run_dir(out_dir: Path, data: TrainingData, settings: TrainSettings, resize_short_side: int | None) -> Path | None:
+    """The newest checkpoint of the run `out_dir` holds (None: a new run), refusing a
+    directory that holds something else or a run of other data or settings."""
+    record = _run_record(data, settings, resize_short_side)
+    run_file = out_dir / RUN_FILE
+    if not run_file.is_file():
+        if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())):
+            raise TrainError(f"{out_dir} is not empty and holds no `gta-app train` run; choose another -o")
+        return None
+    try:
+        previous = json.loads(run_file.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise TrainError(f"{run_file}: unreadable ({exc})") from None
+    if previous.get("format") != RUN_FORMAT:
+        raise TrainError(f"{out_dir} is not a `gta-app train` directory ({run_file} is something else)")
+    changed = [name for key, name in (("data", "DATA"), ("resize_short_side", "--resize-short-side"))
+               if previous.get(key) != record[key]]
+    changed += [f"--{k.replace('_', '-')}" for k, v in previous["settings"].items()
+                if k != "steps" and record["settings"][k] != v]
+    if changed:
+        raise TrainError(f"{out_dir} holds a run with other {', '.join(changed)}; resume it as it was or "
+                         "choose another -o")
+    found = checkpoints(out_dir)
+    if not found:
+        raise TrainError(f"{out_dir} has no complete checkpoint to resume from; remove it or choose another -o")
+    return found[-1]
+
+
+def _start(out_dir: Path, data: TrainingData, settings: TrainSettings, resize_short_side: int | None,
+           device: str) -> tuple[LoadedCheckpoint, int, dict | None]:
+    """The model to train, the step it is at and the training state to restore (None: fresh)."""
+    latest = check_run_dir(out_dir, data, settings, resize_short_side)
+    record = _run_record(data, settings, resize_short_side)
+    run_file = out_dir / RUN_FILE
+    if latest is not None:
+        loaded = load_checkpoint(latest, out_dir / BASE_MODEL, reasoner_device=device, actor_device=device)
+        state = torch.load(latest / STATE_FILE, weights_only=False)
+        run_file.write_text(json.dumps(record, indent=2) + "\n")  # a longer --steps continues the same run
+        return loaded, int(state["step"]), state
+    out_dir.mkdir(parents=True, exist_ok=True)
+    staging = out_dir / ".init"
+    config = small_gtavla_config(data, resize_short_side)
+    checkpoint, base = write_tiny_checkpoint(staging, settings.seed, overrides=config, vlm_config=small_vlm_config())
+    shutil.move(str(base), str(out_dir / BASE_MODEL))
+    loaded = load_checkpoint(checkpoint, out_dir / BASE_MODEL, reasoner_device=device, actor_device=device)
+    shutil.rmtree(staging)
+    run_file.write_text(json.dumps(record, indent=2) + "\n")
+    return loaded, 0, None
+
+
+def _save(out_dir: Path, loaded: LoadedCheckpoint, step: int, optimizer: torch.optim.Optimizer,
+          rng: random.Random, generator: torch.Generator) -> Path:
+    """Write ckpt-<step> (the state file last, so a checkpoint with one is complete)."""
+    path = save_checkpoint(out_dir / f"ckpt-{step}", loaded.config, loaded.vlm, loaded.head, step=step)
+    state = {"step": step, "optimizer": optimizer.state_dict(), "python_rng": rng.getstate(),
+             "torch_rng": torch.get_rng_state(), "noise_rng": generator.get_state()}
+    torch.save(state, path / STATE_FILE)
+    return path
+
+
+def train(data: TrainingData, out_dir: Path, settings: TrainSettings, *, resize_short_side: int | None,
+          device: str = "cpu", on_step: Callable[[Progress], None] = lambda progress: None) -> Path:
+    """Train (or resume) the run in `out_dir` up to `settings.steps`; returns the last checkpoint."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(settings.seed)
+    loaded, step, state = _start(out_dir, data, settings, resize_short_side, device)
+    parameters = [p for module in (loaded.vlm, loaded.head) for p in module.parameters()]
+    unique = list({id(p): p for p in parameters}.values())  # the tied embedding once
+    optimizer = torch.optim.AdamW(unique, lr=settings.lr, weight_decay=settings.weight_decay)
+    rng = random.Random(settings.seed)
+    generator = torch.Generator().manual_seed(settings.seed)
+    if state is not None:
+        optimizer.load_state_dict(state["optimizer"])
+        rng.setstate(state["python_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        generator.set_state(state["noise_rng"])
+    objective = Objective(loaded)
+    loaded.vlm.train()
+    loaded.head.train()
+    last = out_dir / f"ckpt-{step}"
+    while step < settings.steps:
+        batch = []
+        for i in rng.sample(range(len(data)), min(settings.batch_size, len(data))):
+            sample = data.sample(i)
+            episode = data.episodes[sample.episode]
+            instruction = augment(sample.task, episode.annotation, sample.frame, episode.gripper_2d, rng)
+            batch.append(encode(loaded, sample, instruction))
+        for group in optimizer.param_groups:
+            group["lr"] = lr_at(step, settings)
+        losses = objective(batch, generator)
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        torch.nn.utils.clip_grad_norm_(unique, settings.grad_clip)
+        optimizer.step()
+        step += 1
+        on_step(Progress(step, {k: float(v.detach()) for k, v in losses.items()}))
+        if step % settings.save_every == 0 or step == settings.steps:
+            last = _save(out_dir, loaded, step, optimizer, rng, generator)
+    return last
