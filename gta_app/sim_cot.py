@@ -86,7 +86,8 @@ def object_box(camera: CameraModel, obj: SceneObject, pose: np.ndarray) -> Pixel
     return (float(x1), float(y1), float(x2), float(y2))
 
 
-def object_boxes(camera: CameraModel, objects: Sequence[SceneObject], poses: Mapping[str, np.ndarray]) -> dict[str, PixelBox]:
+def object_boxes(camera: CameraModel, objects: Sequence[SceneObject],
+                 poses: Mapping[str, np.ndarray]) -> dict[str, PixelBox]:
     """Every visible object's pixel box, for any layout of `objects` at `poses`."""
     boxes = {obj.name: object_box(camera, obj, poses[obj.name]) for obj in objects}
     return {name: box for name, box in boxes.items() if box is not None}

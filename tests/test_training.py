@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
-import shutil
+import random
+import re
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,11 @@ from typer.testing import CliRunner
 from gta_app.cli import app
 from gta_app.messages import Frame, Guidance
 from gta_app.policy.checkpoint import load_checkpoint
+from gta_app.policy.cot import box_tag
 from gta_app.policy.policy import Policy
+from gta_app.policy.prompt import build_instruction, build_prompt
+from gta_app.sim_cot import frame_cot
+from gta_app.training.augment import AUG_RATIO, MODES, augment, guidance_for
 from gta_app.training.data import TrainingData
 from gta_app.training.loop import NUM_ACTIONS, TrainSettings, train
 from gta_app.training.objective import Objective, encode
@@ -41,7 +47,9 @@ def fixed_batch_loss(data: TrainingData, checkpoint: Path, base: Path) -> float:
 def test_samples_follow_the_handler(data: TrainingData) -> None:
     sample = data.sample(0)
     assert sample.action.shape == (NUM_ACTIONS, 14) and not sample.action[:, 7:].any()
-    assert np.allclose(sample.proprio[:7], data.space.normalize(data.episodes[0].states[sample.frame]), atol=1e-6)
+    expected = data.space.normalize(data.episodes[0].states[sample.frame])
+    expected[6] = np.clip(expected[6], -1.0, 1.0)  # the gripper channel, clipped as the handler clips it
+    assert np.allclose(sample.proprio[:7], expected, atol=1e-6)
     assert sample.cot_text.startswith("<|cot_start|><TASK>pick up the red cup</TASK>")
     assert max(frame for _, frame in data.index) < len(data.episodes[0].states) - 100
 
@@ -120,3 +128,50 @@ def test_the_command_trains_and_refuses_bad_data(sim_export: Path, tmp_path: Pat
         assert not (tmp_path / name).exists()
     assert [p.name for p in busy.iterdir()] == ["notes.txt"]
     assert sorted(p.name for p in out.iterdir()) == ["base-model", "ckpt-2", "train.json"]
+
+
+def test_augmentation_writes_the_frames_guidance_in_the_reference_mode_mix(data: TrainingData) -> None:
+    episode = data.episodes[0]
+    frame, task = 30, episode.instruction
+    cot = frame_cot(episode.annotation, frame, episode.gripper_2d)
+
+    def written(mode: str) -> str:
+        guidance = guidance_for(episode.annotation, frame, episode.gripper_2d, mode)
+        return build_instruction(task, guidance, (640, 480))
+
+    assert written("pick_box") == written("pick_and_place") == f"pick up the {box_tag(cot.pick[1])}"
+    assert written("place_box") == task  # a pick has no place box
+    point = re.fullmatch(r"pick up the red cup with affordance <\|affordance_2d_start\|>\((\d+),(\d+)\)"
+                         r"<\|affordance_2d_end\|>", written("affordance_2d"))
+    assert point and np.abs(np.subtract(tuple(map(int, point.groups())), cot.affordance)).max() <= 2
+    path = ";".join(f"({x},{y})" for x, y in cot.gripper_path)
+    assert written("gripper_path_2d") == (
+        f"{task}, follow the gripper path <|gripper_path_2d_start|>{path}<|gripper_path_2d_end|>")
+
+    rng, draws = random.Random(0), 4000
+    kinds = Counter()
+    for _ in range(draws):
+        text = augment(task, episode.annotation, frame, episode.gripper_2d, rng)
+        kinds["box" if "<|box_start|>" in text else "point" if "affordance" in text else
+              "path" if "gripper_path" in text else "none"] += 1
+    expected = {"box": AUG_RATIO * (MODES["pick_box"] + MODES["pick_and_place"]),
+                "point": AUG_RATIO * MODES["affordance_2d"], "path": AUG_RATIO * MODES["gripper_path_2d"]}
+    expected["none"] = 1 - sum(expected.values())
+    for kind, share in expected.items():
+        assert abs(kinds[kind] / draws - share) < 0.03, (kind, kinds)
+
+
+def test_teacher_forced_features_are_the_reasoners_on_the_prompt(data: TrainingData, tiny_checkpoint) -> None:
+    """The objective feeds the model as the runtime's reasoner does (image, M-RoPE positions, layers)."""
+    loaded = load_checkpoint(*tiny_checkpoint)
+    sample = data.sample(3)
+    encoded = encode(loaded, sample, sample.task)
+    policy = Policy(loaded, speculative=False)
+    text = build_prompt(sample.task, loaded.image_preprocessor.num_tokens(encoded.primary))
+    prompt = policy.reasoner.encode(sample.primary, text)
+    _, step = policy.reasoner.prefill(prompt)
+    with torch.no_grad():
+        _, features = Objective(loaded)._vlm(encoded)
+    length = prompt.input_ids.shape[1]
+    assert torch.equal(encoded.input_ids[0, :length], prompt.input_ids[0].cpu())
+    assert torch.allclose(features[:length], step.features, rtol=1e-4, atol=1e-3)

@@ -55,7 +55,7 @@ def guidance_for(annotation: Mapping, frame: int, gripper_2d: np.ndarray | None,
         place = _box(last[0], subtask.get("place_location") or subtask.get("target_location")) if last else None
     if mode == "affordance_2d" and gripper_2d is not None and key.get("gripper_2d"):
         x, y = key["gripper_2d"]
-        point = Point(float(x), float(y), phrase=pick_name)
+        point = Point(int(x), int(y), phrase=pick_name)  # whole pixels, as the augmenter reads it
     if mode == "gripper_path_2d" and gripper_2d is not None:
         end = min(subtask["frame_range"][1], len(gripper_2d) - 1)
         rows = [(float(x), float(y)) for x, y in gripper_2d[frame : end + 1] if not (np.isnan(x) or np.isnan(y))]

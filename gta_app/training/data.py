@@ -18,8 +18,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from gta_app.export import CAMERA_KEYS, DATASET_NAME, GRIPPER_2D, INSTRUCTION_ATTR, JOINT_STATES, RAD_PER_DEG, RATE_HZ, \
-    TRAINING_HORIZON
+from gta_app.export import (CAMERA_KEYS, DATASET_NAME, GRIPPER_2D, INSTRUCTION_ATTR, JOINT_STATES, RAD_PER_DEG,
+                            RATE_HZ, TRAINING_HORIZON)
 from gta_app.policy.action_space import ACTION_DIMS, JointSpace
 from gta_app.policy.cot import format_cot
 from gta_app.sim_cot import frame_cot
@@ -62,14 +62,16 @@ def meta_path(path: Path) -> Path:
 
 def _read_meta(path: Path) -> dict:
     if not path.is_file():
-        raise DataError(f"{path}: no such export meta; pass an `gta-app export` directory or its {DATASET_NAME}_meta.json")
+        raise DataError(f"{path}: no such export meta; pass a `gta-app export` directory "
+                        f"or its {DATASET_NAME}_meta.json")
     try:
         meta = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DataError(f"{path}: not a readable JSON meta file ({exc})") from None
     if not isinstance(meta, dict) or meta.get("dataset_name") != DATASET_NAME:
         name = meta.get("dataset_name") if isinstance(meta, dict) else None
-        raise DataError(f"{path}: dataset_name is {name!r}; `gta-app train` reads {DATASET_NAME!r} exports of `gta-app export`")
+        raise DataError(f"{path}: dataset_name is {name!r}; `gta-app train` reads the {DATASET_NAME!r} "
+                        "exports of `gta-app export`")
     if not meta.get("annotation_dir"):
         raise DataError(f"{path} has no annotation_dir: its episodes have no chains of thought to train on "
                         "(export recordings of the simulated cell)")

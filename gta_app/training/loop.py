@@ -104,7 +104,8 @@ def _run_record(data: TrainingData, settings: TrainSettings, resize_short_side: 
             "resize_short_side": resize_short_side}
 
 
-def check_run_dir(out_dir: Path, data: TrainingData, settings: TrainSettings, resize_short_side: int | None) -> Path | None:
+def check_run_dir(out_dir: Path, data: TrainingData, settings: TrainSettings,
+                  resize_short_side: int | None) -> Path | None:
     """The newest checkpoint of the run `out_dir` holds (None: a new run), refusing a
     directory that holds something else or a run of other data or settings."""
     record = _run_record(data, settings, resize_short_side)
