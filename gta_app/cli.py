@@ -132,6 +132,7 @@ def run(
     from gta_app.runtime.cell import parse_sim_fault
     from gta_app.runtime.session import RunOptions, Session
 
+    task = _task(task)
     if sim and replay is not None:
         _usage("--sim and --replay exclude each other")
     if record is not None and no_record:
@@ -153,7 +154,7 @@ def run(
     flags = {"point": point, "box": box, "place_box": place_box, "trace": trace,
              "object_phrase": object_phrase, "place_phrase": place_phrase}
     try:
-        guidance = guidance_from_flags((primary.width, primary.height), **flags)
+        guidance = guidance_from_flags((primary.width, primary.height), task=task, **flags)
     except GuidanceError as exc:
         _usage(str(exc))
     typed = " ".join(f"--{k.replace('_phrase', '').replace('_', '-')} {v}" for k, v in flags.items() if v is not None)
@@ -167,6 +168,17 @@ def run(
 def _usage(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
+
+
+def _task(text: str) -> str:
+    """--task stripped, or exit 2 when it is empty or holds a prompt token (the console's rule)."""
+    from gta_app.guidance import GuidanceError, clean_task
+
+    try:
+        return clean_task(text, "--task")
+    except GuidanceError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2) from None
 
 
 @app.command()
@@ -244,9 +256,8 @@ def record(
         sim_demonstration_cell,
     )
 
+    task = _task(task)
     setup = load_setup(config)
-    if not task.strip():
-        _usage("--task must say what is being demonstrated")
     sink = EpisodeSink()
     try:
         use_sim = sim or setup.arm.driver == "sim"

@@ -3,6 +3,10 @@
 Coordinates are primary-image pixels (x right, y down; 0..width and 0..height inclusive,
 so a box may reach the image edge). Every malformed input raises `GuidanceError` with one
 message that says what is wrong and how to write it; nothing is applied on error.
+
+A place box always names its place: the reference writes a box in place of its phrase in
+the task and appends it when there is no phrase, so a place box without one (or with one
+the task does not contain) reads exactly like a pick box, and the model would pick there.
 """
 
 from __future__ import annotations
@@ -13,12 +17,12 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from gta_app.messages import Box, Guidance, Point, Trace
-from gta_app.policy.prompt import reserved_token_in
+from gta_app.policy.prompt import place_phrase_written, reserved_token_in
 
 _GRAMMAR: tuple[tuple[str, str], ...] = (
     ("p X Y [phrase]", "affordance point"),
     ("b X1 Y1 X2 Y2 [phrase]", "pick box (corners in any order)"),
-    ("place X1 Y1 X2 Y2 [phrase]", "place box"),
+    ("place X1 Y1 X2 Y2 PHRASE", "place box; PHRASE: the task's words it marks"),
     ("t X1 Y1 X2 Y2 [X Y ...]", "gripper path, at least 2 points"),
     ("clear", "remove all guidance"),
     ("task TEXT", "new task"),
@@ -30,6 +34,12 @@ HELP_TEXT = "\n".join(f"{usage:<27}{what}".rstrip() for usage, what in _GRAMMAR)
     "\nNumbers are primary-image pixels, separated by spaces or commas."
 )
 _USAGE_OF = {usage.split()[0]: usage for usage, _ in _GRAMMAR}
+
+# The longest console line read; the reader drops a longer one unapplied. The longest useful
+# line is a task: its instruction may use `Policy.instruction_token_limit` tokens (697 with
+# the released checkpoints), a few characters each; a pasted trace of a few hundred points
+# fits too.
+MAX_LINE_CHARS = 4096
 
 
 class GuidanceError(ValueError):
@@ -174,14 +184,44 @@ def _trace(points: list[tuple[float, float]], image_size: tuple[int, int]) -> Tr
     return Trace(tuple(points))
 
 
-def _task(text: str) -> NewTask:
-    text = text.strip()
-    if not text:
-        raise GuidanceError(f"task needs text; usage: {_USAGE_OF['task']}")
-    token = reserved_token_in(text)
+def clean_task(text: str, what: str = "task") -> str:
+    """The task stripped; an empty one, or one holding a prompt token, raises `GuidanceError`.
+
+    The same rule for the console's `task TEXT`, `run --task` and `record --task` (`what`
+    names the input in the message).
+    """
+    stripped = text.strip()
+    if not stripped:
+        raise GuidanceError(f"{what} is empty: say what the robot should do, e.g. {what} \"pick the red cup\""
+                            if what.startswith("--") else f"task needs text; usage: {_USAGE_OF['task']}")
+    token = reserved_token_in(stripped)
     if token is not None:
-        raise GuidanceError(f"task text may not contain the prompt token {token}")
-    return NewTask(text)
+        raise GuidanceError(f"{what} text may not contain the prompt token {token}")
+    return stripped
+
+
+def _task(text: str) -> NewTask:
+    return NewTask(clean_task(text))
+
+
+def check_place_phrase(task: str, guidance: Guidance, *, flag: bool = False) -> None:
+    """Raise `GuidanceError` unless a place box replaces its phrase in `task`.
+
+    Otherwise the box would be appended like a pick box (the reference's serialisation for a
+    phrase it cannot find), and the model would be told to pick at the place.
+    """
+    place = guidance.place
+    if place is None or place_phrase_written(task, guidance):
+        return
+    how = "--place PHRASE" if flag else "place X1 Y1 X2 Y2 PHRASE"
+    if not place.phrase:
+        raise GuidanceError(f"a place box needs the words of the task it marks ({how}): without them it is "
+                            "written like a pick box and the model would pick there")
+    pick = guidance.pick
+    taken = " (the pick box already took it)" if pick is not None and pick.phrase and \
+        place.phrase.lower() in pick.phrase.lower() else ""
+    raise GuidanceError(f"the place box's phrase {place.phrase!r} is not in the task {task!r}{taken}: the box would be "
+                        "written like a pick box; give words the task contains, or change the task")
 
 
 # --------------------------------------------------------------------------- console
@@ -213,6 +253,9 @@ def _located_command(name: str, rest: str, image_size: tuple[int, int]) -> Comma
     if name == "p":
         return SetPoint(_point(values, phrase, image_size))
     box = _box(values, phrase, image_size)
+    if name == "place" and phrase is None:
+        raise GuidanceError("place needs the words of the task the box marks, e.g. place X1 Y1 X2 Y2 the bowl: "
+                            "without them it is written like a pick box and the model would pick there")
     return SetPick(box) if name == "b" else SetPlace(box)
 
 
@@ -294,9 +337,13 @@ def guidance_from_flags(
     trace: str | None = None,
     object_phrase: str | None = None,
     place_phrase: str | None = None,
+    task: str | None = None,
 ) -> Guidance:
     """Up-front guidance from `--point X,Y --box X1,Y1,X2,Y2 --place-box ... --trace "X,Y;X,Y"
-    --object PHRASE --place PHRASE`, with the console's rules and messages."""
+    --object PHRASE --place PHRASE`, with the console's rules and messages.
+
+    `--place-box` needs `--place`, and with `task` given the phrase must be in it.
+    """
     size = _image_size(image_size)
     for flag, phrase in (("--object", object_phrase), ("--place", place_phrase)):
         if phrase is not None and not phrase.strip():
@@ -306,7 +353,7 @@ def guidance_from_flags(
     if place_phrase is not None and place_box is None:
         raise GuidanceError("--place names what --place-box marks; give --place-box")
     object_phrase, place_phrase = _phrase(object_phrase), _phrase(place_phrase)
-    return Guidance(
+    guidance = Guidance(
         point=None if point is None else _point(_flag_numbers("--point", point, ("X", "Y")), object_phrase, size),
         pick=None if box is None else _box(_flag_numbers("--box", box, ("X1", "Y1", "X2", "Y2")), object_phrase, size),
         place=None
@@ -314,3 +361,9 @@ def guidance_from_flags(
         else _box(_flag_numbers("--place-box", place_box, ("X1", "Y1", "X2", "Y2")), place_phrase, size),
         trace=None if trace is None else _flag_trace(trace, size),
     )
+    if place_box is not None and place_phrase is None:
+        raise GuidanceError("--place-box needs --place PHRASE, the words of the task the box marks: without them "
+                            "the box is written like a pick box and the model would pick there")
+    if task is not None:
+        check_place_phrase(task, guidance, flag=True)
+    return guidance

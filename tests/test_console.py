@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from gta_app.guidance import GuidanceError, parse_line
+from gta_app.guidance import MAX_LINE_CHARS, GuidanceError, parse_line
 from gta_app.messages import Box, Event, Guidance, Point, ReasoningState, Trace
 from gta_app.policy.cot import parse_cot
 from gta_app.policy.prompt import build_instruction
@@ -250,3 +250,122 @@ def test_a_failing_status_source_is_reported_not_fatal():
     text = out.getvalue()
     assert "[status] unavailable: AttributeError: 'Session' object has no attribute 'actor'" in text
     assert "instruction: " in text and "console input closed" in text
+
+
+def _run_console(data: bytes, **kwargs) -> tuple[str, DirectiveHolder, list]:
+    """Feed `data` through a pipe (the console's fd path) until end of input."""
+    holder, out, reported = DirectiveHolder(kwargs.pop("task", TASK)), io.StringIO(), []
+    r, w = os.pipe()
+    stream = os.fdopen(r, "rb", buffering=0)
+    console = Console(stream, out, holder, image_size=SIZE, on_guidance_event=reported.append, **kwargs)
+    console.start()
+    view = memoryview(data)
+    while view:
+        view = view[os.write(w, view[:65536]):]
+    os.close(w)
+    deadline = time.monotonic() + 10
+    while console.reading and time.monotonic() < deadline:
+        time.sleep(0.01)
+    console.stop()
+    stream.close()
+    return out.getvalue(), holder, reported
+
+
+def test_an_over_long_line_is_refused_without_being_held_and_the_console_goes_on():
+    huge = "task " + "x" * 1_000_000
+    text, holder, reported = _run_console(f"{huge}\np 1 2\n{huge}".encode())
+    refusal = f"error: line too long: {len(huge)} characters (limit {MAX_LINE_CHARS}); nothing applied"
+    assert text.count(refusal) == 2  # one mid-stream, one cut off by the end of input
+    assert "x" * 100 not in text  # never echoed
+    assert holder.epoch == 1 and holder.current().task == TASK and holder.current().guidance.point == Point(1, 2)
+    assert [(e.applied, len(e.line) <= 80) for e in reported] == [(False, True), (True, True), (False, True)]
+    assert reported[0].line.startswith("task xxx") and reported[0].line.endswith("\u2026")
+
+
+def test_a_line_at_the_limit_is_read():
+    task = "pick " + "a" * (MAX_LINE_CHARS - len("task pick "))
+    text, holder, _ = _run_console(f"task {task}\n".encode())
+    assert holder.current().task == task and "line too long" not in text
+
+
+def test_a_change_the_model_cannot_take_is_refused_and_changes_nothing():
+    def check(instruction: str) -> str | None:
+        return f"the instruction would be {len(instruction)} tokens; this model takes at most 40" \
+            if len(instruction) > 40 else None
+
+    text, holder, reported = _run_console(
+        b"task pick up the red cube and then put it down gently next to the bowl\n"
+        b"t 0 0 100 100\n"
+        b"task pick the cube\n", check_instruction=check)
+    errors = [line for line in text.splitlines() if line.startswith("error: ")]
+    traced = build_instruction(TASK, Guidance(trace=Trace(((0, 0), (100, 100)))), SIZE)
+    assert errors == [
+        "error: task refused: the instruction would be 65 tokens; this model takes at most 40; nothing changed",
+        f"error: trace refused: the instruction would be {len(traced)} tokens; this model takes at most 40; "
+        "nothing changed",
+    ]
+    assert holder.epoch == 1 and holder.current().task == "pick the cube" and holder.current().guidance == Guidance()
+    assert [e.applied for e in reported] == [False, False, True]
+
+
+def test_a_place_box_needs_its_phrase_in_the_task():
+    text, holder, _ = _run_console(
+        b"place 400 300 500 400\n"  # no phrase: it would read as a pick box
+        b"place 400 300 500 400 tray\n"  # a phrase the task does not contain: appended, the same
+        b"place 400 300 500 400 the bowl\n"
+        b"task stack the cubes\n", task="put the red cube in the bowl")  # would drop the place phrase
+    errors = [line for line in text.splitlines() if line.startswith("error: ")]
+    assert errors[0].startswith("error: place needs the words of the task the box marks")
+    assert errors[1] == ("error: the place box's phrase 'tray' is not in the task 'put the red cube in the bowl': "
+                         "the box would be written like a pick box; give words the task contains, or change the task")
+    assert errors[2].startswith("error: the place box's phrase 'the bowl' is not in the task 'stack the cubes'")
+    assert holder.epoch == 1 and holder.current().guidance.place == Box(400, 300, 500, 400, "the bowl")
+    assert "instruction: put the red cube in <|box_start|>(625,625),(781,833)<|box_end|>" in text
+
+
+def test_change_replies_say_what_the_arm_waits_for():
+    state = {"holding": False}
+
+    def status():
+        d = holder.current()
+        return Status(d.epoch, d.task, describe_guidance(d.guidance), None, None, None, state["holding"], (), ())
+
+    holder, out = DirectiveHolder(TASK), io.StringIO()
+    console = Console(io.StringIO(), out, holder, image_size=SIZE, status=status, transition_s=3.0)
+    console.handle_line("p 10 10")
+    state["holding"] = True
+    console.handle_line("clear")
+    console._drain()
+    replies = [line for line in out.getvalue().splitlines() if line.startswith("ok: ")]
+    assert replies == [
+        "ok: epoch 1, guidance point (10,10); the arm holds until the first chunk of epoch 1 arrives (a reasoning "
+        "cycle, then an action chunk, limit 3 s), then moves on by itself",
+        "ok: epoch 2, guidance none; the arm stays held (see status; after go it waits for the first chunk of epoch 2)",
+    ]
+
+
+def test_status_lines_say_what_a_transition_waits_for_and_cut_free_text():
+    from gta_app.runtime.control import TransitionInfo
+
+    long = "z" * 5000
+    guidance = describe_guidance(Guidance(point=Point(1, 2, long), pick=Box(1, 2, 30, 40, long)))
+    assert len(guidance) < 120 and guidance.count("\u2026") == 2
+    waiting = Status(3, TASK, guidance, long, None, None, False, (), (long,), transition=TransitionInfo(3, 0.4, 3.0))
+    line = waiting.line()
+    assert "| holding pose: waiting for the first chunk of epoch 3 (limit 3 s) |" in line
+    assert len(line) < 500 and "z" * 200 not in line
+    held = Status(3, TASK, guidance, long, None, None, True, (long, long), (long,) * 3)
+    assert len(held.line()) < 1000 and held.line().count("\u2026") == 2 + 1 + 2 + 3
+    assert waiting.key() != Status(3, TASK, guidance, long, None, None, False, (), (long,)).key()
+
+
+def test_an_over_long_line_from_a_plain_stream_is_refused_too():
+    holder, out = DirectiveHolder(TASK), io.StringIO()
+    console = Console(io.StringIO("b 1 1 50 50 " + "y" * 10_000 + "\np 1 2\n"), out, holder, image_size=SIZE)
+    console.start()
+    deadline = time.monotonic() + 2
+    while console.reading and time.monotonic() < deadline:
+        time.sleep(0.01)
+    console.stop()
+    assert f"error: line too long: 10012 characters (limit {MAX_LINE_CHARS}); nothing applied" in out.getvalue()
+    assert holder.epoch == 1 and holder.current().guidance == Guidance(point=Point(1, 2))

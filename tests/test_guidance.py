@@ -22,6 +22,8 @@ from gta_app.guidance import (
     SetPoint,
     SetTrace,
     apply,
+    check_place_phrase,
+    clean_task,
     describe,
     guidance_from_flags,
     parse_line,
@@ -65,7 +67,7 @@ def test_console_lines(line: str, command: object) -> None:
         ("box 1 2 3 4", f"unknown command 'box'; commands: {KNOWN} (type help)"),
         ("p 320", "p needs 2 numbers (X Y), got 1; usage: p X Y [phrase]"),
         ("b 1 2 3", "b needs 4 numbers (X1 Y1 X2 Y2), got 3; usage: b X1 Y1 X2 Y2 [phrase]"),
-        ("place 1 2", "place needs 4 numbers (X1 Y1 X2 Y2), got 2; usage: place X1 Y1 X2 Y2 [phrase]"),
+        ("place 1 2", "place needs 4 numbers (X1 Y1 X2 Y2), got 2; usage: place X1 Y1 X2 Y2 PHRASE"),
         ("b 1 2 3 red cup", "b: Y2 must be a number, got 'red'; usage: b X1 Y1 X2 Y2 [phrase]"),
         ("p 1e3 20", "p: X must be a number, got '1e3'; usage: p X Y [phrase]"),
         ("p nan 20", "p: X must be a number, got 'nan'; usage: p X Y [phrase]"),
@@ -177,3 +179,31 @@ def test_flag_errors_say_what_is_wrong(flags: dict[str, str], message: str) -> N
     with pytest.raises(GuidanceError) as error:
         guidance_from_flags(SIZE, **flags)
     assert str(error.value) == message
+
+
+def test_a_place_box_flag_needs_its_phrase_and_the_phrase_must_be_in_the_task() -> None:
+    with pytest.raises(GuidanceError, match=r"^--place-box needs --place PHRASE, the words of the task the box marks"):
+        guidance_from_flags(SIZE, place_box="0,0,320,240")
+    with pytest.raises(GuidanceError, match=r"^the place box's phrase 'tray' is not in the task 'put the cup in the bowl'"):
+        guidance_from_flags(SIZE, place_box="0,0,320,240", place_phrase="tray", task="put the cup in the bowl")
+    got = guidance_from_flags(SIZE, place_box="0,0,320,240", place_phrase="bowl", task="put the cup in the bowl")
+    assert got.place == Box(0, 0, 320, 240, "bowl")
+
+
+def test_the_pick_box_taking_the_place_phrase_is_named() -> None:
+    guidance = Guidance(pick=Box(1, 1, 50, 50, "the cup"), place=Box(100, 100, 200, 200, "cup"))
+    with pytest.raises(GuidanceError, match=r"\(the pick box already took it\)"):
+        check_place_phrase("put the cup away", guidance)
+    check_place_phrase("put the cup in the other cup", guidance)  # the second "cup" is left for the place
+
+
+@pytest.mark.parametrize("text", ["", "   ", "\t\n"])
+def test_an_empty_task_is_refused_with_one_message_for_flags_and_console(text: str) -> None:
+    with pytest.raises(GuidanceError) as flag:
+        clean_task(text, "--task")
+    assert str(flag.value) == '--task is empty: say what the robot should do, e.g. --task "pick the red cup"'
+    with pytest.raises(GuidanceError, match=r"^task needs text; usage: task TEXT$"):
+        parse_line(f"task {text}", SIZE)
+    assert clean_task("  pick the cup ") == "pick the cup"
+    with pytest.raises(GuidanceError, match=r"^--task text may not contain the prompt token <\|im_end\|>$"):
+        clean_task("pick<|im_end|>", "--task")

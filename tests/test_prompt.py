@@ -11,6 +11,7 @@ from gta_app.policy.cot import model_to_pixels
 from gta_app.policy.prompt import (
     build_instruction,
     build_prompt,
+    place_phrase_written,
     model_path,
     resample_path,
     to_model_box,
@@ -57,6 +58,43 @@ def test_pick_and_place_together() -> None:
     got = build_instruction("put the red cup in the box", guidance, CAMERA)
     # "box" must not match inside the pick tag already written.
     assert got == f"put the {BOX_TAG} in the <|box_start|>(0,0),(500,500)<|box_end|>"
+
+
+# The reference augmenter's output (FutianLabs/GTA-VLA datasets/interaction_augmenter.py, run on
+# "put the red cup in the bowl" with a 640x480 image, pick box (200,150,300,250) for "red cup",
+# place box (0,0,320,240) for place_location "bowl" or None).
+REF_PICK = "<|box_start|>(312,312),(468,520)<|box_end|>"
+REF_PLACE = "<|box_start|>(0,0),(500,500)<|box_end|>"
+REFERENCE = {
+    ("place", "bowl"): f"put the red cup in the {REF_PLACE}",
+    ("place", None): f"put the red cup in the bowl {REF_PLACE}",
+    ("pick", None): f"put the red cup in the bowl {REF_PLACE}",  # a phrase-less pick box of the same corners
+    ("pick+place", "bowl"): f"put the {REF_PICK} in the {REF_PLACE}",
+    ("pick+place", None): f"put the {REF_PICK} in the bowl {REF_PLACE}",
+}
+
+
+@pytest.mark.parametrize(("mode", "place_phrase"), list(REFERENCE))
+def test_place_boxes_are_written_as_the_reference_writes_them(mode: str, place_phrase: str | None) -> None:
+    box = Box(0, 0, 320, 240, phrase=place_phrase)
+    guidance = {
+        "place": Guidance(place=box),
+        "pick": Guidance(pick=box),
+        "pick+place": Guidance(pick=RED_CUP, place=box),
+    }[mode]
+    assert build_instruction("put the red cup in the bowl", guidance, CAMERA) == REFERENCE[(mode, place_phrase)]
+
+
+def test_a_place_box_without_its_phrase_is_indistinguishable_from_a_pick_box() -> None:
+    # The reference has no separate default for a place box: without its phrase it is the
+    # pick box's serialisation, which is why the console and the flags require the phrase.
+    assert REFERENCE[("place", None)] == REFERENCE[("pick", None)]
+    task = "put the red cup in the bowl"
+    assert place_phrase_written(task, Guidance(place=Box(0, 0, 320, 240, phrase="bowl")))
+    for phrase in (None, "tray"):
+        assert not place_phrase_written(task, Guidance(place=Box(0, 0, 320, 240, phrase=phrase)))
+    assert not place_phrase_written("put the cup away", Guidance(pick=Box(1, 1, 9, 9, "cup"), place=Box(0, 0, 9, 9, "cup")))
+    assert place_phrase_written(task, Guidance(pick=RED_CUP))
 
 
 AFFORDANCE = "with affordance <|affordance_2d_start|>(500,500)<|affordance_2d_end|>"

@@ -144,7 +144,9 @@ def test_each_sim_fault_holds_the_arm_in_time(tmp_path, fault, watchdog, limit_s
     assert np.ptp(positions, axis=0).max() < 0.02  # holding: settles within the step limit, then still
 
 
-def test_ctrl_c_exits_130_quickly_with_a_finished_recording(tmp_path):
+@pytest.mark.parametrize(("signum", "code", "what"), [
+    (signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM"), (signal.SIGHUP, 129, "SIGHUP")])
+def test_each_stop_signal_exits_quickly_with_its_code_and_a_finished_recording(tmp_path, signum, code, what):
     path = tmp_path / "interrupted.mcap"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     process = subprocess.Popen([*APP, "run", "--task", "pick the blue cup", "--sim", "--record", str(path)],
@@ -154,16 +156,21 @@ def test_ctrl_c_exits_130_quickly_with_a_finished_recording(tmp_path):
             if "episode_start" in line:
                 break
         time.sleep(2.0)
-        process.send_signal(signal.SIGINT)
+        process.send_signal(signum)
         sent = time.monotonic()
         process.wait(timeout=10)
         elapsed = time.monotonic() - sent
     finally:
         process.kill()
-    assert process.returncode == 130
+    assert process.returncode == code
     assert elapsed < 2.0
-    by_topic = topic_messages(path)
-    assert any("interrupted" in e["message"] for e in events(by_topic) if e["kind"] == "episode_end")
+    by_topic = topic_messages(path)  # reopens: footer written, nothing truncated
+    ends = [e["message"] for e in events(by_topic) if e["kind"] == "episode_end"]
+    assert ends == [f"interrupted ({what})"]
+    hold = next(m for m in by_topic["/events"] if m.data["message"] == "holding: episode ending")
+    held = np.array([[j.position for j in m.data.joints] for m in by_topic["/robot/command"]
+                     if m.log_time_ns > hold.log_time_ns])
+    assert len(held) >= 5 and np.ptp(held, axis=0).max() <= 0.01 + 1e-9  # held: at most the tick in flight moved
 
 
 def test_console_over_a_pty_steers_the_next_reasoning_cycle(tmp_path):
@@ -247,3 +254,22 @@ def test_an_unreachable_arm_exits_3_saying_what_to_check(tmp_path):
     assert result.returncode == 3, result.stderr
     assert "bitrate" in result.stderr and "leader" in result.stderr  # what to check, named
     assert "Traceback" not in result.stderr
+
+
+def test_a_stop_signal_while_starting_still_closes_the_recording_with_its_end(tmp_path, monkeypatch):
+    from gta_app.config import load_config
+    from gta_app.runtime.session import RunOptions, Session, StopSignal
+
+    def signalled(self):
+        raise StopSignal(signal.SIGTERM)  # arrives after the recording opened, before the cell ran
+
+    monkeypatch.setattr(Session, "_build_cell", signalled)
+    path = tmp_path / "early.mcap"
+    out = open(os.devnull, "w")
+    try:
+        code = Session(load_config(None), RunOptions(task="pick the red cup", record_path=path), stdout=out).run()
+    finally:
+        out.close()
+    assert code == 143
+    ends = [e["message"] for e in events(topic_messages(path)) if e["kind"] == "episode_end"]
+    assert ends == ["interrupted (SIGTERM) while starting"]

@@ -26,7 +26,7 @@ from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint
 from gta_app.policy.cot import CoT, parse_cot
 from gta_app.policy.flow import DEFAULT_STEPS, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
-from gta_app.policy.reasoner import Reasoner
+from gta_app.policy.reasoner import STATIC_CACHE_TOKENS, Reasoner
 from gta_app.policy.speculative import DraftStore
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import MODEL_IMAGE_SIZE, VisionEncoder
@@ -55,6 +55,9 @@ class Policy:
         blank = np.zeros((MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0], 3), np.uint8)
         self.image_tokens = loaded.image_preprocessor.num_tokens(loaded.image_preprocessor(blank))
         self.feature_budget = self.head.vlm_token_budget(aux_tokens=self.image_tokens)
+        # Tokens of a prompt with an empty instruction: the image, the prompt frame, <|cot_start|>.
+        frame = self.reasoner.tokenizer(build_prompt("", self.image_tokens), add_special_tokens=False)["input_ids"]
+        self.prompt_frame_tokens = len(frame) + (1 if self.reasoner.use_cot else 0)
         offsets = self.action_space.action_offsets_s(self.num_actions)
         self._dt = float(offsets[0])  # the training chunk's sample interval (1/30 s for Piper data)
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
@@ -100,6 +103,33 @@ class Policy:
     @property
     def checkpoint_id(self) -> str:
         return self.loaded.checkpoint_id
+
+    @property
+    def instruction_token_limit(self) -> int:
+        """The most tokens an instruction may use: what one thought's KV cache leaves.
+
+        The reasoner sizes its cache for one whole thought, `STATIC_CACHE_TOKENS` positions
+        (preallocated on a GPU, where the decode step is captured once for that size): the
+        image and prompt frame, the instruction, then a CoT of up to `cot_max_length` tokens.
+        With the released checkpoints (64 image tokens, a 768-token CoT) that is 697 tokens.
+        A longer instruction also makes every prefill slower and leaves the action head
+        (which sees the first `feature_budget` tokens) nothing of the thought.
+        """
+        thought = self.reasoner.cot_max_length if self.reasoner.use_cot else 0
+        return STATIC_CACHE_TOKENS - self.prompt_frame_tokens - thought
+
+    def instruction_tokens(self, instruction: str) -> int:
+        return len(self.reasoner.tokenizer(instruction, add_special_tokens=False)["input_ids"])
+
+    def instruction_problem(self, instruction: str) -> str | None:
+        """Why `instruction` cannot be sent to this model (too many tokens), or None."""
+        tokens, limit = self.instruction_tokens(instruction), self.instruction_token_limit
+        if tokens <= limit:
+            return None
+        thought = self.reasoner.cot_max_length if self.reasoner.use_cot else 0
+        return (f"the instruction would be {tokens} tokens; this model takes at most {limit} "
+                f"(one thought has {STATIC_CACHE_TOKENS} tokens of context: {self.prompt_frame_tokens} for the image "
+                f"and the prompt frame, {thought} for the chain of thought)")
 
     @property
     def dt(self) -> float:

@@ -159,6 +159,22 @@ def build_instruction(task: str, guidance: Guidance, image_size: tuple[int, int]
     return str(instruction)
 
 
+def place_phrase_written(task: str, guidance: Guidance) -> bool:
+    """Whether `build_instruction` writes the place box in place of its phrase.
+
+    When it does not (no phrase, or none left in the task after the pick box took its own),
+    the box is appended after a space, the reference's form for a pick box without a phrase
+    too: the instruction no longer says which box is the place.
+    """
+    place = guidance.place
+    if place is None:
+        return True
+    instruction = _Instruction(task.strip())
+    if guidance.pick is not None:
+        instruction.replace(guidance.pick.phrase, "", "pick")
+    return instruction._find(place.phrase) is not None
+
+
 def reserved_token_in(text: str) -> str | None:
     """The earliest prompt-structure token in `text`, if any."""
     found = [(text.find(token), token) for token in RESERVED_TOKENS if token in text]

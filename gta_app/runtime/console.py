@@ -7,9 +7,14 @@ descriptor, so `stop()` never waits on a blocked read; end of input (a closed pi
 writer thread, so a slow terminal can never stall the thread that reported something.
 
 Every line is answered on its own line: accepted guidance or task changes bump the epoch
-and echo the exact instruction the reasoner will be sent; a bad line gets one specific
-error and changes nothing. The status line is printed on `status` and whenever the
-subtask, the guidance or the hold/fault state changes, never mid-line.
+and echo the exact instruction the reasoner will be sent, and say what the arm does until
+the new epoch's first chunk arrives; a bad line gets one specific error and changes nothing.
+The status line is printed on `status` and whenever the subtask, the guidance or the
+hold/fault state changes, never mid-line.
+
+Input is bounded: a line longer than `MAX_LINE_CHARS` is dropped unread past the limit and
+refused, an instruction the model cannot take (`check_instruction`) is refused, and every
+free-text field of a status line (phrases, subtask, reasons) is cut with an ellipsis.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from typing import IO
 from gta_app.clock import wall_ns
 from gta_app.guidance import (
     HELP_TEXT,
+    MAX_LINE_CHARS,
     ClearGuidance,
     GuidanceError,
     Help,
@@ -38,17 +44,26 @@ from gta_app.guidance import (
     SetPoint,
     SetTrace,
     apply,
+    check_place_phrase,
     describe,
     parse_line,
 )
 from gta_app.messages import Event, Guidance, GuidanceEvent, ReasoningState
 from gta_app.policy.prompt import build_instruction
-from gta_app.runtime.control import ControlStats
+from gta_app.runtime.control import ControlStats, TransitionInfo
 from gta_app.runtime.slots import Directive, DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import WorkerStats
 
 STATUS_HELP = "status                     rates, subtask, guidance, holds and faults"
 POLL_S = 0.2
+PHRASE_CHARS = 40  # of each phrase in a status or ok: line
+FIELD_CHARS = 120  # of the subtask and of each hold reason or fault in a status line
+EVENT_CHARS = 400  # of an event or error message shown on the console
+
+
+def clip(text: str, limit: int) -> str:
+    """`text` cut to at most `limit` characters, ending in an ellipsis when cut."""
+    return text if len(text) <= limit else text[: max(limit - 1, 0)] + "\u2026"
 
 
 def _n(value: float) -> str:
@@ -60,11 +75,11 @@ def describe_guidance(guidance: Guidance) -> str:
     parts = []
     if guidance.point is not None:
         p = guidance.point
-        parts.append(f"point ({_n(p.x)},{_n(p.y)})" + (f" {p.phrase!r}" if p.phrase else ""))
+        parts.append(f"point ({_n(p.x)},{_n(p.y)})" + (f" {clip(p.phrase, PHRASE_CHARS)!r}" if p.phrase else ""))
     for name, box in (("pick", guidance.pick), ("place", guidance.place)):
         if box is not None:
             corners = ",".join(_n(v) for v in (box.x1, box.y1, box.x2, box.y2))
-            parts.append(f"{name} [{corners}]" + (f" {box.phrase!r}" if box.phrase else ""))
+            parts.append(f"{name} [{corners}]" + (f" {clip(box.phrase, PHRASE_CHARS)!r}" if box.phrase else ""))
     if guidance.trace is not None:
         parts.append(f"trace of {len(guidance.trace.points)} points")
     return "; ".join(parts) or "none"
@@ -84,11 +99,12 @@ class Status:
     hold_reasons: tuple[str, ...]
     faults: tuple[str, ...]
     chunk_version: int | None = None  # reasoning version of the chunk being executed
+    transition: TransitionInfo | None = None  # waiting for the first chunk of a new epoch
 
     def key(self) -> tuple[object, ...]:
         """The part whose change is worth a line of its own (not the ever-moving rates)."""
         return (self.epoch, self.subtask, self.guidance, self.holding, self.hold_reasons, self.faults,
-                self.chunk_version is None)
+                self.chunk_version is None, None if self.transition is None else self.transition.epoch)
 
     def line(self) -> str:
         def rate(stats: WorkerStats | None) -> str:
@@ -98,17 +114,21 @@ class Status:
             return f"{stats.rate_hz:.1f} Hz {stats.latency_ms:.0f} ms{state}"
 
         if self.holding:
-            hold = "HOLD: " + "; ".join(self.hold_reasons)
+            hold = "HOLD: " + "; ".join(clip(r, FIELD_CHARS) for r in self.hold_reasons)
+        elif self.transition is not None:
+            t = self.transition
+            limit = f" (limit {t.limit_s:g} s)" if t.limit_s else ""
+            hold = f"holding pose: waiting for the first chunk of epoch {t.epoch}{limit}"
         elif self.chunk_version is None:
             hold = "holding pose: no chunk to execute"
         else:
             hold = f"executing chunk of reasoning v{self.chunk_version}"
         text = (
             f"[status] epoch {self.epoch} | reasoner {rate(self.reasoner)} | actor {rate(self.actor)} | "
-            f"subtask {self.subtask or '-'} | guidance {self.guidance} | {hold}"
+            f"subtask {clip(self.subtask or '-', FIELD_CHARS)} | guidance {self.guidance} | {hold}"
         )
         if self.faults:
-            text += " | faults: " + "; ".join(self.faults)
+            text += " | faults: " + "; ".join(clip(f, FIELD_CHARS) for f in self.faults)
         return text
 
 
@@ -139,7 +159,58 @@ def collect_status(
         chunk_version=None
         if control_stats is None or control_stats.active_chunk is None
         else control_stats.active_chunk.reasoning_version,
+        transition=None if control_stats is None else control_stats.transition,
     )
+
+
+@dataclass(frozen=True, slots=True)
+class _TooLong:
+    """A line over the limit: its length so far and its first characters."""
+
+    length: int
+    head: str
+
+
+class _Lines:
+    """Splits decoded input into lines, holding at most `limit` characters of one line.
+
+    A line that grows past the limit is dropped as it arrives (only its length is counted)
+    and comes out as a `_TooLong` when its end arrives, so no input can grow memory or the
+    reasoner's prompt without bound.
+    """
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._pending = ""
+        self._dropped = 0  # characters of the current over-long line; 0 while within the limit
+        self._head = ""
+
+    def feed(self, text: str) -> list[str | _TooLong]:
+        out: list[str | _TooLong] = []
+        *complete, rest = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
+        for piece in complete:
+            if self._dropped:
+                out.append(_TooLong(self._dropped + len(piece), self._head))
+                self._dropped, self._head = 0, ""
+                continue
+            line, self._pending = self._pending + piece, ""
+            out.append(line if len(line) <= self.limit else _TooLong(len(line), line[:PHRASE_CHARS * 2]))
+        if self._dropped:
+            self._dropped += len(rest)
+        else:
+            self._pending += rest
+            if len(self._pending) > self.limit:
+                self._dropped, self._head, self._pending = len(self._pending), self._pending[:PHRASE_CHARS * 2], ""
+        return out
+
+    def end(self) -> list[str | _TooLong]:
+        """What is left at the end of input (a last line without its newline)."""
+        if self._dropped:
+            left: list[str | _TooLong] = [_TooLong(self._dropped, self._head)]
+        else:
+            left = [self._pending] if self._pending.strip() else []
+        self._pending, self._dropped, self._head = "", 0, ""
+        return left
 
 
 class Console:
@@ -158,7 +229,11 @@ class Console:
         on_quit: Callable[[], None] | None = None,
         status: Callable[[], Status] | None = None,
         status_check_s: float = 1.0,
+        check_instruction: Callable[[str], str | None] | None = None,
+        transition_s: float | None = None,
     ) -> None:
+        """`check_instruction` says why an instruction cannot be sent (e.g. too many tokens for
+        the model), or None; `transition_s` is the transition watchdog's limit, for the replies."""
         self._input = input_stream
         self._output = output_stream
         self._directives = directives
@@ -169,6 +244,8 @@ class Console:
         self._on_quit = on_quit
         self._status = status
         self._status_check_s = status_check_s
+        self._check_instruction = check_instruction
+        self._transition_s = transition_s
         self._lines: queue.SimpleQueue[str | None] = queue.SimpleQueue()
         self._stop = threading.Event()
         self._reader: threading.Thread | None = None
@@ -207,7 +284,7 @@ class Console:
 
     def notify(self, event: Event) -> None:
         """Show an event (watchdog trip, fault, hold) on its own line."""
-        self.say(f"[{event.kind}] {event.message}")
+        self.say(f"[{event.kind}] {clip(event.message, EVENT_CHARS)}")
 
     def _write_loop(self) -> None:
         while True:
@@ -246,7 +323,7 @@ class Console:
         try:
             status = self._status()
         except Exception as error:
-            text = f"[status] unavailable: {type(error).__name__}: {error}"
+            text = clip(f"[status] unavailable: {type(error).__name__}: {error}", EVENT_CHARS)
             return (text,), text
         return status.key(), status.line()
 
@@ -265,20 +342,21 @@ class Console:
             fd = self._input.fileno()
         except (AttributeError, OSError, ValueError):
             fd = None
+        lines = _Lines(MAX_LINE_CHARS)
         if fd is None:
             while not self._stop.is_set():
-                line = self._input.readline()
-                if not line:
+                text = self._input.readline(MAX_LINE_CHARS + 1)
+                if not text:
                     break
-                self.handle_line(line if isinstance(line, str) else line.decode("utf-8", "replace"))
+                self._handle_all(lines.feed(text if isinstance(text, str) else text.decode("utf-8", "replace")))
+            self._handle_all(lines.end())
         else:
-            self._read_fd(fd)
+            self._read_fd(fd, lines)
         if not self._stop.is_set():
             self.say("console input closed; the episode continues (Ctrl-C ends it)")
 
-    def _read_fd(self, fd: int) -> None:
+    def _read_fd(self, fd: int, lines: _Lines) -> None:
         decoder = codecs.getincrementaldecoder("utf-8")("replace")
-        pending = ""
         while not self._stop.is_set():
             ready, _, _ = select.select([fd], [], [], POLL_S)
             if not ready:
@@ -288,18 +366,30 @@ class Console:
             except OSError:  # EIO: the pty's other side closed
                 data = b""
             if not data:
-                if pending.strip():
-                    self.handle_line(pending)
+                self._handle_all(lines.end())
                 return
-            pending += decoder.decode(data)
-            *lines, pending = pending.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-            for line in lines:
-                self.handle_line(line)
+            self._handle_all(lines.feed(decoder.decode(data)))
+
+    def _handle_all(self, items: list[str | _TooLong]) -> None:
+        for item in items:
+            if isinstance(item, _TooLong):
+                self._refuse_long(item.length, item.head)
+            else:
+                self.handle_line(item)
+
+    def _refuse_long(self, length: int, head: str) -> None:
+        message = f"line too long: {length} characters (limit {MAX_LINE_CHARS}); nothing applied"
+        self.say(f"error: {message}")
+        shown = head[: PHRASE_CHARS * 2 - 1] + "\u2026"  # cut by definition: never the whole line
+        self._report(shown, None, applied=False, error=message, instruction=None)
 
     def handle_line(self, line: str) -> None:
         """Apply one operator line; answer it; report it as a GuidanceEvent."""
         line = line.strip()
         if not line:
+            return
+        if len(line) > MAX_LINE_CHARS:
+            self._refuse_long(len(line), line)
             return
         if line.lower() == "status":
             self._show_status()
@@ -307,14 +397,17 @@ class Console:
         try:
             command = parse_line(line, self.image_size)
         except GuidanceError as error:
-            self.say(f"error: {error}")
-            self._report(line, None, applied=False, error=str(error), instruction=None)
+            self._refuse(line, None, error)
             return
         parsed = describe(command)
         if isinstance(command, NewTask | SetPoint | SetPick | SetPlace | SetTrace | ClearGuidance):
-            directive = self._change(command)
-            instruction = build_instruction(directive.task, directive.guidance, self.image_size)
-            self.say(f"ok: epoch {directive.epoch}, guidance {describe_guidance(directive.guidance)}")
+            try:
+                directive, instruction = self._change(command)
+            except GuidanceError as error:
+                self._refuse(line, parsed, error)
+                return
+            self.say(f"ok: epoch {directive.epoch}, guidance {describe_guidance(directive.guidance)}"
+                     + self._transition_note(directive.epoch))
             self.say(f"instruction: {instruction}")
             self._report(line, parsed, applied=True, error=None, instruction=instruction)
             return
@@ -336,11 +429,42 @@ class Console:
             self.say(HELP_TEXT + "\n" + STATUS_HELP)
         self._report(line, parsed, applied=True, error=None, instruction=None)
 
-    def _change(self, command: object) -> Directive:
-        if isinstance(command, NewTask):
-            return self._directives.update(task=command.text)
+    def _refuse(self, line: str, parsed: dict | None, error: GuidanceError) -> None:
+        self.say(f"error: {clip(str(error), EVENT_CHARS)}")
+        self._report(line, parsed, applied=False, error=str(error), instruction=None)
+
+    def _change(self, command: object) -> tuple[Directive, str]:
+        """Check the new task or guidance as a whole, then apply it (a new epoch)."""
         current = self._directives.current()
-        return self._directives.update(guidance=apply(command, current.guidance))  # type: ignore[arg-type]
+        if isinstance(command, NewTask):
+            task, guidance = command.text, current.guidance
+        else:
+            task, guidance = current.task, apply(command, current.guidance)  # type: ignore[arg-type]
+        check_place_phrase(task, guidance)
+        instruction = build_instruction(task, guidance, self.image_size)
+        problem = self._check_instruction(instruction) if self._check_instruction is not None else None
+        if problem is not None:
+            what = "task" if isinstance(command, NewTask) else getattr(command, "name", "guidance")
+            raise GuidanceError(f"{what} refused: {problem}; nothing changed")
+        if isinstance(command, NewTask):
+            return self._directives.update(task=task), instruction
+        return self._directives.update(guidance=guidance), instruction
+
+    def _transition_note(self, epoch: int) -> str:
+        """What the arm does until the first chunk of `epoch` arrives (empty without a control loop)."""
+        if self._transition_s is None:
+            return ""
+        held = False
+        if self._status is not None:
+            try:
+                held = self._status().holding
+            except Exception:
+                held = False
+        if held:
+            return f"; the arm stays held (see status; after go it waits for the first chunk of epoch {epoch})"
+        limit = f", limit {self._transition_s:g} s" if self._transition_s else ""
+        return (f"; the arm holds until the first chunk of epoch {epoch} arrives (a reasoning cycle, then an "
+                f"action chunk{limit}), then moves on by itself")
 
     def _show_status(self) -> None:
         if self._status is None:

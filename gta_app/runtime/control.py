@@ -8,6 +8,12 @@ chunk eases in from the measured pose over `ease_in_s` instead. With nothing val
 execute (no chunk, chunk exhausted, hold requested, watchdog tripped) the loop keeps
 commanding the held pose: it never stops sending and never disables the motors.
 
+A task or guidance change (a new epoch) is a planned transition: the loop stops the chunk it
+is executing at once and holds its last command until the first chunk of the new epoch
+arrives, then eases into it by itself. Nothing latches and no `go` is needed. The wait is
+bounded by the transition watchdog (`WatchdogConfig.transition_limit_s`), which stands in
+for the chunk watchdog meanwhile; the other watchdogs run throughout.
+
 Two process-level knobs tighten the timing when model threads share the cores: a SCHED_FIFO
 priority for the loop thread (`realtime_priority`, needs CAP_SYS_NICE or an rtprio limit)
 and a shorter GIL switch interval (`gil_switch_interval_s`, process-wide while the loop runs),
@@ -28,7 +34,7 @@ import numpy as np
 from drivers.base import Arm, Camera
 from gta_app.clock import monotonic_ns, wall_ns
 from gta_app.messages import ActionChunk, ArmState, Event, JointCommand
-from gta_app.runtime.safety import NO_CAUSES, Cause, SafetyFilter
+from gta_app.runtime.safety import NO_CAUSES, Cause, SafetyFilter, Transition
 from gta_app.runtime.slots import ReasoningCache
 from gta_app.runtime.trajectory import Blend, ChunkTrajectory, HoldTrajectory, Trajectory
 
@@ -46,6 +52,15 @@ class ChunkInfo:
     length: int
     position: float  # fractional action index now
     start_delay_ms: float  # observation to start of execution: the latency the chunk absorbed
+
+
+@dataclass(frozen=True)
+class TransitionInfo:
+    """The loop is holding for the first chunk of `epoch` after a task or guidance change."""
+
+    epoch: int
+    waited_s: float
+    limit_s: float  # the transition watchdog's limit (0: not watched)
 
 
 @dataclass(frozen=True)
@@ -67,6 +82,8 @@ class ControlStats:
     blending: bool
     errors: int = 0
     histogram: tuple[int, ...] = field(default=(), repr=False)
+    transition: TransitionInfo | None = None
+    transitions: int = 0
 
 
 def histogram_percentile(histogram: Sequence[int], q: float) -> float:
@@ -128,6 +145,9 @@ class ControlLoop:
         self._pending: ActionChunk | None = None
         self._pending_lock = threading.Lock()  # take-and-clear must not lose a chunk submitted meanwhile
         self._newest_chunk_ns: int | None = None
+        self._newest_chunk_epoch = 0  # highest epoch of any chunk submitted
+        self._transition: Transition | None = None
+        self._transitions = 0
         self._operator_hold: str | None = None
         self._resume_requested = False
         self._stop = threading.Event()
@@ -163,6 +183,7 @@ class ControlLoop:
         """Offer a chunk; the newest one wins and is considered at the next tick. Never blocks."""
         with self._pending_lock:
             self._newest_chunk_ns = chunk.source_stamp_ns
+            self._newest_chunk_epoch = max(self._newest_chunk_epoch, chunk.epoch)
             self._pending = chunk
 
     def hold(self, reason: str) -> None:
@@ -279,7 +300,9 @@ class ControlLoop:
                     self._ease_from(state)
                 self._emit("resume", f"resumed; easing in from the measured pose over {self.ease_in_s:g} s")
 
-        causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_stamp(), self._newest_chunk_ns)
+        transition = self._track_transition(now_ns)
+        causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_stamp(), self._newest_chunk_ns,
+                                    transition)
         if causes:  # a cause that went away and came back is a new trip, and says so again
             present = {c.key for c in self._causes}
             for cause in causes:
@@ -317,6 +340,30 @@ class ControlLoop:
         self.ticks += 1
         if self._on_command is not None:
             self._on_command(JointCommand(stamp_ns=now_ns, q=command[:6].copy(), gripper_m=float(command[6])))
+
+    def _track_transition(self, now_ns: int) -> Transition | None:
+        """Begin, follow or end the wait for the current epoch's first chunk."""
+        current = self._epoch() if self._epoch is not None else 0
+        waiting = self._transition
+        if current > self._newest_chunk_epoch:  # no chunk of the current epoch has arrived yet
+            if waiting is None or waiting.epoch != current:
+                waiting = self._transition = Transition(current, now_ns)
+                self._transitions += 1
+                if self._chunk is not None or isinstance(self._active, Blend):
+                    self._active = HoldTrajectory(self._previous)  # stop the old epoch's motion here
+                self._chunk = None
+                self._ease_next = True
+                limit = self._safety.watchdogs.transition_limit_s
+                within = f" (limit {limit:g} s)" if limit else ""
+                self._emit("transition", f"epoch {current}: holding until its first chunk arrives{within}")
+            return waiting
+        if waiting is not None:
+            self._transition = None
+            waited = (now_ns - waiting.started_ns) / 1e9
+            held = bool(self._latched) or self._operator_hold is not None
+            then = "the arm stays held: type go once the cause is gone" if held else "easing into it"
+            self._emit("transition", f"epoch {waiting.epoch}: first chunk arrived after {waited:.2f} s; {then}")
+        return None
 
     def _ease_from(self, state: ArmState) -> None:
         """Hold the measured pose and let the next chunk start over `ease_in_s`."""
@@ -390,6 +437,9 @@ class ControlLoop:
                 c.reasoning_version, c.epoch, c.source_stamp_ns, len(c.actions), chunk.position(wall_ns()),
                 (self._chunk_started_ns - c.source_stamp_ns) / 1e6,
             )
+        waiting = self._transition
+        transition = None if waiting is None else TransitionInfo(
+            waiting.epoch, max(0.0, (wall_ns() - waiting.started_ns) / 1e9), self._safety.watchdogs.transition_limit_s)
         present = {c.key for c in self._causes}
         reasons = tuple(
             c.message if c.key in present else f"{c.message} (cleared: go resumes)" for c in self._latched.values()
@@ -415,4 +465,6 @@ class ControlLoop:
             blending=isinstance(self._active, Blend),
             errors=self._errors,
             histogram=histogram,
+            transition=transition,
+            transitions=self._transitions,
         )

@@ -9,6 +9,11 @@ the output is inside the limits too (the box is convex); a previous command outs
 
 `SafetyFilter.check` evaluates the watchdogs from stamps the caller already holds, so the
 control loop can run it every tick without touching a camera or a model.
+
+A task or guidance change (a new epoch) is a planned transition, not a fault: while the loop
+waits for the new epoch's first chunk, the chunk watchdog (whose newest chunk is of the old
+epoch and ages by design) gives way to the transition watchdog, which bounds the wait from
+the change itself. Every other watchdog keeps running unchanged.
 """
 
 from __future__ import annotations
@@ -75,20 +80,40 @@ def piper_limits(
 
 @dataclass(frozen=True)
 class WatchdogConfig:
-    """Staleness limits in seconds; a limit of 0 disables that watchdog."""
+    """Staleness limits in seconds; a limit of 0 disables that watchdog.
+
+    `transition_s` bounds the wait for a new epoch's first chunk. By default it is
+    `reasoning_s + chunk_s`: the change can land just after a reasoning cycle began, so the
+    first reasoning of the new epoch is ready at most two cycles later (the reasoning
+    watchdog already allows that much, `reasoning_s`), and the actor then needs at most what
+    the chunk watchdog allows between two chunks (`chunk_s`). A wait beyond that is a fault.
+    """
 
     arm_feedback_s: float = 0.05
     frame_s: float = 0.2
     reasoning_s: float = 2.0
     chunk_s: float = 1.0
     feedback_ids: tuple[int, ...] = JOINT_FEEDBACK_IDS  # ids whose age counts; ArmState.stamp_ns if none seen
+    transition_s: float | None = None  # None: reasoning_s + chunk_s
+
+    @property
+    def transition_limit_s(self) -> float:
+        return self.reasoning_s + self.chunk_s if self.transition_s is None else self.transition_s
+
+
+@dataclass(frozen=True, slots=True)
+class Transition:
+    """The loop is waiting for the first chunk of `epoch`, changed to at `started_ns`."""
+
+    epoch: int
+    started_ns: int
 
 
 @dataclass(frozen=True, slots=True)
 class Cause:
     """One reason the arm must hold: which watchdog (key), the event kind and what is wrong."""
 
-    key: str  # arm_feedback, frame:<camera>, reasoning, chunk, fault
+    key: str  # arm_feedback, frame:<camera>, reasoning, chunk, transition, fault
     kind: str  # watchdog or fault
     message: str
 
@@ -114,6 +139,7 @@ class SafetyFilter:
         self._frame_ns = round(w.frame_s * 1e9)
         self._reasoning_ns = round(w.reasoning_s * 1e9)
         self._chunk_ns = round(w.chunk_s * 1e9)
+        self._transition_ns = round(w.transition_limit_s * 1e9)
 
     def step_bound(self, period_s: float) -> np.ndarray:
         """Largest per-axis move in one period: min(max_step, max_velocity * period)."""
@@ -147,8 +173,12 @@ class SafetyFilter:
         frame_stamps: Iterable[tuple[str, int]],
         reasoning_stamp_ns: int | None,
         chunk_stamp_ns: int | None,
+        transition: Transition | None = None,
     ) -> tuple[Cause, ...]:
-        """Every hold-worthy condition at `now_ns`; a source never seen yet is not watched."""
+        """Every hold-worthy condition at `now_ns`; a source never seen yet is not watched.
+
+        During a `transition` the chunk watchdog is replaced by the transition watchdog.
+        """
         causes: list[Cause] | None = None
         if arm is not None:
             if arm.faults:
@@ -175,7 +205,14 @@ class SafetyFilter:
             if age > self._reasoning_ns:
                 message = f"reasoning watchdog: newest reasoning is {_ms(age)} old (limit {_ms(self._reasoning_ns)})"
                 causes = (causes or []) + [Cause("reasoning", "watchdog", message)]
-        if self._chunk_ns and chunk_stamp_ns is not None:
+        if transition is not None:
+            if self._transition_ns:
+                age = now_ns - transition.started_ns
+                if age > self._transition_ns:
+                    message = (f"transition watchdog: no chunk for epoch {transition.epoch} {_ms(age)} after the "
+                               f"change (limit {_ms(self._transition_ns)})")
+                    causes = (causes or []) + [Cause("transition", "watchdog", message)]
+        elif self._chunk_ns and chunk_stamp_ns is not None:
             age = now_ns - chunk_stamp_ns
             if age > self._chunk_ns:
                 message = f"chunk watchdog: newest action chunk is {_ms(age)} old (limit {_ms(self._chunk_ns)})"

@@ -1,8 +1,12 @@
 """One episode: wiring and lifecycle of everything `gta-app run` starts.
 
 Start in dependency order (recorder, viewer, cell, control loop, policy, workers, console),
-supervise until the duration ends, the operator quits or Ctrl-C arrives, then stop in reverse.
-Whatever happens, the arm is left holding (never disabled) and the recording is closed.
+supervise until the duration ends, the operator quits or a stop signal arrives, then stop in
+reverse. Whatever happens, the arm is left holding (never disabled) and the recording is
+closed with its `episode_end` event.
+
+SIGINT (Ctrl-C), SIGTERM (`kill`, systemd) and SIGHUP (a closed terminal or SSH session) all
+stop the same way; the exit code says which: 128 + the signal number (130, 143, 129).
 """
 
 from __future__ import annotations
@@ -32,12 +36,27 @@ from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
 EXIT_OK, EXIT_USAGE, EXIT_HARDWARE, EXIT_INTERRUPTED = 0, 2, 3, 130
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+SIGNAL_EXIT = {signum: 128 + int(signum) for signum in STOP_SIGNALS}  # 130, 143, 129
+SIGNAL_WHAT = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "SIGHUP"}
 FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
 
 
 class HardwareUnreachable(RuntimeError):
     """The arm or a camera could not be brought up at start (exit code 3)."""
+
+
+class StopSignal(KeyboardInterrupt):
+    """SIGTERM or SIGHUP, raised in the main thread like Ctrl-C's KeyboardInterrupt."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signal.Signals(signum)
+
+
+def _raise_stop(signum: int, frame: Any) -> None:
+    raise StopSignal(signum)
 
 
 @dataclass(frozen=True)
@@ -115,6 +134,8 @@ class Session:
         self.recorder = None
         self.viewer = None
         self.cell: Cell | None = None
+        self._supervising = False
+        self._ended = False  # an episode_end event was sent
 
         self.on_event = Fanout("event", [self._print_event])
         self.on_frame = Fanout("frame", [])
@@ -131,44 +152,57 @@ class Session:
         if self.console is not None:
             self.console.say(text)
         else:
-            print(text, file=self._stdout, flush=True)
+            _print(text, self._stdout)
 
     def _print_event(self, event: Event) -> None:
         if self.console is not None:
             self.console.notify(event)
         else:
-            print(f"[{event.kind}] {event.message}", file=self._stdout, flush=True)
+            _print(f"[{event.kind}] {event.message}", self._stdout)
 
     def event(self, kind: str, message: str) -> None:
+        if kind == "episode_end":
+            self._ended = True
         self.on_event(Event(wall_ns(), kind, message))
 
     # ---- lifecycle --------------------------------------------------------------------------
 
     def run(self) -> int:
         code = EXIT_OK
-        interrupted = False
+        stopped_by: signal.Signals | None = None
+        failure: str | None = None
+        installed = self._set_signals(_raise_stop, (signal.SIGTERM, signal.SIGHUP))
         try:
             self._start()
-            interrupted = self._supervise()
-        except KeyboardInterrupt:
-            interrupted = True
+            stopped_by = self._supervise()
+        except KeyboardInterrupt as exc:
+            stopped_by = getattr(exc, "signum", signal.SIGINT)
         except HardwareUnreachable as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            code = EXIT_HARDWARE
+            _print(f"error: {exc}", sys.stderr)
+            code, failure = EXIT_HARDWARE, str(exc)
         except ConfigError as exc:
-            print(f"error: {exc}", file=sys.stderr)
-            code = EXIT_USAGE
+            _print(f"error: {exc}", sys.stderr)
+            code, failure = EXIT_USAGE, str(exc)
         finally:
-            previous = signal.signal(signal.SIGINT, self._interrupt_during_stop) if _main_thread() else None
+            previous = self._set_signals(self._interrupt_during_stop, STOP_SIGNALS)
             try:
-                self._stop(interrupted)
+                self._stop(stopped_by, failure)
             finally:
-                if previous is not None:
-                    signal.signal(signal.SIGINT, previous)
-        return EXIT_INTERRUPTED if interrupted and code == EXIT_OK else code
+                self._set_signals(None, previous)
+                self._set_signals(None, installed)
+        return SIGNAL_EXIT[stopped_by] if stopped_by is not None and code == EXIT_OK else code
+
+    @staticmethod
+    def _set_signals(handler: Any, signals: Any) -> dict[signal.Signals, Any]:
+        """Install `handler` for `signals` (or a {signal: handler} mapping when handler is None);
+        returns what was installed before. Only the main thread may; elsewhere nothing changes."""
+        if not _main_thread():
+            return {}
+        wanted = dict(signals) if handler is None else {signum: handler for signum in signals}
+        return {signum: signal.signal(signum, h) for signum, h in wanted.items()}
 
     def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
-        print("still stopping: the arm is being left holding and the recording closed", file=sys.stderr)
+        _print("still stopping: the arm is being left holding and the recording closed", sys.stderr)
 
     def _start(self) -> None:
         config, opts = self.config, self.options
@@ -177,12 +211,21 @@ class Session:
         # which would starve the CAN and camera threads and trip every watchdog. It also loads
         # before the recording opens, so a bad checkpoint leaves no file behind.
         self.say(f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
+        from gta_app.guidance import GuidanceError, clean_task
         from gta_app.policy.checkpoint import CheckpointError
+        from gta_app.policy.prompt import build_instruction
 
+        try:
+            clean_task(opts.task, "--task")
+        except GuidanceError as exc:
+            raise ConfigError(str(exc)) from None
         try:
             self.policy = load_policy(config, opts.seed, self.say)
         except (CheckpointError, OSError) as exc:
             raise ConfigError(str(exc)) from exc
+        problem = self.policy.instruction_problem(build_instruction(opts.task, opts.guidance, self._image_size()))
+        if problem is not None:
+            raise ConfigError(f"--task: {problem}")
         warm_up(self.policy, self._image_size(), opts.task)
         # The loaded model leaves ~400k tracked objects: a full collection later would hold the
         # GIL for ~0.2 s and stall every thread at once. Freeze them out of the collector.
@@ -364,6 +407,8 @@ class Session:
             on_quit=self._quit.set,
             status=lambda: collect_status(self.directives, self.cache, self.control.stats,
                                           self.reasoner.stats, self.actor.stats),
+            check_instruction=self.policy.instruction_problem,
+            transition_s=safety_filter(self.config).watchdogs.transition_limit_s,
         )
         self.console.start()
         self._teardown.append(self.console.stop)
@@ -383,25 +428,31 @@ class Session:
                                        True, None, instruction))
         self.say(f"guidance from flags: {instruction}")
 
-    def _supervise(self) -> bool:
-        """Wait for the end of the episode; True when it ended by Ctrl-C."""
+    def _supervise(self) -> signal.Signals | None:
+        """Wait for the end of the episode; the stop signal when one ended it."""
         deadline = None if self.options.duration_s is None else monotonic() + self.options.duration_s
+        self._supervising = True
         try:
             while not self._quit.wait(0.05):
                 if deadline is not None and monotonic() >= deadline:
                     self.event("episode_end", f"duration of {self.options.duration_s:g} s reached")
-                    return False
+                    return None
                 if self.recorder is not None and self.recorder.error is not None:
                     self.event("fault", f"recording failed: {self.recorder.error}; stopping the episode")
-                    return False
-        except KeyboardInterrupt:
-            self.event("episode_end", "interrupted (Ctrl-C)")
-            return True
+                    return None
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", signal.SIGINT)
+            self.event("episode_end", f"interrupted ({SIGNAL_WHAT[signum]})")
+            return signum
         self.event("episode_end", "operator quit")
-        return False
+        return None
 
-    def _stop(self, interrupted: bool) -> None:
+    def _stop(self, stopped_by: signal.Signals | None, failure: str | None = None) -> None:
         """Reverse order of start; every step runs even if an earlier one fails."""
+        if self.recorder is not None and not self._ended:  # e.g. a signal before supervising began
+            why = (f"interrupted ({SIGNAL_WHAT[stopped_by]})" if stopped_by is not None
+                   else f"failed: {failure}" if failure else "stopped")
+            self.event("episode_end", why if self._supervising else f"{why} while starting")
         control = getattr(self, "control", None)
         if control is not None:
             control.hold("episode ending")
@@ -411,18 +462,26 @@ class Session:
             try:
                 step()
             except Exception as exc:
-                print(f"warning: while stopping, {getattr(step, '__qualname__', step)} failed: {exc}", file=sys.stderr)
+                _print(f"warning: while stopping, {getattr(step, '__qualname__', step)} failed: {exc}", sys.stderr)
         if self.recorder is not None:
             try:
                 self.recorder.close()
             except Exception as exc:
-                print(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
-                      f"run `gta-app recover` on it", file=sys.stderr)
+                _print(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
+                       f"run `gta-app recover` on it", sys.stderr)
             else:
                 stats = self.recorder.stats()
-                print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
-                      + (f" ({stats.total_dropped} dropped)" if stats.total_dropped else ""), file=self._stdout, flush=True)
+                _print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
+                       + (f" ({stats.total_dropped} dropped)" if stats.total_dropped else ""), self._stdout)
 
 
 def _main_thread() -> bool:
     return threading.current_thread() is threading.main_thread()
+
+
+def _print(text: str, stream: IO[str]) -> None:
+    """Print, or drop the text when the terminal is gone (after SIGHUP): stopping must go on."""
+    try:
+        print(text, file=stream, flush=True)
+    except (OSError, ValueError):
+        pass
