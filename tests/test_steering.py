@@ -10,8 +10,10 @@ On a small loaded machine the whole process (and a bystander process too) is som
 run for 50-150 ms, which trips the arm feedback and frame watchdogs (and, under heavy load,
 the reasoning watchdog) whatever the operator types: issue 11's whole-process stalls. The
 operator here does what one would: types `go` once such a trip has cleared. What is
-required is that no hold ever comes from a change itself: from the chunk watchdog, which
-used to trip on every slow change, or from the transition watchdog that now bounds it.
+required is that no hold ever comes from a change itself: from the transition watchdog, or
+from the chunk watchdog tripping on the old epoch's chunk while the new one is awaited (what
+every slow change used to do). A chunk watchdog trip on a chunk of the current epoch is the
+actor falling behind on a busy machine, not the change.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ LINES = (  # 10 lines, one every 3 s: 30 s of steering
 # Trips a change cannot cause: the bus, the cameras or the reasoner falling behind on a busy machine.
 MACHINE_STALLS = ("arm fault: bus_silent", "arm fault: feedback_stale", "arm feedback watchdog", "frame watchdog",
                   "reasoning watchdog")
+CHUNK_TRIP = "chunk watchdog"  # the change's, or the actor's on a busy machine: told apart by the chunk's epoch
 
 
 class Screen(io.TextIOBase):
@@ -102,6 +105,11 @@ class Running:
         self.session = Session(load_config(None), options, stdin=os.fdopen(read_fd, "rb", buffering=0),
                                stdout=self.screen)
         self.session.on_event.sinks.append(self.events.append)
+        self.chunks: list[tuple[int, int]] = []  # (wall ns submitted, epoch)
+        self.changes: list[int] = []  # wall ns of each applied task or guidance change (epoch 1, 2, ...)
+        self.session.on_chunk.sinks.append(lambda chunk: self.chunks.append((time.time_ns(), chunk.epoch)))
+        self.session.on_guidance.sinks.append(
+            lambda event: self.changes.append(event.stamp_ns) if event.instruction is not None else None)
         self.code: int | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -120,11 +128,22 @@ class Running:
             stats = self.session.control.stats()
             if stats.holding:
                 holds.append(stats.hold_reasons)
-                stalls_only = all(r.startswith(MACHINE_STALLS) for r in stats.hold_reasons)
+                stalls_only = all(r.startswith((*MACHINE_STALLS, CHUNK_TRIP)) for r in stats.hold_reasons)
                 if stalls_only and all(r.endswith("(cleared: go resumes)") for r in stats.hold_reasons):
                     self.type("go")
                     time.sleep(0.1)
             time.sleep(0.05)
+
+    def chunk_trips_of_a_change(self) -> list[str]:
+        """Chunk watchdog trips whose newest chunk was of an older epoch than the current one."""
+        found = []
+        for event in self.events:
+            if event.kind == "watchdog" and event.message.startswith(CHUNK_TRIP):
+                epoch = sum(1 for stamp in self.changes if stamp <= event.stamp_ns)
+                newest = max((e for t, e in self.chunks if t <= event.stamp_ns), default=0)
+                if newest < epoch:
+                    found.append(f"{event.message} (newest chunk of epoch {newest}, epoch {epoch} awaited)")
+        return found
 
     def finish(self) -> int:
         self.type("quit")
@@ -161,13 +180,15 @@ def test_a_line_every_3_s_for_30_s_never_latches_the_arm(start):
         run.type(line)
         run.watch(EVERY_S, holds)
     assert run.finish() == 0
-    from_steering = [reasons for reasons in holds if not all(r.startswith(MACHINE_STALLS) for r in reasons)]
-    assert from_steering == [], from_steering  # never held by a change, the chunk or the transition watchdog
-    trips = [e.message for e in run.events if e.kind == "watchdog" and not e.message.startswith(MACHINE_STALLS)]
-    assert trips == []
+    unexplained = [r for reasons in holds for r in reasons if not r.startswith((*MACHINE_STALLS, CHUNK_TRIP))]
+    assert unexplained == [], unexplained  # never held by the transition watchdog
+    assert [e.message for e in run.events if e.message.startswith("transition watchdog")] == []
+    assert run.chunk_trips_of_a_change() == []  # nor by the chunk watchdog waiting for a new epoch
     text = run.screen.text()
-    for epoch in range(1, len(LINES) + 1):
-        assert f"the arm holds until the first chunk of epoch {epoch} arrives" in text, text[-3000:]
+    for epoch in range(1, len(LINES) + 1):  # each reply says what the arm waits for
+        free = f"the arm holds until the first chunk of epoch {epoch} arrives"
+        held = f"the arm stays held (see status; after go it waits for the first chunk of epoch {epoch})"
+        assert free in text or held in text, text[-3000:]
     arrived = [e.message for e in run.events if e.kind == "transition" and "first chunk arrived" in e.message]
     assert [int(m.split()[1].rstrip(":")) for m in arrived] == list(range(1, len(LINES) + 1))
     waits = [float(m.split(" after ")[1].split(" s")[0]) for m in arrived]
@@ -179,7 +200,7 @@ def test_a_line_every_3_s_for_30_s_never_latches_the_arm(start):
 def test_a_dead_reasoner_during_a_transition_still_holds_the_arm_in_time(start):
     run = start(reason_fails_from_epoch=1)
     deadline = time.monotonic() + 30
-    while run.session.control.stats().chunks_started + run.session.control.stats().chunks_skipped_past == 0:
+    while not run.chunks:  # epoch 0 reasoned and acted on
         assert time.monotonic() < deadline, run.screen.text()[-3000:]
         time.sleep(0.05)
     run.type("p 320 240 red cup")  # the reasoner dies on its first cycle of the new epoch

@@ -11,6 +11,7 @@ the same tokens, in far fewer passes when the scene has not changed much.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import threading
 import time
@@ -55,8 +56,11 @@ class Policy:
         blank = np.zeros((MODEL_IMAGE_SIZE[1], MODEL_IMAGE_SIZE[0], 3), np.uint8)
         self.image_tokens = loaded.image_preprocessor.num_tokens(loaded.image_preprocessor(blank))
         self.feature_budget = self.head.vlm_token_budget(aux_tokens=self.image_tokens)
+        # The console counts instruction tokens on its own thread: a fast tokenizer must not be
+        # used by two threads at once ("Already borrowed"), so it counts with its own copy.
+        self._counting_tokenizer = copy.deepcopy(self.reasoner.tokenizer)
         # Tokens of a prompt with an empty instruction: the image, the prompt frame, <|cot_start|>.
-        frame = self.reasoner.tokenizer(build_prompt("", self.image_tokens), add_special_tokens=False)["input_ids"]
+        frame = self._counting_tokenizer(build_prompt("", self.image_tokens), add_special_tokens=False)["input_ids"]
         self.prompt_frame_tokens = len(frame) + (1 if self.reasoner.use_cot else 0)
         offsets = self.action_space.action_offsets_s(self.num_actions)
         self._dt = float(offsets[0])  # the training chunk's sample interval (1/30 s for Piper data)
@@ -119,7 +123,7 @@ class Policy:
         return STATIC_CACHE_TOKENS - self.prompt_frame_tokens - thought
 
     def instruction_tokens(self, instruction: str) -> int:
-        return len(self.reasoner.tokenizer(instruction, add_special_tokens=False)["input_ids"])
+        return len(self._counting_tokenizer(instruction, add_special_tokens=False)["input_ids"])
 
     def instruction_problem(self, instruction: str) -> str | None:
         """Why `instruction` cannot be sent to this model (too many tokens), or None."""
