@@ -5,4 +5,7 @@ EXIT_FAILED = 1  # the command ran and failed: doctor found a problem, a calibra
 EXIT_USAGE = 2  # a bad option, setup, file or device; nothing was started and nothing written
 EXIT_HARDWARE = 3  # the arm or a camera could not be reached at start
 EXIT_RECORDING = 4  # the episode ran but its recording failed (e.g. disk full); `recover` rebuilds what reached the disk
-EXIT_INTERRUPTED = 130  # Ctrl-C, after the clean stop (arm held, recording closed)
+# Stopped by a signal, after the same clean stop (arm held, recording closed): 128 + its number.
+EXIT_HANGUP = 129  # SIGHUP: the terminal or SSH session closed
+EXIT_INTERRUPTED = 130  # SIGINT: Ctrl-C
+EXIT_TERMINATED = 143  # SIGTERM: kill, systemd

@@ -18,6 +18,7 @@ leaves that worker eager and says so.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import threading
 import time
@@ -36,7 +37,7 @@ from gta_app.policy.checkpoint import CheckpointError, LoadedCheckpoint, load_ch
 from gta_app.policy.cot import CoT, parse_cot
 from gta_app.policy.flow import DEFAULT_STEPS, GraphedLoop, denoise_loop, max_context_length, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
-from gta_app.policy.reasoner import Reasoner
+from gta_app.policy.reasoner import STATIC_CACHE_TOKENS, Reasoner
 from gta_app.policy.speculative import DraftStore
 from gta_app.policy.staging import PinnedStaging
 from gta_app.policy.tiny import cached_tiny_checkpoint
@@ -101,6 +102,9 @@ class Policy:
         self.aux_views = 0 if (loaded.use_cot and config.use_dual_frequency) else config.aux_views
         self.needs_primary_frame = config.use_dual_frequency and not loaded.use_cot
         self.mask_missing_views = not loaded.use_cot
+        # The console counts instruction tokens on its own thread: a fast tokenizer must not be
+        # used by two threads at once ("Already borrowed"), so it counts with its own copy.
+        self._counting_tokenizer = copy.deepcopy(self.reasoner.tokenizer)
         offsets = self.action_space.action_offsets_s(self.num_actions)
         self._dt = float(offsets[0])  # the training chunk's sample interval (1/30 s for Piper data)
         self.generator = torch.Generator(device="cpu").manual_seed(seed)
@@ -188,6 +192,43 @@ class Policy:
     @property
     def checkpoint_id(self) -> str:
         return self.loaded.checkpoint_id
+
+    def prompt_frame_tokens(self, width: int, height: int) -> int:
+        """Tokens of a prompt with an empty instruction for `width` x `height` views: the image,
+        the prompt frame and <|cot_start|>."""
+        prompt = build_prompt("", self.image_tokens(width, height))
+        frame = self._counting_tokenizer(prompt, add_special_tokens=False)["input_ids"]
+        return len(frame) + (1 if self.reasoner.use_cot else 0)
+
+    def instruction_token_limit(self, width: int, height: int) -> int:
+        """The most tokens an instruction may use beside `width` x `height` views: what one
+        thought's KV cache leaves.
+
+        The reasoner sizes its cache for one whole thought, `STATIC_CACHE_TOKENS` positions
+        (preallocated on a GPU, where the decode step is captured once for that size): the
+        image and prompt frame, the instruction, then a CoT of up to `cot_max_length` tokens.
+        With the released checkpoints (a 768-token CoT) that leaves 697 tokens beside 64-token
+        views and 461 beside unresized 640x480 ones (300 tokens). A longer instruction also
+        makes every prefill slower and leaves the action head (which sees the first
+        `feature_budget` tokens) nothing of the thought.
+        """
+        thought = self.reasoner.cot_max_length if self.reasoner.use_cot else 0
+        return STATIC_CACHE_TOKENS - self.prompt_frame_tokens(width, height) - thought
+
+    def instruction_tokens(self, instruction: str) -> int:
+        return len(self._counting_tokenizer(instruction, add_special_tokens=False)["input_ids"])
+
+    def instruction_problem(self, instruction: str, image_size: tuple[int, int]) -> str | None:
+        """Why `instruction` cannot be sent to this model beside views of `image_size`
+        (too many tokens), or None."""
+        tokens, limit = self.instruction_tokens(instruction), self.instruction_token_limit(*image_size)
+        if tokens <= limit:
+            return None
+        thought = self.reasoner.cot_max_length if self.reasoner.use_cot else 0
+        frame = self.prompt_frame_tokens(*image_size)
+        return (f"the instruction would be {tokens} tokens; this model takes at most {limit} "
+                f"(one thought has {STATIC_CACHE_TOKENS} tokens of context: {frame} for the image "
+                f"and the prompt frame, {thought} for the chain of thought)")
 
     @property
     def dt(self) -> float:
