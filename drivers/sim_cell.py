@@ -21,7 +21,7 @@ from calibration.camera_model import CameraModel, load_camera_models
 from drivers.base import Camera, FrameTap
 from drivers.piper.arm import PiperArm
 from drivers.piper.sim import SimPiper
-from drivers.sim_scene import EventSink, SceneObject, SimCamera, SimScene, load_scene
+from drivers.sim_scene import Appearance, EventSink, SceneObject, SimCamera, SimScene, load_scene
 
 SIM_FAULTS: tuple[str, ...] = ("can-silence", "camera-freeze")
 CAMERA_NAMES: tuple[str, ...] = ("primary", "wrist")
@@ -52,6 +52,7 @@ class SimCell:
         gripper_effort_nm: float = 1.0,
         fk_variant: str = "2deg",
         feedback_timeout_s: float = 0.05,
+        appearance: Appearance = Appearance(),
     ) -> None:
         missing = [name for name in CAMERA_NAMES if name not in camera_models]
         if missing:
@@ -69,7 +70,8 @@ class SimCell:
             feedback_timeout_s=feedback_timeout_s,
         )
         self.scene = SimScene(
-            objects, table_height_m, arm_state=self.firmware.true_state, on_event=on_event, fk_variant=fk_variant
+            objects, table_height_m, arm_state=self.firmware.true_state, on_event=on_event, fk_variant=fk_variant,
+            appearance=appearance,
         )
         self.firmware.gripper_stall_m = self.scene.held_width_m  # fingers stop on what they hold
         rates = fps or {}

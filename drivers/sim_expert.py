@@ -10,7 +10,7 @@ A pick has four phases: move above the object while opening the gripper, descend
 straight onto it, close the gripper (gently across the object's width), lift straight up. Joint targets come from the
 kinematics' IK along the Cartesian path, fingers closing across the radial direction and
 the gripper leaning 30 degrees away from the base (the Piper's wrist cannot point straight
-down close to the table). Between demonstrations the leader stays where it last was.
+down close to the table), turned onto a block's faces when it stands at a yaw. Between demonstrations the leader stays where it last was.
 
 On the bench the follower is enabled before teleoperation starts; the simulated firmware
 starts unpowered and has no leader/follower linkage, so `start()` sends the enable (0x471) a
@@ -29,7 +29,7 @@ import numpy as np
 from drivers.piper import codec
 from drivers.piper.bus_node import BusNode
 from drivers.piper.kinematics import GRIPPER_MAX_M, inverse_kinematics
-from drivers.sim_scene import FINGER_CENTER_Z_M, ArmStateSource, SimScene
+from drivers.sim_scene import FINGER_CENTER_Z_M, ArmStateSource, SceneObject, SimScene
 
 RATE_HZ = 200.0
 TILT_RAD = math.radians(30.0)
@@ -71,10 +71,22 @@ class _Segment:
         return self.start_s + self.duration_s
 
 
-def grasp_pose(x: float, y: float, tcp_z: float) -> np.ndarray:
+def grasp_yaw(obj: SceneObject) -> float:
+    """Heading of the gripper for `obj`: away from the base, turned (by at most 45 degrees)
+    so that on a block the fingers close onto two opposite faces."""
+    x, y = obj.position_m
+    radial = math.atan2(y, x)
+    if obj.shape == "cup":
+        return radial
+    quarter = math.pi / 2
+    turn = (obj.yaw_rad - radial + quarter / 2) % quarter - quarter / 2
+    return radial + turn
+
+
+def grasp_pose(x: float, y: float, tcp_z: float, yaw: float | None = None) -> np.ndarray:
     """Flange pose putting the grasp centre at (x, y, tcp_z), fingers closing across the
-    line from the base, approach leaning TILT_RAD away from the base."""
-    yaw = math.atan2(y, x)
+    heading `yaw` (default: the line from the base), approach leaning TILT_RAD along it."""
+    yaw = math.atan2(y, x) if yaw is None else yaw
     c, s = math.cos(yaw), math.sin(yaw)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     tilted = np.column_stack(
@@ -153,9 +165,10 @@ class SimExpert(BusNode):
         grasp_z = table + max(obj.height_m / 2.0, 0.025)
         seed = REACH_SEED.copy()
         seed[0] = math.atan2(y, x)
-        above = self._ik(x, y, grasp_z + ABOVE_M, seed, target)
-        descent = self._line(x, y, grasp_z + ABOVE_M, grasp_z, above, target)
-        lift = self._line(x, y, grasp_z, grasp_z + LIFT_M, descent[-1], target)
+        yaw = grasp_yaw(obj)
+        above = self._ik(x, y, grasp_z + ABOVE_M, yaw, seed, target)
+        descent = self._line(x, y, yaw, grasp_z + ABOVE_M, grasp_z, above, target)
+        lift = self._line(x, y, yaw, grasp_z, grasp_z + LIFT_M, descent[-1], target)
         approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
         t = 0.0
         # Open at once: the fingers must be wide before they reach the object.
@@ -174,17 +187,17 @@ class SimExpert(BusNode):
         segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
         return segments
 
-    def _ik(self, x: float, y: float, z: float, seed: np.ndarray, target: str) -> np.ndarray:
-        q = inverse_kinematics(grasp_pose(x, y, z), seed, variant=self.fk_variant)
+    def _ik(self, x: float, y: float, z: float, yaw: float, seed: np.ndarray, target: str) -> np.ndarray:
+        q = inverse_kinematics(grasp_pose(x, y, z, yaw), seed, variant=self.fk_variant)
         if q is None:
             raise ValueError(f"{target!r} at ({x:.3f}, {y:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
         return q
 
-    def _line(self, x: float, y: float, z0: float, z1: float, q0: np.ndarray, target: str) -> np.ndarray:
+    def _line(self, x: float, y: float, yaw: float, z0: float, z1: float, q0: np.ndarray, target: str) -> np.ndarray:
         """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
         points = [q0]
         for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
-            points.append(self._ik(x, y, float(z), points[-1], target))
+            points.append(self._ik(x, y, float(z), yaw, points[-1], target))
         return np.stack(points)
 
     # ------------------------------------------------------------ streaming

@@ -19,9 +19,9 @@ import math
 import threading
 import time
 import tomllib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 from pathlib import Path
 from typing import Literal
 
@@ -62,8 +62,9 @@ LIGHT_DIR = np.array([0.3, -0.4, 1.0]) / np.linalg.norm([0.3, -0.4, 1.0])
 AMBIENT = 0.45
 WALL_RGB = (172, 182, 192)
 TABLE_RGB = (158, 128, 96)
-TABLE_LINE_RGB = (140, 112, 84)
-SHADOW_RGB = (118, 96, 72)
+TABLE_LINE_SHADE = 0.885  # grid lines and shadows: the table's colour, darker
+SHADOW_SHADE = 0.75
+SHADOW_RGB = tuple(int(round(c * SHADOW_SHADE)) for c in TABLE_RGB)
 LINK_RGB = (226, 226, 230)
 BASE_RGB = (70, 70, 76)
 GRIPPER_RGB = (55, 55, 60)
@@ -75,13 +76,15 @@ SCALE = 1 << SHIFT
 
 @dataclass(frozen=True)
 class SceneObject:
-    """An object standing on the table: `size_m` is (diameter or width, height)."""
+    """An object standing on the table: `size_m` is (diameter or width, height), `yaw_rad`
+    its turn about the vertical (a block's faces; a cup looks the same at any yaw)."""
 
     name: str
     shape: Literal["cup", "block"]
     color_rgb: tuple[int, int, int]
     position_m: tuple[float, float]
     size_m: tuple[float, float]
+    yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
         if self.shape not in ("cup", "block"):
@@ -100,6 +103,42 @@ class SceneObject:
     @property
     def height_m(self) -> float:
         return float(self.size_m[1])
+
+    @property
+    def footprint_radius_m(self) -> float:
+        """Radius of the circle its base covers at any yaw."""
+        return self.width_m / 2 * (1.0 if self.shape == "cup" else math.sqrt(2.0))
+
+    def as_metadata(self) -> dict[str, object]:
+        x, y = self.position_m
+        return {"name": self.name, "shape": self.shape, "colour_rgb": list(self.color_rgb),
+                "pose": {"x_m": x, "y_m": y, "yaw_rad": self.yaw_rad}, "size_m": list(self.size_m)}
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """Table colour and lighting of the scene; the grid lines and shadows follow the table."""
+
+    table_rgb: RGB = TABLE_RGB
+    ambient: float = AMBIENT
+    light_dir: tuple[float, float, float] = tuple(LIGHT_DIR)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.ambient <= 1.0:
+            raise ValueError(f"ambient light share must be in 0..1, got {self.ambient}")
+        if self.light_dir[2] <= 0.0:
+            raise ValueError(f"the light must shine from above the table, got direction {self.light_dir}")
+
+    def shade_of_table(self, factor: float) -> RGB:
+        return tuple(int(round(c * factor)) for c in self.table_rgb)  # type: ignore[return-value]
+
+    @property
+    def light(self) -> np.ndarray:
+        d = np.asarray(self.light_dir, dtype=np.float64)
+        return d / np.linalg.norm(d)
+
+    def as_metadata(self) -> dict[str, object]:
+        return {"table_rgb": list(self.table_rgb), "ambient": self.ambient, "light_dir": list(self.light_dir)}
 
 
 def load_scene(path: str | Path) -> tuple[list[SceneObject], float]:
@@ -178,10 +217,21 @@ def cup_mesh(diameter: float, height: float, segments: int = 20) -> Mesh:
     return Mesh(vertices, faces, normals, np.concatenate([np.ones(segments), [1.0, 0.55]]))
 
 
+@lru_cache(maxsize=256)
 def object_mesh(obj: SceneObject) -> Mesh:
+    """The object's mesh in its own frame (bottom centre, yaw applied by its pose)."""
     if obj.shape == "cup":
         return cup_mesh(obj.width_m, obj.height_m)
     return box_mesh((obj.width_m, obj.width_m, obj.height_m), (0.0, 0.0, obj.height_m / 2))
+
+
+def standing_pose(obj: SceneObject, table_height_m: float) -> np.ndarray:
+    """The 4x4 pose of an object standing where its layout puts it."""
+    c, s = math.cos(obj.yaw_rad), math.sin(obj.yaw_rad)
+    pose = np.eye(4)
+    pose[:2, :2] = [[c, -s], [s, c]]
+    pose[:3, 3] = (obj.position_m[0], obj.position_m[1], table_height_m)
+    return pose
 
 
 def transform(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -215,6 +265,7 @@ class SceneState:
     links: tuple[np.ndarray, ...]  # base-frame poses of links 1..6
     poses: dict[str, np.ndarray]  # object name -> 4x4 pose of its bottom centre
     held: str | None
+    objects: Mapping[str, SceneObject]  # what stood on the table at this snapshot
 
     @property
     def flange(self) -> np.ndarray:
@@ -232,22 +283,52 @@ class SimScene:
         arm_state: ArmStateSource,
         on_event: EventSink | None = None,
         fk_variant: str = "2deg",
+        appearance: Appearance = Appearance(),
     ) -> None:
-        names = [o.name for o in objects]
-        if len(set(names)) != len(names):
-            raise ValueError(f"scene object names must be unique, got {names}")
-        self.objects = {o.name: o for o in objects}
         self.table_height_m = float(table_height_m)
         self._arm_state = arm_state
         self._on_event = on_event
         self._fk_variant = fk_variant
-        self._meshes = {o.name: object_mesh(o) for o in objects}
         self._palm = box_mesh(PALM_SIZE_M, PALM_CENTER_M)
         self._finger = box_mesh(FINGER_SIZE_M)
         self._lock = threading.Lock()
         self._backgrounds: dict[str, tuple[CameraModel, np.ndarray]] = {}
         self._overlays: dict[str, tuple[Overlay, ...]] = {layer: () for layer in OVERLAY_LAYERS}
+        self.objects: dict[str, SceneObject] = {}
+        self.appearance = appearance
+        self.relayout(objects, appearance)
+
+    def relayout(self, objects: Sequence[SceneObject], appearance: Appearance | None = None) -> None:
+        """Put a new set of objects on the table (and, given one, a new look), as when an
+        operator resets the cell for the next episode; whatever was held is let go."""
+        names = [o.name for o in objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"scene object names must be unique, got {names}")
+        with self._lock:
+            self.objects = {o.name: o for o in objects}
+            if appearance is not None and appearance != self.appearance:
+                self.appearance = appearance
+                self._backgrounds = {}
         self.reset()
+
+    def project_object(self, name: str, model: CameraModel) -> tuple[float, float, float, float] | None:
+        """Pixel box (x1, y1, x2, y2) of object `name` as `model` sees it now, clipped to the
+        image; None when it is behind the camera or outside the image."""
+        state = self.update()
+        obj = state.objects.get(name)
+        if obj is None:
+            raise ValueError(f"no object {name!r} in the scene; objects: {', '.join(state.objects)}")
+        T_camera_base = np.linalg.inv(model.T_base_camera(state.flange))
+        points = transform(T_camera_base @ state.poses[name], object_mesh(obj).vertices)
+        if points[:, 2].min() < NEAR_M:
+            return None
+        pixels = model.project_camera(points)
+        k = model.intrinsics
+        x1, y1 = np.clip(pixels.min(axis=0), 0.0, [k.width, k.height])
+        x2, y2 = np.clip(pixels.max(axis=0), 0.0, [k.width, k.height])
+        if x2 - x1 < 1.0 or y2 - y1 < 1.0:
+            return None
+        return float(x1), float(y1), float(x2), float(y2)
 
     def add_overlay(self, overlay: Overlay, *, layer: Literal["table", "top"] = "top") -> None:
         """Paint something extra into every view, e.g. a calibration board: on the "table"
@@ -267,17 +348,14 @@ class SimScene:
     def held_width_m(self) -> float | None:
         """Width of the object between the fingers, where closing fingers stall; lock-free so
         the simulated firmware may ask from inside its own lock."""
-        name = self._held
-        return None if name is None else self.objects[name].width_m
+        name, objects = self._held, self.objects
+        obj = None if name is None else objects.get(name)
+        return None if obj is None else obj.width_m
 
     def reset(self) -> None:
         """Put every object back where the setup places it and re-arm the success event."""
         with self._lock:
-            self._poses = {}
-            for o in self.objects.values():
-                pose = np.eye(4)
-                pose[:3, 3] = (o.position_m[0], o.position_m[1], self.table_height_m)
-                self._poses[o.name] = pose
+            self._poses = {o.name: standing_pose(o, self.table_height_m) for o in self.objects.values()}
             self._held: str | None = None
             self._held_offset = np.eye(4)
             self._succeeded: set[str] = set()
@@ -320,6 +398,7 @@ class SimScene:
                 links=links,
                 poses={k: v.copy() for k, v in self._poses.items()},
                 held=self._held,
+                objects=self.objects,
             )
         if self._on_event is not None:
             for event in events:
@@ -351,7 +430,7 @@ class SimScene:
 
     def _above_table(self, name: str, pose: np.ndarray) -> np.ndarray:
         """`pose` raised just enough that no part of the object is below the table top."""
-        lowest = transform(pose, self._meshes[name].vertices)[:, 2].min()
+        lowest = transform(pose, object_mesh(self.objects[name]).vertices)[:, 2].min()
         if lowest < self.table_height_m:
             pose = pose.copy()
             pose[2, 3] += self.table_height_m - lowest
@@ -377,10 +456,12 @@ class SimScene:
             overlay(image, model, state)
         polygons: list[Polygon] = []
         lines: list[Line] = []
-        for name, obj in self.objects.items():
-            self._add_shadow(polygons, self._meshes[name], state.poses[name], T_camera_base)
-            self._add_mesh(polygons, self._meshes[name], state.poses[name], T_camera_base, obj.color_rgb)
-        self._add_arm(polygons, lines, state, T_camera_base, links=model.parent == "base")
+        look = self.appearance
+        for name, obj in state.objects.items():
+            mesh = object_mesh(obj)
+            self._add_shadow(polygons, mesh, state.poses[name], T_camera_base, look)
+            self._add_mesh(polygons, mesh, state.poses[name], T_camera_base, obj.color_rgb, look)
+        self._add_arm(polygons, lines, state, T_camera_base, look, links=model.parent == "base")
         self._draw(image, model, polygons, lines)
         for overlay in overlays["top"]:
             overlay(image, model, state)
@@ -388,10 +469,11 @@ class SimScene:
 
     def _background(self, model: CameraModel, T_camera_base: np.ndarray) -> np.ndarray:
         if model.parent == "base":
-            cached = self._backgrounds.get(model.name)
+            backgrounds = self._backgrounds  # replaced, not cleared, on a new appearance
+            cached = backgrounds.get(model.name)
             if cached is None or cached[0] is not model:
                 cached = (model, self._draw_table(model, T_camera_base))
-                self._backgrounds[model.name] = cached
+                backgrounds[model.name] = cached
             return cached[1].copy()
         return self._draw_table(model, T_camera_base)
 
@@ -401,12 +483,14 @@ class SimScene:
         (x0, x1), (y0, y1) = TABLE_EXTENT_M
         z = self.table_height_m
         top = np.array([[x0, y0, z], [x1, y0, z], [x1, y1, z], [x0, y1, z]])
-        polygons = [(0.0, transform(T_camera_base, top), TABLE_RGB)]
+        look = self.appearance
+        line_rgb = look.shade_of_table(TABLE_LINE_SHADE)
+        polygons = [(0.0, transform(T_camera_base, top), look.table_rgb)]
         lines = []
         for x in np.arange(x0 + TABLE_TILE_M, x1 - 1e-9, TABLE_TILE_M):
-            lines.append((0.0, transform(T_camera_base, np.array([[x, y0, z], [x, y1, z]])), 0.0, TABLE_LINE_RGB))
+            lines.append((0.0, transform(T_camera_base, np.array([[x, y0, z], [x, y1, z]])), 0.0, line_rgb))
         for y in np.arange(y0 + TABLE_TILE_M, y1 - 1e-9, TABLE_TILE_M):
-            lines.append((0.0, transform(T_camera_base, np.array([[x0, y, z], [x1, y, z]])), 0.0, TABLE_LINE_RGB))
+            lines.append((0.0, transform(T_camera_base, np.array([[x0, y, z], [x1, y, z]])), 0.0, line_rgb))
         self._draw(image, model, polygons, lines, segments_per_line=8)
         return image
 
@@ -417,6 +501,7 @@ class SimScene:
         pose: np.ndarray,
         T_camera_base: np.ndarray,
         color: Sequence[int],
+        look: Appearance,
     ) -> None:
         """Queue the camera-facing faces of a convex mesh, shaded, at the mesh's depth."""
         T = T_camera_base @ pose
@@ -427,7 +512,8 @@ class SimScene:
         if not facing.any():
             return
         depth = float(vertices[:, 2].mean())
-        light = AMBIENT + (1.0 - AMBIENT) * np.clip((mesh.normals @ pose[:3, :3].T) @ LIGHT_DIR, 0.0, 1.0)
+        ambient = look.ambient
+        light = ambient + (1.0 - ambient) * np.clip((mesh.normals @ pose[:3, :3].T) @ look.light, 0.0, 1.0)
         base = np.asarray(color, dtype=np.float64)
         for i in np.flatnonzero(facing):
             polygon = vertices[mesh.faces[i]]
@@ -444,12 +530,14 @@ class SimScene:
         mesh: Mesh,
         pose: np.ndarray,
         T_camera_base: np.ndarray,
+        look: Appearance,
     ) -> None:
         """Queue the shadow a mesh casts on the table under the scene's light, drawn before
         anything else: it tells how high a lifted object is."""
         vertices = transform(pose, mesh.vertices)
         above = vertices[:, 2] - self.table_height_m
-        on_table = vertices[:, :2] - above[:, None] * (LIGHT_DIR[:2] / LIGHT_DIR[2])
+        light = look.light
+        on_table = vertices[:, :2] - above[:, None] * (light[:2] / light[2])
         hull = cv2.convexHull(on_table.astype(np.float32)).reshape(-1, 2)
         outline = np.column_stack([hull, np.full(len(hull), self.table_height_m)])
         polygon = transform(T_camera_base, outline)
@@ -457,7 +545,7 @@ class SimScene:
             polygon = clip_near(polygon)
             if len(polygon) < 3:
                 return
-        polygons.append((math.inf, polygon, SHADOW_RGB))
+        polygons.append((math.inf, polygon, look.shade_of_table(SHADOW_SHADE)))
 
     def _add_arm(
         self,
@@ -465,6 +553,7 @@ class SimScene:
         lines: list[Line],
         state: SceneState,
         T_camera_base: np.ndarray,
+        look: Appearance,
         *,
         links: bool,
     ) -> None:
@@ -476,12 +565,12 @@ class SimScene:
         for i, radius in enumerate(LINK_RADII_M if links else ()):
             segment = transform(T_camera_base, np.array([chain[i], chain[i + 1]]))
             lines.append((float(segment[:, 2].mean()), segment, radius, BASE_RGB if i == 0 else LINK_RGB))
-        self._add_mesh(polygons, self._palm, flange, T_camera_base, GRIPPER_RGB)
-        half = max(state.gripper_m, self.objects[state.held].width_m if state.held else 0.0) / 2
+        self._add_mesh(polygons, self._palm, flange, T_camera_base, GRIPPER_RGB, look)
+        half = max(state.gripper_m, state.objects[state.held].width_m if state.held else 0.0) / 2
         for side in (-1.0, 1.0):
             offset = np.eye(4)
             offset[:3, 3] = (0.0, side * (half + FINGER_SIZE_M[1] / 2), FINGER_CENTER_Z_M)
-            self._add_mesh(polygons, self._finger, flange @ offset, T_camera_base, GRIPPER_RGB)
+            self._add_mesh(polygons, self._finger, flange @ offset, T_camera_base, GRIPPER_RGB, look)
 
     def _draw(
         self,

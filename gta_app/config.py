@@ -174,17 +174,45 @@ class ViewerConfig(Section):
     sink: str = "none"
 
 
+Probability = Annotated[float, Field(ge=0.0, le=1.0)]
+Interval = tuple[float, float]
+
+
 class SceneObjectConfig(Section):
     name: str
     shape: Literal["cup", "block"]
     color_rgb: tuple[Annotated[int, Field(ge=0, le=255)], ...]
-    position_m: Vec2
+    position_m: Vec2  # where it stands in the fixed layout (a setup without [scene.random])
     size_m: Vec2
+    # Chance that a drawn layout contains this object ([scene.random]); 1: always there.
+    presence: Probability = 1.0
+
+
+class SceneRandomConfig(Section):
+    """The distribution seeded layouts are drawn from (drivers/sim_layout.py)."""
+
+    area_x_m: Interval  # where object footprints may stand: inside the arm's reach
+    area_y_m: Interval
+    min_gap_m: Annotated[float, Field(ge=0.0)] = 0.04  # between footprints: room for open fingers
+    block_yaw_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 45.0  # blocks turn by up to +-this
+    table_rgb_jitter: Annotated[int, Field(ge=0, le=128)] = 0  # per channel, +-
+    ambient_jitter: Annotated[float, Field(ge=0.0, le=0.4)] = 0.0  # of the ambient light share, +-
+    light_azimuth_jitter_deg: Annotated[float, Field(ge=0.0, le=180.0)] = 0.0
+    start_jitter_rad: Annotated[float, Field(ge=0.0, le=0.3)] = 0.0  # per joint around the rest pose, +-
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SceneRandomConfig:
+        for key in ("area_x_m", "area_y_m"):
+            lo, hi = getattr(self, key)
+            if not lo < hi:
+                raise ValueError(f"{key}: [{lo}, {hi}] must go from low to high")
+        return self
 
 
 class SceneConfig(Section):
     table_height_m: float = 0.0
     objects: tuple[SceneObjectConfig, ...] = ()
+    random: SceneRandomConfig | None = None  # absent: every episode uses the fixed layout
 
 
 class AppConfig(Section):

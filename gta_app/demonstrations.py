@@ -15,17 +15,22 @@ End of input counts as `quit`. Typing the decision is also the operator's "ready
 next episode starts right after it, so reset the scene first.
 
 In the simulated cell a scripted expert plays the leader (drivers.sim_expert) and picks up
-the scene object the task names, so the whole path runs without hardware.
+the scene object the task names, so the whole path runs without hardware. Each take is set
+out anew from the seed (take k: the layout of seed + k - 1, with the task's object in it)
+and its layout goes into the episode metadata.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from calibration.camera_model import CameraModel
 from drivers.base import Camera
@@ -36,7 +41,7 @@ from gta_app.config import AppConfig, ConfigError
 from gta_app.messages import ArmState, CanFrame, Event, JointCommand
 from gta_app.recording import topics
 from gta_app.recording.writer import Recorder, default_recording_path
-from gta_app.runtime.cell import camera_models, realsense_cameras, scene_objects, staged
+from gta_app.runtime.cell import camera_models, realsense_cameras, scene_layout, scene_objects, staged
 from gta_app.runtime.pumps import FramePump, state_on_status_frame
 
 DEMONSTRATION_KIND = "demonstration"
@@ -112,6 +117,7 @@ class DemonstrationCell:
     start: Callable[[], None]
     stop: Callable[[], None]
     check_task: Callable[[str], None] = lambda task: None  # raises ValueError for a task the cell cannot do
+    set_scene: Callable[[str, int], dict[str, Any]] = lambda task, index: {}  # sim: lay out take `index`; its metadata
     begin_episode: Callable[[str], None] = lambda task: None  # sim: reset the scene, the expert starts
     still_demonstrating: Callable[[], bool] = lambda: False
 
@@ -121,10 +127,11 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
     from drivers.sim_cell import SimCell
     from drivers.sim_expert import SimExpert
 
-    objects = scene_objects(config)
+    first = scene_layout(config, seed)
     models = camera_models(config)
     sim = SimCell(
-        models, objects, table_height_m=config.scene.table_height_m, on_event=sink.event, seed=seed,
+        models, first.objects, table_height_m=config.scene.table_height_m, on_event=sink.event, seed=seed,
+        appearance=first.appearance, q0=np.array(first.start_q_rad),
         tap=sink.follower_tap(lambda: sim.arm),
         fps={name: float(cam.fps) for name, cam in config.cameras.items()},
         speed_percent=config.arm.speed_percent, gripper_effort_nm=config.arm.gripper_effort_nm,
@@ -141,19 +148,26 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
         (expert.start, expert.stop),
         (lambda: leader.start(timeout=timeout), leader.close),
     ])
-    names = list(sim.scene.objects)
+    names = [o.name for o in scene_objects(config)]
 
     def check_task(task: str) -> None:
         target_object(task, names)
 
+    def set_scene(task: str, index: int) -> dict[str, Any]:
+        """Take `index` (from 1) is laid out by seed + index - 1, always with the task's object;
+        its start pose is where the arm is (the first take's is the drawn one)."""
+        layout = scene_layout(config, seed + index - 1, include=(target_object(task, names),))
+        sim.scene.relayout(layout.objects, layout.appearance)
+        q_now = tuple(float(q) for q in sim.firmware.true_state()[0])
+        return {"layout": dataclasses.replace(layout, start_q_rad=q_now).as_metadata()}
+
     def begin_episode(task: str) -> None:
-        sim.scene.reset()
         expert.demonstrate(target_object(task, names))
 
     return DemonstrationCell(
         follower=sim.arm, leader=leader, cameras=dict(sim.cameras), models=models, kind="sim",
         where=f"virtual:{sim.channel}", start=start, stop=stop,
-        check_task=check_task,
+        check_task=check_task, set_scene=set_scene,
         begin_episode=begin_episode, still_demonstrating=expert.busy,
     )
 
@@ -233,7 +247,7 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
     path = default_recording_path(options.output_dir, task)
     metadata = {
         **options.metadata, "task": task, "kind": DEMONSTRATION_KIND, "episode": index, "source": cell.kind,
-        "bus": cell.where, "duration_s": options.duration_s,
+        "bus": cell.where, "duration_s": options.duration_s, **cell.set_scene(task, index),
     }
     recorder = Recorder(path, metadata, jpeg_quality=options.jpeg_quality, flush_interval_s=options.flush_interval_s,
                         queue_size=options.queue_size, cameras=tuple(cell.cameras))

@@ -14,15 +14,18 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+import tomlkit
 from typer.testing import CliRunner
 
 import drivers.sim_cell
 from drivers.piper.sim import SimPiper
 from drivers.sim_expert import SimExpert
 from gta_app.cli import app
+from gta_app.config import load_config
 from gta_app.demonstrations import target_object
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
+from gta_app.runtime.cell import scene_layout
 
 DURATION_S = "4.5"  # the expert's pick lifts the cup about 3.5 s in
 
@@ -95,6 +98,11 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
         assert meta["kind"] == "demonstration"
         assert meta["task"] == "pick up the red cup"  # redo re-records the same task
         assert meta["source"] == "sim" and meta["episode"] == "3"
+        # Take 3 is laid out by seed 0 + 3 - 1, with the task's object in it.
+        layout = json.loads(meta["layout"])
+        drawn = scene_layout(load_config(), 2, include=("red cup",)).as_metadata()
+        assert layout["seed"] == 2 and layout["objects"] == drawn["objects"] and layout["table_rgb"] == drawn["table_rgb"]
+        assert "red cup" in [o["name"] for o in layout["objects"]] and len(layout["start_q_rad"]) == 6
         assert json.loads(recording.summary_metadata["dropped"]) == {}
         counts: dict[str, int] = {}
         for message in recording.messages(decode=False):
@@ -179,7 +187,9 @@ def test_a_task_must_name_a_scene_object_in_the_simulated_cell(tmp_path: Path) -
 def test_an_object_out_of_reach_ends_the_session_with_no_file_left(tmp_path: Path) -> None:
     setup = tmp_path / "far.toml"
     sim_toml = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
-    setup.write_text(sim_toml.read_text() + '\n[[scene.objects]]\nname = "far cup"\nshape = "cup"\n'
+    document = tomlkit.parse(sim_toml.read_text())
+    del document["scene"]["random"]  # the fixed layout: objects stand where the file puts them
+    setup.write_text(tomlkit.dumps(document) + '\n[[scene.objects]]\nname = "far cup"\nshape = "cup"\n'
                      'color_rgb = [10, 10, 10]\nposition_m = [1.5, 0.0]\nsize_m = [0.055, 0.08]\n')
     out = tmp_path / "o"
     result = CliRunner().invoke(app, ["record", "--sim", "-c", str(setup), "--task", "pick up the far cup",

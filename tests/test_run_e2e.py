@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gta_app.config import SIM_SETUP
+from gta_app.config import SIM_SETUP, load_config
 from gta_app.recording.reader import open_recording
+from gta_app.runtime.cell import scene_layout
 
 APP = [sys.executable, "-m", "gta_app"]
 TICK_S = 1 / 200
@@ -94,6 +95,13 @@ def test_sim_episode_metadata_names_the_image_geometry_fed(sim_episode):
     _, path = sim_episode
     geometry = json.loads(open_recording(path).metadata["image_geometry"])
     assert geometry == {"size": [256, 256], "filter": "bilinear", "source": "checkpoint (resize_short_side 256)"}
+
+
+def test_sim_episode_metadata_holds_the_layout_of_its_seed(sim_episode):
+    _, path = sim_episode
+    layout = json.loads(open_recording(path).metadata["layout"])
+    assert layout == json.loads(json.dumps(scene_layout(load_config(), 0).as_metadata()))
+    assert {"name", "shape", "colour_rgb", "pose", "size_m"} <= set(layout["objects"][0])
 
 
 def test_sim_episode_commands_stay_within_limits_and_steps(sim_episode):

@@ -6,15 +6,21 @@ choice of hardware becomes objects, and where `--sim-fault` injections are aimed
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from calibration.camera_model import CameraModel, camera_model_from_table
 from drivers.base import Arm, Camera, FrameTap
+from drivers.sim_layout import Layout, LayoutSpec, ObjectChoice, fixed_layout, sample_layout
 from drivers.sim_scene import SceneObject
 from gta_app.config import AppConfig, ConfigError
 from gta_app.messages import Event
+
+if TYPE_CHECKING:
+    from drivers.sim_cell import SimCell
 
 CELL_FAULTS = ("can-silence", "camera-freeze")
 WORKER_FAULTS = ("reasoner-crash", "actor-crash")
@@ -62,6 +68,30 @@ def scene_objects(config: AppConfig) -> list[SceneObject]:
             for o in config.scene.objects]
 
 
+def scene_layout(config: AppConfig, seed: int, *, include: tuple[str, ...] = ()) -> Layout:
+    """The simulated scene of `seed`: drawn from the setup's [scene.random] when it has one,
+    else its objects where it places them. `include`: objects every layout must contain."""
+    objects = scene_objects(config)
+    random = config.scene.random
+    if random is None:
+        missing = [name for name in include if name not in {o.name for o in objects}]
+        if missing:
+            raise ConfigError(f"the scene has no object {missing[0]!r}")
+        return fixed_layout(objects, seed)
+    presence = {o.name: o.presence for o in config.scene.objects}
+    try:
+        spec = LayoutSpec(
+            tuple(ObjectChoice(o, presence[o.name]) for o in objects), random.area_x_m, random.area_y_m,
+            min_gap_m=random.min_gap_m, block_yaw_rad=math.radians(random.block_yaw_deg),
+            table_rgb_jitter=random.table_rgb_jitter, ambient_jitter=random.ambient_jitter,
+            light_azimuth_jitter_rad=math.radians(random.light_azimuth_jitter_deg),
+            start_jitter_rad=random.start_jitter_rad,
+        )
+        return sample_layout(spec, seed, include=include)
+    except ValueError as exc:
+        raise ConfigError(f"[scene.random]: {exc}") from None
+
+
 def realsense_cameras(config: AppConfig, on_event: Callable[[Event], None]) -> dict[str, Camera]:
     """The setup's cameras as RealSense devices, each selected by its serial."""
     from drivers.realsense import realsense_camera
@@ -106,6 +136,7 @@ class Cell:
     models: dict[str, CameraModel]
     kind: str
     serials: dict[str, str] = field(default_factory=dict)
+    sim: SimCell | None = None  # the simulated cell behind the drivers, for its scene's truth
     _start: Callable[[], None] | None = None
     _stop: Callable[[], None] | None = None
     _inject: Callable[[SimFault], None] | None = None
@@ -133,15 +164,21 @@ class Cell:
         self._inject(fault)
 
 
-def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None], seed: int) -> Cell:
+def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None], seed: int,
+             layout: Layout | None = None) -> Cell:
+    """The simulated cell set out as `layout` (default: the layout of `seed`)."""
+    import numpy as np
+
     from drivers.sim_cell import SimCell
 
-    objects = scene_objects(config)
+    layout = layout or scene_layout(config, seed)
     models = camera_models(config)
     sim = SimCell(
         models,
-        objects,
+        layout.objects,
         table_height_m=config.scene.table_height_m,
+        appearance=layout.appearance,
+        q0=np.array(layout.start_q_rad),
         tap=tap,
         on_event=on_event,
         seed=seed,
@@ -152,7 +189,7 @@ def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], No
         feedback_timeout_s=config.watchdog.feedback_s,
     )
     return Cell(
-        sim.arm, dict(sim.cameras), models, "sim",
+        sim.arm, dict(sim.cameras), models, "sim", sim=sim,
         _start=lambda: sim.start(connect_timeout=config.arm.connect_timeout_s),
         _stop=sim.stop,
         _inject=lambda fault: sim.inject(fault.kind, None, camera=fault.camera),

@@ -18,12 +18,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from drivers.sim_layout import Layout
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
 from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
-from gta_app.runtime.cell import CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
+from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, scene_layout,
+                                  sim_cell)
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
@@ -54,6 +56,7 @@ class RunOptions:
     guidance_flags: str | None = None  # the up-front flags as typed, for /operator/guidance
     seed: int = 0
     faults: tuple[SimFault, ...] = ()
+    layout: Layout | None = None  # the simulated scene (default: the layout of `seed`)
 
 
 def safety_filter(config: AppConfig) -> SafetyFilter:
@@ -298,6 +301,7 @@ class Session:
             "image_geometry": self.policy.geometry.as_metadata(),
             "execution": self.policy.execution,
             "seed": opts.seed,
+            "layout": self.sim_layout.as_metadata() if opts.source == "sim" else None,
             "serials": {name: cam.serial for name, cam in config.cameras.items()},
         }
         try:
@@ -356,11 +360,15 @@ class Session:
     def _build_cell(self) -> Cell:
         opts = self.options
         if opts.source == "sim":
-            return sim_cell(self.config, tap=self.on_can, on_event=self.on_event, seed=opts.seed)
+            return sim_cell(self.config, tap=self.on_can, on_event=self.on_event, seed=opts.seed, layout=self.sim_layout)
         if opts.source == "replay":
             assert opts.replay is not None
             return replay_cell(self.config, opts.replay)
         return hardware_cell(self.config, tap=self.on_can, on_event=self.on_event)
+
+    @functools.cached_property
+    def sim_layout(self) -> Layout:
+        return self.options.layout or scene_layout(self.config, self.options.seed)
 
     def _image_size(self) -> tuple[int, int]:
         cam = self.config.cameras["primary"]
