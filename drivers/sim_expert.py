@@ -98,6 +98,65 @@ def grasp_pose(x: float, y: float, tcp_z: float, yaw: float | None = None) -> np
     return pose
 
 
+@dataclass(frozen=True)
+class PickPlan:
+    """The joint targets and gripper openings of one pick, as a function of time."""
+
+    segments: tuple[_Segment, ...]
+
+    @property
+    def duration_s(self) -> float:
+        return self.segments[-1].end_s
+
+    def at(self, t: float) -> tuple[np.ndarray, float]:
+        """Joints (rad) and gripper opening (m) `t` seconds into the pick."""
+        active = next((seg for seg in self.segments if t < seg.end_s), self.segments[-1])
+        return active.at(t)
+
+
+def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_variant: str = "2deg") -> PickPlan:
+    """A pick of `obj` from the joints `q_now`; ValueError names an object out of reach."""
+    x, y = obj.position_m
+    grasp_z = table_height_m + max(obj.height_m / 2.0, 0.025)
+    seed = REACH_SEED.copy()
+    seed[0] = math.atan2(y, x)
+    yaw = grasp_yaw(obj)
+
+    def ik(z: float, q_seed: np.ndarray) -> np.ndarray:
+        q = inverse_kinematics(grasp_pose(x, y, z, yaw), q_seed, variant=fk_variant)
+        if q is None:
+            raise ValueError(f"{obj.name!r} at ({x:.3f}, {y:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
+        return q
+
+    def line(z0: float, z1: float, q0: np.ndarray) -> np.ndarray:
+        """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
+        points = [q0]
+        for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
+            points.append(ik(float(z), points[-1]))
+        return np.stack(points)
+
+    above = ik(grasp_z + ABOVE_M, seed)
+    descent = line(grasp_z + ABOVE_M, grasp_z, above)
+    lift = line(grasp_z, grasp_z + LIFT_M, descent[-1])
+    approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
+    t = 0.0
+    # Open at once: the fingers must be wide before they reach the object.
+    segments = [_Segment(t, approach_s, np.stack([q_now, above]), (GRIPPER_MAX_M, GRIPPER_MAX_M))]
+    t += approach_s
+    segments.append(_Segment(t, DESCEND_S, descent, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
+    t += DESCEND_S + SETTLE_S
+    hold = np.stack([descent[-1], descent[-1]])
+    near = min(obj.width_m + CONTACT_BAND_M, GRIPPER_MAX_M)
+    past = max(obj.width_m - CONTACT_BAND_M, 0.0)
+    for duration, opening in ((CLOSE_NEAR_S, (GRIPPER_MAX_M, near)), (CLOSE_CONTACT_S, (near, past)),
+                              (CLOSE_SHUT_S, (past, 0.0))):
+        segments.append(_Segment(t, duration, hold, opening))
+        t += duration
+    t += SETTLE_S
+    segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
+    return PickPlan(tuple(segments))
+
+
 class SimExpert(BusNode):
     """The leader arm's stand-in on a virtual bus: streams commands, demonstrates picks."""
 
@@ -122,7 +181,7 @@ class SimExpert(BusNode):
         self.fk_variant = fk_variant
         self._arm_state = arm_state
         self._lock = threading.Lock()
-        self._segments: list[_Segment] = []
+        self._plan: PickPlan | None = None
         self._t0 = 0.0
         self._target: tuple[np.ndarray, float] | None = None
 
@@ -147,58 +206,16 @@ class SimExpert(BusNode):
             current = self._target
         if current is None:
             raise RuntimeError("start the expert before asking for a demonstration")
-        segments = self._plan(target, current[0])
+        plan = plan_pick(self.scene.objects[target], self.scene.table_height_m, current[0], self.fk_variant)
         with self._lock:
             self._t0 = time.monotonic()
-            self._segments = segments
-        return segments[-1].end_s
+            self._plan = plan
+        return plan.duration_s
 
     def busy(self) -> bool:
         """True while a demonstration is being played."""
         with self._lock:
-            return bool(self._segments) and time.monotonic() - self._t0 < self._segments[-1].end_s
-
-    def _plan(self, target: str, q_now: np.ndarray) -> list[_Segment]:
-        obj = self.scene.objects[target]
-        x, y = obj.position_m
-        table = self.scene.table_height_m
-        grasp_z = table + max(obj.height_m / 2.0, 0.025)
-        seed = REACH_SEED.copy()
-        seed[0] = math.atan2(y, x)
-        yaw = grasp_yaw(obj)
-        above = self._ik(x, y, grasp_z + ABOVE_M, yaw, seed, target)
-        descent = self._line(x, y, yaw, grasp_z + ABOVE_M, grasp_z, above, target)
-        lift = self._line(x, y, yaw, grasp_z, grasp_z + LIFT_M, descent[-1], target)
-        approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
-        t = 0.0
-        # Open at once: the fingers must be wide before they reach the object.
-        segments = [_Segment(t, approach_s, np.stack([q_now, above]), (GRIPPER_MAX_M, GRIPPER_MAX_M))]
-        t += approach_s
-        segments.append(_Segment(t, DESCEND_S, descent, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
-        t += DESCEND_S + SETTLE_S
-        hold = np.stack([descent[-1], descent[-1]])
-        near = min(obj.width_m + CONTACT_BAND_M, GRIPPER_MAX_M)
-        past = max(obj.width_m - CONTACT_BAND_M, 0.0)
-        for duration, opening in ((CLOSE_NEAR_S, (GRIPPER_MAX_M, near)), (CLOSE_CONTACT_S, (near, past)),
-                                  (CLOSE_SHUT_S, (past, 0.0))):
-            segments.append(_Segment(t, duration, hold, opening))
-            t += duration
-        t += SETTLE_S
-        segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
-        return segments
-
-    def _ik(self, x: float, y: float, z: float, yaw: float, seed: np.ndarray, target: str) -> np.ndarray:
-        q = inverse_kinematics(grasp_pose(x, y, z, yaw), seed, variant=self.fk_variant)
-        if q is None:
-            raise ValueError(f"{target!r} at ({x:.3f}, {y:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
-        return q
-
-    def _line(self, x: float, y: float, yaw: float, z0: float, z1: float, q0: np.ndarray, target: str) -> np.ndarray:
-        """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
-        points = [q0]
-        for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
-            points.append(self._ik(x, y, float(z), yaw, points[-1], target))
-        return np.stack(points)
+            return self._plan is not None and time.monotonic() - self._t0 < self._plan.duration_s
 
     # ------------------------------------------------------------ streaming
 
@@ -215,10 +232,8 @@ class SimExpert(BusNode):
             if now - deadline > 10 * period:  # fell far behind (paused process): resynchronise
                 deadline = now
             with self._lock:
-                if self._segments:
-                    t = now - self._t0
-                    active = next((seg for seg in self._segments if t < seg.end_s), self._segments[-1])
-                    self._target = active.at(t)
+                if self._plan is not None:
+                    self._target = self._plan.at(now - self._t0)
                 q, gripper_m = self._target  # type: ignore[misc]
             self._send_cycle(q, gripper_m)
 
