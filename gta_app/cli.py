@@ -322,6 +322,59 @@ def export(
                    f"\"resize_short_side\": {resize_short_side} to its config.json")
 
 
+@app.command("eval")
+def eval_command(
+    scenario: str = typer.Option("default", "--scenario", help="default | pick-each | two-red-cups."),
+    episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Episodes per policy, on seeds S .. S+N-1."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the first episode's layout."),
+    guidance: str = typer.Option("none", "--guidance", help="none | box | point | trace (on the intended object, up front) | typed-box (typed on the console mid-episode)."),
+    policy: list[str] = typer.Option([], "--policy", help="checkpoint | tiny | expert, one row each (repeat it); default: checkpoint with --checkpoint, else tiny."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="GTA-VLA checkpoint directory."),
+    base_model: Path | None = typer.Option(None, "--base-model", help="Local Qwen3-VL base-model directory."),
+    duration: float = typer.Option(30.0, "--duration", min=0.5, help="Longest episode, seconds (it ends at once when judged)."),
+    typed_at: float = typer.Option(3.0, "--typed-at", min=0.0, help="With --guidance typed-box: seconds into the episode."),
+    json_path: Path | None = typer.Option(None, "--json", help="Write the results here (default: OUTPUT_DIR/eval.json)."),
+    output_dir: Path | None = typer.Option(None, "--output-dir", "-o", help="Recordings, logs, contact sheets (default: recording.directory/eval-<time>-<scenario>)."),
+    config: Path | None = CONFIG_OPTION,
+    overrides: list[str] = typer.Option([], "--set", help="Override a setup value: KEY=VALUE."),
+) -> None:
+    """Evaluate policies on seeded simulated layouts: N episodes of the whole app each, judged from the simulator's truth."""
+    import time
+
+    from rich.console import Console
+
+    from gta_app.config import ConfigError, parse_override
+    from gta_app.eval.evaluation import evaluate
+    from gta_app.eval.report import contact_sheet, results_json, results_table, write_json
+    from gta_app.eval.scenarios import GUIDANCE_MODES, SCENARIOS
+
+    if scenario not in SCENARIOS:
+        _usage(f"--scenario {scenario!r}: scenarios are {', '.join(SCENARIOS)}")
+    if guidance not in GUIDANCE_MODES:
+        _usage(f"--guidance {guidance!r}: use one of {', '.join(GUIDANCE_MODES)}")
+    policies = policy or ["checkpoint" if checkpoint is not None else "tiny"]
+    try:
+        values = dict(parse_override(text) for text in overrides)
+    except ConfigError as exc:
+        _usage(str(exc))
+    values |= {k: str(v) for k, v in (("policy.checkpoint", checkpoint), ("policy.base_model", base_model)) if v is not None}
+    setup = load_setup(config, values)
+    folder = output_dir or setup.recording.directory / f"eval-{time.strftime('%Y%m%d-%H%M%S')}-{scenario}"
+    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+        _usage(f"--output-dir {folder} is not an empty folder; the episodes' recordings need one")
+    try:
+        rows = evaluate(setup, scenario=scenario, episodes=episodes, seed=seed, guidance=guidance, policies=policies,
+                        duration_s=duration, typed_at_s=typed_at, output_dir=folder, say=typer.echo)
+    except ConfigError as exc:
+        _usage(str(exc))
+    for row in rows:
+        contact_sheet(row, folder / f"{row.policy}-contact-sheet.png")
+    target = json_path or folder / "eval.json"
+    write_json(target, results_json(scenario, guidance, seed, rows))
+    Console().print(results_table(scenario, guidance, rows))
+    typer.echo(f"recordings and contact sheets in {folder}; results in {target}")
+
+
 def entry() -> None:
     """The console script: the command runs, then the process ends without native teardown.
 

@@ -111,8 +111,11 @@ class Session:
     """Runs one episode; `run()` returns the process exit code."""
 
     def __init__(self, config: AppConfig, options: RunOptions, *, stdin: IO[Any] | None = None,
-                 stdout: IO[str] | None = None) -> None:
+                 stdout: IO[str] | None = None, policy: Any = None) -> None:
+        """`policy`: one to run instead of the setup's checkpoint (e.g. the evaluation's
+        scripted expert); it has the `Policy` API."""
         self.config = config
+        self._given_policy = policy
         self.options = options
         self._stdin = stdin if stdin is not None else sys.stdin
         self._stdout = stdout if stdout is not None else sys.stdout
@@ -192,11 +195,13 @@ class Session:
         # The policy loads before anything live starts: loading holds the GIL for seconds,
         # which would starve the CAN and camera threads and trip every watchdog. It also loads
         # before the recording opens, so a bad checkpoint leaves no file behind.
-        self.say(f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
+        given = self._given_policy
+        self.say(f"policy: {given.checkpoint_id}" if given is not None
+                 else f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
         from gta_app.policy.checkpoint import CheckpointError
 
         try:
-            self.policy = load_policy(config, opts.seed, self.say)
+            self.policy = given if given is not None else load_policy(config, opts.seed, self.say)
             self.policy.check_image_size(*self._image_size())
         except (CheckpointError, OSError) as exc:
             raise ConfigError(str(exc)) from exc
@@ -295,7 +300,8 @@ class Session:
             "source": opts.source,
             "replay_of": str(opts.replay) if opts.replay else "",
             "config": config.model_dump(mode="json"),
-            "checkpoint": str(config.policy.checkpoint or "built-in tiny model"),
+            "checkpoint": (self.policy.checkpoint_id if self._given_policy is not None
+                           else str(config.policy.checkpoint or "built-in tiny model")),
             "checkpoint_id": self.policy.checkpoint_id,
             "action_mode": self.policy.action_mode,
             "image_geometry": self.policy.geometry.as_metadata(),

@@ -1,0 +1,101 @@
+"""The scripted expert behind the `Policy` API: the evaluation's upper anchor.
+
+It runs inside the whole app like any checkpoint: the reasoner worker asks it to reason
+(it writes no chain of thought, it knows the scene), the actor worker asks for chunks, and
+the control loop, its safety filter and the watchdogs execute them. Its chunks follow the
+scripted pick of the episode's intended object (`drivers.sim_expert.plan_pick`), planned
+from the arm's measured joints at its first action and then read along the wall clock.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from drivers.sim_expert import PickPlan, plan_pick
+from drivers.sim_scene import SimScene
+from gta_app.clock import wall_ns
+from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
+from gta_app.policy.cot import CoT
+from gta_app.policy.prompt import build_instruction
+from gta_app.policy.vision import ImageGeometry
+
+NUM_ACTIONS = 100
+DT_S = 1.0 / 30.0
+# The workers call a policy back to back; a model takes its time, the script would not and
+# would spin the interpreter lock away from the CAN and camera threads. So it keeps a pace.
+REASON_PERIOD_S = 0.2
+ACT_PERIOD_S = 0.1
+
+
+class ExpertPolicy:
+    """Picks `target` in the scene `scene()` returns (None until the cell is up)."""
+
+    checkpoint_id = "scripted expert"
+    action_mode = "joint"
+    needs_primary_frame = False
+    dt = DT_S
+    num_actions = NUM_ACTIONS
+    execution = {"reasoner": "scripted", "actor": "scripted"}
+    geometry = ImageGeometry(source="scripted expert (no model)")
+
+    def __init__(self, scene: Callable[[], SimScene | None], target: str, *, fk_variant: str = "2deg") -> None:
+        self._scene = scene
+        self.target = target
+        self._fk_variant = fk_variant
+        self._lock = threading.Lock()
+        self._plan: tuple[PickPlan, int] | None = None  # the plan and its wall-clock start
+        self._pace = {"reason": _Pace(REASON_PERIOD_S), "act": _Pace(ACT_PERIOD_S)}
+
+    def check_image_size(self, width: int, height: int) -> None:
+        """Any view size suits the expert: it reads no image."""
+
+    def prepare_reasoner(self, image_size: tuple[int, int], task: str) -> str | None:
+        return None
+
+    def prepare_actor(self, image_size: tuple[int, int], *, steps: int = 10) -> str | None:
+        return None
+
+    def reason(self, frame: Frame, task: str, guidance: Guidance, *, version: int, epoch: int) -> ReasoningState:
+        self._pace["reason"].wait()
+        height, width = frame.rgb.shape[:2]
+        return ReasoningState(version, epoch, frame.stamp_ns, build_instruction(task, guidance, (width, height)),
+                              "", CoT(), None)
+
+    def act(self, wrist_frame: Frame, arm_state: ArmState, reasoning: ReasoningState, *, steps: int = 10,
+            primary_frame: Frame | None = None) -> ActionChunk:
+        self._pace["act"].wait()
+        now = wall_ns()
+        current = np.append(np.asarray(arm_state.q, dtype=np.float64), arm_state.gripper_m)
+        scene = self._scene()
+        if scene is None:  # the app's warm-up, before the cell exists: hold where the arm is
+            actions = np.tile(current, (NUM_ACTIONS, 1))
+        else:
+            plan, start_ns = self._planned(scene, arm_state, now)
+            t0 = (now - start_ns) / 1e9
+            actions = np.array([np.append(*plan.at(t0 + (k + 1) * DT_S)) for k in range(NUM_ACTIONS)])
+        return ActionChunk(now, reasoning.version, reasoning.epoch, DT_S, frozen_array(actions))
+
+    def _planned(self, scene: SimScene, arm_state: ArmState, now_ns: int) -> tuple[PickPlan, int]:
+        with self._lock:
+            if self._plan is None:
+                obj = scene.objects[self.target]
+                self._plan = (plan_pick(obj, scene.table_height_m, np.asarray(arm_state.q), self._fk_variant), now_ns)
+            return self._plan
+
+
+class _Pace:
+    """Returns from `wait` at most once per `period_s` (sleeping, so other threads run)."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self._next = 0.0
+
+    def wait(self) -> None:
+        delay = self._next - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        self._next = time.monotonic() + self.period_s

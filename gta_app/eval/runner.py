@@ -1,0 +1,173 @@
+"""One evaluation episode: a whole `gta-app run` session on the episode's layout, judged
+from the simulator's truth while it runs.
+
+Nothing is short-cut: the session loads the same drivers, control loop, watchdogs and
+recorder as `gta-app run --sim`; guidance given up front goes in as the flags would, and a
+box typed mid-episode is written into the session's console, as an operator types it. The
+judge watches the scene; when it decides, it types `quit`, so the recording ends with the
+operator-quit event like any episode. An arm held by a watchdog or a fault stays held
+(nobody types `go`), so the episode ends there, failed with that reason.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from drivers.sim_scene import SimScene
+
+from gta_app.clock import monotonic
+from gta_app.config import AppConfig
+from gta_app.eval.judge import SuccessJudge, Verdict
+from gta_app.eval.scenarios import EpisodeSpec
+from gta_app.messages import Event, Frame, ReasoningState
+from gta_app.runtime.session import RunOptions, Session
+
+PolicyFactory = Callable[[Callable[[], "SimScene | None"]], Any]
+POLL_S = 0.02
+HELD_END_S = 1.0  # a watchdog or fault hold this long, with nobody to type go, ends the episode
+SNAPSHOT_S = 0.5  # how often a primary frame is kept for the contact sheet
+
+
+@dataclass
+class Snapshot:
+    frame: Frame
+    reasoning: ReasoningState | None
+
+
+@dataclass
+class EpisodeResult:
+    spec: EpisodeSpec
+    policy: str
+    success: bool
+    reason: str
+    time_to_success_s: float | None
+    recording: Path
+    holds: int
+    watchdog_trips: int
+    exit_code: int
+    snapshots: list[Snapshot] = field(default_factory=list)
+
+    def as_json(self) -> dict[str, Any]:
+        return {"seed": self.spec.seed, "policy": self.policy, "task": self.spec.task, "target": self.spec.intended,
+                "targets": sorted(self.spec.targets), "success": self.success, "reason": self.reason,
+                "time_to_success_s": self.time_to_success_s, "recording": str(self.recording),
+                "holds": self.holds, "watchdog_trips": self.watchdog_trips, "exit_code": self.exit_code,
+                "guidance": self.spec.guidance_flags or self.spec.typed_line}
+
+
+class _Watch:
+    """What the episode's event, frame and reasoning streams say, for the judge and the report."""
+
+    def __init__(self) -> None:
+        self.started = threading.Event()
+        self.start_s = 0.0
+        self.holds = 0
+        self.trips = 0
+        self.stop_cause: str | None = None
+        self.ended = False
+        self.done = threading.Event()  # set once the session has returned
+        self.snapshots: list[Snapshot] = []
+        self._reasoning: ReasoningState | None = None
+        self._last_snapshot_s = -SNAPSHOT_S
+
+    def event(self, event: Event) -> None:
+        if self.ended:
+            return  # the session's own hold at its end is no part of the episode
+        if event.kind == "episode_end":
+            self.ended = True
+        elif event.kind == "episode_start":
+            self.start_s = monotonic()
+            self.started.set()
+        elif event.kind == "hold":
+            self.holds += 1
+        elif event.kind in ("watchdog", "fault") and not event.message.startswith("resume refused"):
+            self.trips += event.kind == "watchdog"
+            self.stop_cause = self.stop_cause or f"{event.kind}: {event.message}"
+
+    def reasoning(self, state: ReasoningState) -> None:
+        self._reasoning = state
+
+    def frame(self, frame: Frame) -> None:
+        now = monotonic()
+        if frame.camera == "primary" and self.started.is_set() and now - self._last_snapshot_s >= SNAPSHOT_S:
+            self._last_snapshot_s = now
+            self.snapshots.append(Snapshot(frame, self._reasoning))
+
+
+def run_episode(config: AppConfig, spec: EpisodeSpec, *, policy_for: PolicyFactory, policy_name: str,
+                duration_s: float, recording: Path, typed_at_s: float, log: Path) -> EpisodeResult:
+    """Run `spec` to its verdict or `duration_s`. `policy_for(scene)` gives the policy to run,
+    `scene()` being the episode's simulated scene once the cell is up (None before)."""
+    read_fd, write_fd = os.pipe()
+    console_in = os.fdopen(read_fd, "r")
+    typist = os.fdopen(write_fd, "w", buffering=1)
+    watch = _Watch()
+    options = RunOptions(task=spec.task, source="sim", duration_s=duration_s, record=True, record_path=recording,
+                         viewer="none", guidance=spec.guidance, guidance_flags=spec.guidance_flags, seed=spec.seed,
+                         layout=spec.layout)
+    with log.open("w") as out:
+        holder: list[Session] = []
+
+        def scene() -> SimScene | None:
+            cell = holder[0].cell if holder else None
+            return None if cell is None or cell.sim is None else cell.sim.scene
+
+        session = Session(config, options, stdin=console_in, stdout=out, policy=policy_for(scene))
+        holder.append(session)
+        session.on_event.sinks.append(watch.event)
+        session.on_frame.sinks.append(watch.frame)
+        session.on_reasoning.sinks.append(watch.reasoning)
+        verdicts: list[Verdict] = []
+        judge = threading.Thread(target=_judge, args=(session, spec, watch, typist, typed_at_s, verdicts),
+                                 name="eval-judge", daemon=True)
+        judge.start()
+        try:
+            code = session.run()
+        finally:
+            watch.done.set()
+            watch.started.set()  # a session that failed to start releases the judge
+            judge.join(timeout=5.0)
+            typist.close()
+            console_in.close()
+    verdict = verdicts[0] if verdicts else None
+    if verdict is None:
+        reason = f"error: the session exited with code {code} (see {log})" if code else (
+            f"hold: {watch.stop_cause}" if watch.stop_cause else f"timeout: nothing lifted in {duration_s:g} s")
+        verdict = Verdict(False, reason)
+    return EpisodeResult(spec, policy_name, verdict.success, verdict.reason,
+                         None if verdict.time_s is None or not verdict.success else verdict.time_s - watch.start_s,
+                         recording, watch.holds, watch.trips, code, watch.snapshots)
+
+
+def _judge(session: Session, spec: EpisodeSpec, watch: _Watch, typist: Any, typed_at_s: float,
+           verdicts: list[Verdict]) -> None:
+    """Decide the episode from the scene's truth; type the mid-episode line and, at the end, quit."""
+    watch.started.wait()
+    cell = session.cell
+    if cell is None or cell.sim is None:
+        return
+    scene = cell.sim.scene
+    judge = SuccessJudge(spec.targets, scene.table_height_m)
+    typed = spec.typed_line is None
+    held_since: float | None = None
+    while not watch.done.is_set():
+        now = monotonic()
+        if not typed and now - watch.start_s >= typed_at_s:
+            typist.write(spec.typed_line + "\n")
+            typed = True
+        verdict = judge.observe(now, scene.update())
+        control = getattr(session, "control", None)
+        held = watch.stop_cause is not None and control is not None and control.holding
+        held_since = (held_since or now) if held else None
+        if verdict is None and held_since is not None and now - held_since >= HELD_END_S:
+            verdict = Verdict(False, f"hold: {watch.stop_cause}")
+        if verdict is not None:
+            verdicts.append(verdict)
+            typist.write("quit\n")
+            return
+        threading.Event().wait(POLL_S)

@@ -1,0 +1,123 @@
+"""What one evaluation episode asks: the seeded layout, the task, which objects count, and
+the guidance an operator gives, up front or typed mid-episode.
+
+Guidance goes on the episode's intended object, in primary-image pixels from the scene's
+own projection (the box the primary camera sees it in, its grasp point, the expert's path
+to it), exactly what an operator would point at on the screen.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from drivers.piper.kinematics import flange_pose
+from drivers.sim_expert import plan_pick
+from drivers.sim_layout import Layout
+from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimScene
+from gta_app.config import AppConfig, ConfigError
+from gta_app.messages import Box, Guidance, Point, Trace
+from gta_app.runtime.cell import camera_models, scene_layout
+
+SCENARIOS = ("default", "pick-each", "two-red-cups")
+GUIDANCE_MODES = ("none", "box", "point", "trace", "typed-box")
+RED_CUP = "red cup"
+RED_CUP_TASK = "pick the red cup"
+TRACE_POINTS = 5  # the reference's future gripper path has five points
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    seed: int
+    layout: Layout
+    task: str
+    intended: str  # the object guidance and the expert go for
+    targets: frozenset[str]  # lifting any of these is a success
+    guidance: Guidance = Guidance()
+    guidance_flags: str | None = None  # the up-front guidance as flags, for /operator/guidance
+    typed_line: str | None = None  # a console line typed mid-episode
+
+
+def episode_spec(config: AppConfig, scenario: str, seed: int, guidance: str = "none") -> EpisodeSpec:
+    """The episode `seed` of `scenario`; ConfigError says what the setup lacks for it."""
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"unknown scenario {scenario!r}; scenarios: {', '.join(SCENARIOS)}")
+    if guidance not in GUIDANCE_MODES:
+        raise ConfigError(f"unknown guidance {guidance!r}; use one of {', '.join(GUIDANCE_MODES)}")
+    if scenario == "pick-each":
+        layout = scene_layout(config, seed)
+        intended = layout.names[int(np.random.default_rng([seed, 1]).integers(len(layout.names)))]
+        task, phrase, targets = f"pick the {intended}", intended, frozenset((intended,))
+    else:
+        twins = _red_cups(config)
+        if scenario == "two-red-cups" and len(twins) < 2:
+            raise ConfigError(f"scenario two-red-cups needs two objects like {RED_CUP!r} (same shape and colour)")
+        layout = scene_layout(config, seed, include=tuple(twins[:2]) if scenario == "two-red-cups" else (RED_CUP,))
+        present = [name for name in twins if name in layout.names]
+        if scenario == "two-red-cups":
+            intended = present[int(np.random.default_rng([seed, 2]).integers(2))]
+            targets = frozenset((intended,))
+        else:
+            intended, targets = RED_CUP, frozenset(present)
+        task, phrase = RED_CUP_TASK, RED_CUP
+    spec = EpisodeSpec(seed, layout, task, intended, targets)
+    if guidance == "none":
+        return spec
+    box = _primary_box(config, layout, intended)
+    if guidance == "typed-box":
+        line = f"b {box.x1:.0f} {box.y1:.0f} {box.x2:.0f} {box.y2:.0f} {phrase}"
+        return replace(spec, typed_line=line)
+    given, flags = _up_front(config, layout, intended, phrase, guidance, box)
+    return replace(spec, guidance=given, guidance_flags=flags)
+
+
+def _red_cups(config: AppConfig) -> list[str]:
+    """The setup's red cup and every object that looks just like it, the red cup first."""
+    objects = {o.name: o for o in (config.scene.objects if config.scene else ())}
+    red = objects.get(RED_CUP)
+    if red is None:
+        raise ConfigError(f"the scenario needs an object named {RED_CUP!r} in the setup's [[scene.objects]]")
+    return [name for name, o in objects.items() if (o.shape, tuple(o.color_rgb)) == (red.shape, tuple(red.color_rgb))]
+
+
+def _scene(config: AppConfig, layout: Layout) -> SimScene:
+    start = np.array(layout.start_q_rad)
+    return SimScene(layout.objects, config.scene.table_height_m, arm_state=lambda: (start, 0.0),
+                    appearance=layout.appearance, fk_variant=config.arm.fk_variant)
+
+
+def _primary_box(config: AppConfig, layout: Layout, name: str) -> Box:
+    pixels = _scene(config, layout).project_object(name, camera_models(config)["primary"])
+    if pixels is None:
+        raise ConfigError(f"layout {layout.seed}: {name!r} is outside the primary camera's view; no guidance for it")
+    return Box(*pixels)
+
+
+def _up_front(config: AppConfig, layout: Layout, name: str, phrase: str, mode: str, box: Box) -> tuple[Guidance, str]:
+    primary = camera_models(config)["primary"]
+    obj = layout.named(name)
+    if mode == "box":
+        given = Box(box.x1, box.y1, box.x2, box.y2, phrase)
+        return Guidance(pick=given), f"--box {box.x1:.0f},{box.y1:.0f},{box.x2:.0f},{box.y2:.0f} --object {phrase}"
+    if mode == "point":
+        u, v = primary.project(np.array([_grasp_point(config, obj)]))[0]
+        return Guidance(point=Point(float(u), float(v), phrase)), f"--point {u:.0f},{v:.0f} --object {phrase}"
+    path = [(float(u), float(v)) for u, v in primary.project(_tcp_path(config, layout, obj))]
+    return Guidance(trace=Trace(tuple(path))), "--trace " + ";".join(f"{u:.0f},{v:.0f}" for u, v in path)
+
+
+def _grasp_point(config: AppConfig, obj: SceneObject) -> tuple[float, float, float]:
+    return (*obj.position_m, config.scene.table_height_m + obj.height_m / 2)
+
+
+def _tcp_path(config: AppConfig, layout: Layout, obj: SceneObject) -> np.ndarray:
+    """Where the scripted pick takes the grasp centre, from the start pose to the grasp:
+    TRACE_POINTS points evenly in time, in the base frame."""
+    plan = plan_pick(obj, config.scene.table_height_m, np.array(layout.start_q_rad), config.arm.fk_variant)
+    grasp_s = plan.segments[1].end_s  # the end of the descent onto the object
+    points = []
+    for t in np.linspace(0.0, grasp_s, TRACE_POINTS):
+        q, _ = plan.at(float(t))
+        points.append((flange_pose(q, config.arm.fk_variant) @ np.array([0.0, 0.0, FINGER_CENTER_Z_M, 1.0]))[:3])
+    return np.array(points)
