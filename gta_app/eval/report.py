@@ -63,7 +63,7 @@ class Row:
 
 
 def results_table(scenario: str, guidance: str, rows: Sequence[Row]) -> Table:
-    table = Table("policy", "success", "rate", "Wilson 95 %", "time to success (median, s)", "holds",
+    table = Table("policy", "success", "rate", "Wilson 95 %", "median s to success", "holds",
                   "watchdog trips", "failures", title=f"gta-app eval: {scenario}, guidance {guidance}")
     for row in rows:
         low, high = row.ci95

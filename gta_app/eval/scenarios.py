@@ -17,7 +17,8 @@ from drivers.sim_expert import plan_pick
 from drivers.sim_layout import Layout
 from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimScene
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import Box, Guidance, Point, Trace
+from gta_app.guidance import GuidanceError, guidance_from_flags
+from gta_app.messages import Box, Guidance
 from gta_app.runtime.cell import camera_models, scene_layout
 
 SCENARIOS = ("default", "pick-each", "two-red-cups")
@@ -95,16 +96,23 @@ def _primary_box(config: AppConfig, layout: Layout, name: str) -> Box:
 
 
 def _up_front(config: AppConfig, layout: Layout, name: str, phrase: str, mode: str, box: Box) -> tuple[Guidance, str]:
+    """The guidance as `gta-app run` flags, read by the flags' own parser (same rules)."""
     primary = camera_models(config)["primary"]
     obj = layout.named(name)
     if mode == "box":
-        given = Box(box.x1, box.y1, box.x2, box.y2, phrase)
-        return Guidance(pick=given), f"--box {box.x1:.0f},{box.y1:.0f},{box.x2:.0f},{box.y2:.0f} --object {phrase}"
-    if mode == "point":
+        flags = {"box": f"{box.x1:.0f},{box.y1:.0f},{box.x2:.0f},{box.y2:.0f}", "object_phrase": phrase}
+    elif mode == "point":
         u, v = primary.project(np.array([_grasp_point(config, obj)]))[0]
-        return Guidance(point=Point(float(u), float(v), phrase)), f"--point {u:.0f},{v:.0f} --object {phrase}"
-    path = [(float(u), float(v)) for u, v in primary.project(_tcp_path(config, layout, obj))]
-    return Guidance(trace=Trace(tuple(path))), "--trace " + ";".join(f"{u:.0f},{v:.0f}" for u, v in path)
+        flags = {"point": f"{u:.0f},{v:.0f}", "object_phrase": phrase}
+    else:
+        flags = {"trace": ";".join(f"{u:.0f},{v:.0f}" for u, v in primary.project(_tcp_path(config, layout, obj)))}
+    size = (config.cameras["primary"].width, config.cameras["primary"].height)
+    try:
+        guidance = guidance_from_flags(size, **flags)
+    except GuidanceError as exc:
+        raise ConfigError(f"layout {layout.seed}: guidance on {name!r}: {exc}") from None
+    typed = " ".join(f"--{key.replace('_phrase', '')} {value}" for key, value in flags.items())
+    return guidance, typed
 
 
 def _grasp_point(config: AppConfig, obj: SceneObject) -> tuple[float, float, float]:
