@@ -179,5 +179,6 @@ def test_the_expert_row_succeeds_with_a_box_typed_mid_episode(tmp_path: Path) ->
         assert episode["reason"] == f"lifted {episode['target']}" and 1.0 < episode["time_to_success_s"] < 10.0
         with open_recording(Path(episode["recording"])) as recording:
             typed = [m.data for m in recording.messages("/operator/guidance")]
-        assert len(typed) == 1 and typed[0]["applied"] and typed[0]["line"].startswith("b ")
-        assert typed[0]["line"] == episode["guidance"]
+        # The box, typed as an operator types it, then the judge's quit once it saw the lift.
+        assert [t["line"] for t in typed] == [episode["guidance"], "quit"] and typed[0]["applied"]
+        assert typed[0]["line"].startswith("b ") and typed[0]["parsed"]["command"] == "pick"
