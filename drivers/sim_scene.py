@@ -132,8 +132,9 @@ class Appearance:
     def shade_of_table(self, factor: float) -> RGB:
         return tuple(int(round(c * factor)) for c in self.table_rgb)  # type: ignore[return-value]
 
-    @property
+    @cached_property
     def light(self) -> np.ndarray:
+        """The unit direction towards the light (computed once: every face's shade reads it)."""
         d = np.asarray(self.light_dir, dtype=np.float64)
         return d / np.linalg.norm(d)
 
