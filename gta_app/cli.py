@@ -120,7 +120,7 @@ def run(
     trace: str | None = typer.Option(None, "--trace", help="Gripper path \"X,Y;X,Y;...\" in primary-image pixels."),
     object_phrase: str | None = typer.Option(None, "--object", help="The phrase in the task that --box/--point refer to."),
     place_phrase: str | None = typer.Option(None, "--place", help="The phrase in the task that --place-box refers to."),
-    seed: int | None = typer.Option(None, "--seed", help="Seed of the flow-matching noise and the simulated cell (default: the setup's policy.seed)."),
+    seed: int | None = typer.Option(None, "--seed", help="Seed of the flow-matching noise and the simulated cell's layout (default: the setup's policy.seed)."),
     sim_fault: list[str] = typer.Option([], "--sim-fault", help="KIND[:CAMERA]@SECONDS: can-silence, camera-freeze[:primary|:wrist], reasoner-crash, actor-crash."),
     reasoner_device: str | None = typer.Option(None, "--reasoner-device", help="cpu, cuda:0, ... (default: the setup's)."),
     actor_device: str | None = typer.Option(None, "--actor-device", help="cpu, cuda:0, cuda:1, ... (default: the setup's)."),
@@ -226,7 +226,7 @@ def record(
     episodes: int = typer.Option(1, "--episodes", "-n", min=1, help="How many episodes to keep."),
     duration: float = typer.Option(30.0, "--duration", min=0.5, help="Seconds per episode (Ctrl-C ends one early)."),
     output_dir: Path | None = typer.Option(None, "--output-dir", "-o", help="Where episodes land (default: the setup's recording.directory)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the simulated cell."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the simulated cell: take k is laid out by seed + k - 1."),
 ) -> None:
     """Record teleoperated demonstrations: a Piper leader arm drives the follower, the app only listens.
 

@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 import tomlkit
 from sim_poses import ArmStub
+from typer.testing import CliRunner
 
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from drivers.sim_cell import SimCell
 from drivers.sim_expert import SimExpert, grasp_yaw
 from drivers.sim_layout import LayoutSpec, ObjectChoice, sample_layout
 from drivers.sim_scene import TABLE_RGB, SceneObject, SimScene
+from gta_app.cli import app
 from gta_app.config import SIM_SETUP, ConfigError, load_config
 from gta_app.messages import Event
 from gta_app.runtime.cell import camera_models, scene_layout
@@ -151,3 +153,12 @@ def test_the_expert_picks_each_object_in_seeded_layouts() -> None:
         expert.stop()
         cell.stop()
     assert all(messages and messages[0].startswith(f"lifted {name} ") for name, messages in lifted.items()), lifted
+
+
+def test_a_negative_seed_is_refused_before_anything_starts(tmp_path) -> None:
+    with pytest.raises(ConfigError, match="seed -1: a layout seed is a whole number >= 0"):
+        scene_layout(CONFIG, -1)
+    path = tmp_path / "episode.mcap"
+    result = CliRunner().invoke(app, ["run", "--sim", "--task", "pick the red cup", "--seed", "-3", "--record", str(path)])
+    assert result.exit_code == 2 and "error: seed -3: a layout seed is a whole number >= 0" in result.output
+    assert "loading the policy" not in result.output and not path.exists()

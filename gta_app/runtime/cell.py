@@ -71,6 +71,8 @@ def scene_objects(config: AppConfig) -> list[SceneObject]:
 def scene_layout(config: AppConfig, seed: int, *, include: tuple[str, ...] = ()) -> Layout:
     """The simulated scene of `seed`: drawn from the setup's [scene.random] when it has one,
     else its objects where it places them. `include`: objects every layout must contain."""
+    if seed < 0:
+        raise ConfigError(f"seed {seed}: a layout seed is a whole number >= 0")
     objects = scene_objects(config)
     random = config.scene.random
     if random is None:

@@ -191,6 +191,8 @@ class Session:
         config, opts = self.config, self.options
         if opts.replay is not None:
             self._check_replay(opts.replay)
+        if opts.source == "sim":
+            _ = self.sim_layout  # a seed or [scene.random] that cannot be laid out fails before anything loads
         self._open_viewer()
         # The policy loads before anything live starts: loading holds the GIL for seconds,
         # which would starve the CAN and camera threads and trip every watchdog. It also loads
