@@ -345,7 +345,8 @@ def eval_command(
 
     from gta_app.config import ConfigError, parse_override
     from gta_app.eval.evaluation import evaluate
-    from gta_app.eval.report import contact_sheet, results_json, results_table, write_json
+    from gta_app.eval.report import results_json, results_table, write_json
+    from gta_app.eval.sheet import contact_sheet
     from gta_app.eval.scenarios import GUIDANCE_MODES, SCENARIOS
 
     if scenario not in SCENARIOS:

@@ -18,25 +18,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from drivers.sim_scene import SimScene
 
 from gta_app.clock import monotonic
 from gta_app.config import AppConfig
 from gta_app.eval.judge import SuccessJudge, Verdict
 from gta_app.eval.scenarios import EpisodeSpec
-from gta_app.messages import Event, Frame, ReasoningState
+from gta_app.eval.sheet import thumbnail
+from gta_app.messages import Event, Frame, Guidance, ReasoningState
 from gta_app.runtime.session import RunOptions, Session
 
 PolicyFactory = Callable[[Callable[[], "SimScene | None"]], Any]
 POLL_S = 0.02
 HELD_END_S = 1.0  # a watchdog or fault hold this long, with nobody to type go, ends the episode
-SNAPSHOT_S = 0.5  # how often a primary frame is kept for the contact sheet
-
-
-@dataclass
-class Snapshot:
-    frame: Frame
-    reasoning: ReasoningState | None
+SNAPSHOT_S = 0.5  # at first, how often a primary frame is drawn for the contact sheet
+MAX_THUMBNAILS = 16  # per episode: past it, every other one goes and the interval doubles
 
 
 @dataclass
@@ -50,7 +48,7 @@ class EpisodeResult:
     holds: int
     watchdog_trips: int
     exit_code: int
-    snapshots: list[Snapshot] = field(default_factory=list)
+    thumbnails: list[np.ndarray] = field(default_factory=list)
 
     def as_json(self) -> dict[str, Any]:
         return {"seed": self.spec.seed, "policy": self.policy, "task": self.spec.task, "target": self.spec.intended,
@@ -63,7 +61,8 @@ class EpisodeResult:
 class _Watch:
     """What the episode's event, frame and reasoning streams say, for the judge and the report."""
 
-    def __init__(self) -> None:
+    def __init__(self, guidance: Guidance) -> None:
+        self.guidance = guidance
         self.started = threading.Event()
         self.start_s = 0.0
         self.holds = 0
@@ -71,9 +70,10 @@ class _Watch:
         self.stop_cause: str | None = None
         self.ended = False
         self.done = threading.Event()  # set once the session has returned
-        self.snapshots: list[Snapshot] = []
+        self.thumbnails: list[np.ndarray] = []
         self._reasoning: ReasoningState | None = None
-        self._last_snapshot_s = -SNAPSHOT_S
+        self._interval_s = SNAPSHOT_S
+        self._last_thumbnail_s = -SNAPSHOT_S
 
     def event(self, event: Event) -> None:
         if self.ended:
@@ -94,9 +94,13 @@ class _Watch:
 
     def frame(self, frame: Frame) -> None:
         now = monotonic()
-        if frame.camera == "primary" and self.started.is_set() and now - self._last_snapshot_s >= SNAPSHOT_S:
-            self._last_snapshot_s = now
-            self.snapshots.append(Snapshot(frame, self._reasoning))
+        if frame.camera != "primary" or not self.started.is_set() or now - self._last_thumbnail_s < self._interval_s:
+            return
+        self._last_thumbnail_s = now
+        self.thumbnails.append(thumbnail(frame, self._reasoning, self.guidance))
+        if len(self.thumbnails) > MAX_THUMBNAILS:
+            self.thumbnails = self.thumbnails[::2]
+            self._interval_s *= 2
 
 
 def run_episode(config: AppConfig, spec: EpisodeSpec, *, policy_for: PolicyFactory, policy_name: str,
@@ -106,7 +110,7 @@ def run_episode(config: AppConfig, spec: EpisodeSpec, *, policy_for: PolicyFacto
     read_fd, write_fd = os.pipe()
     console_in = os.fdopen(read_fd, "r")
     typist = os.fdopen(write_fd, "w", buffering=1)
-    watch = _Watch()
+    watch = _Watch(spec.guidance)
     options = RunOptions(task=spec.task, source="sim", duration_s=duration_s, record=True, record_path=recording,
                          viewer="none", guidance=spec.guidance, guidance_flags=spec.guidance_flags, seed=spec.seed,
                          layout=spec.layout)
@@ -141,7 +145,7 @@ def run_episode(config: AppConfig, spec: EpisodeSpec, *, policy_for: PolicyFacto
         verdict = Verdict(False, reason)
     return EpisodeResult(spec, policy_name, verdict.success, verdict.reason,
                          None if verdict.time_s is None or not verdict.success else verdict.time_s - watch.start_s,
-                         recording, watch.holds, watch.trips, code, watch.snapshots)
+                         recording, watch.holds, watch.trips, code, watch.thumbnails)
 
 
 def _judge(session: Session, spec: EpisodeSpec, watch: _Watch, typist: Any, typed_at_s: float,
