@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from gta_app import __version__
-from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_RECORDING, EXIT_USAGE
+from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_RECORDING, EXIT_USAGE
 
 app = typer.Typer(
     name="gta-app",
@@ -364,16 +364,24 @@ def eval_command(
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
         _usage(f"--output-dir {folder} is not an empty folder; the episodes' recordings need one")
     try:
-        rows = evaluate(setup, scenario=scenario, episodes=episodes, seed=seed, guidance=guidance, policies=policies,
-                        duration_s=duration, typed_at_s=typed_at, output_dir=folder, say=typer.echo)
+        rows, interrupted = evaluate(setup, scenario=scenario, episodes=episodes, seed=seed, guidance=guidance,
+                                     policies=policies, duration_s=duration, typed_at_s=typed_at, output_dir=folder,
+                                     say=typer.echo)
     except ConfigError as exc:
         _usage(str(exc))
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    if not rows:
+        raise typer.Exit(EXIT_INTERRUPTED)
     for row in rows:
         contact_sheet(row, folder / f"{row.policy}-contact-sheet.png")
     target = json_path or folder / "eval.json"
     write_json(target, results_json(scenario, guidance, seed, rows))
     Console().print(results_table(scenario, guidance, rows))
     typer.echo(f"recordings and contact sheets in {folder}; results in {target}")
+    if interrupted:
+        raise typer.Exit(EXIT_INTERRUPTED)
 
 
 def entry() -> None:

@@ -138,6 +138,8 @@ def test_bad_eval_options_are_one_line_usage_errors(tmp_path: Path) -> None:
         (["--policy", "checkpoint", "-o", str(tmp_path / "a")], "error: --policy checkpoint needs --checkpoint DIR"),
         (["--policy", "oracle", "-o", str(tmp_path / "b")], "error: unknown policy 'oracle'; policies: checkpoint, tiny, expert"),
         (["-o", str(tmp_path / "taken")], f"error: --output-dir {tmp_path / 'taken'} is not an empty folder"),
+        (["--checkpoint", str(tmp_path / "none"), "--base-model", str(tmp_path / "none"), "-o", str(tmp_path / "c")],
+         "error: "),
     ]
     for args, message in cases:
         result = CliRunner().invoke(app, ["eval", *args])
