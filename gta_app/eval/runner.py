@@ -87,7 +87,7 @@ class _Watch:
             self.holds += 1
         elif event.kind in ("watchdog", "fault") and not event.message.startswith("resume refused"):
             self.trips += event.kind == "watchdog"
-            self.stop_cause = self.stop_cause or f"{event.kind}: {event.message}"
+            self.stop_cause = f"{event.kind}: {event.message}"  # the newest: what holds the arm now
 
     def reasoning(self, state: ReasoningState) -> None:
         self._reasoning = state
