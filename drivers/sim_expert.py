@@ -45,6 +45,8 @@ SETTLE_S = 0.2
 CLOSE_NEAR_S, CLOSE_CONTACT_S, CLOSE_SHUT_S = 0.2, 0.5, 0.2
 CONTACT_BAND_M = 0.01
 LIFT_S = 0.8
+RELEASE_S = 0.4  # placing: the fingers open over this long, the object resting on the table
+PLACE_CLEARANCE_M = 0.003  # placing: how far above the table the object is let go
 PATH_STEPS = 10  # IK points along each straight segment
 
 
@@ -114,30 +116,34 @@ class PickPlan:
         return active.at(t)
 
 
-def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_variant: str = "2deg") -> PickPlan:
-    """A pick of `obj` from the joints `q_now`; ValueError names an object out of reach."""
+def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_variant: str = "2deg", *,
+              place_at: tuple[float, float] | None = None) -> PickPlan:
+    """A pick of `obj` from the joints `q_now` and, given `place_at` (x, y on the table), its
+    place there: carried over the spot, lowered onto the table, let go, the gripper raised.
+    ValueError names an object or a spot out of reach."""
     x, y = obj.position_m
     grasp_z = table_height_m + max(obj.height_m / 2.0, 0.025)
     seed = REACH_SEED.copy()
     seed[0] = math.atan2(y, x)
     yaw = grasp_yaw(obj)
 
-    def ik(z: float, q_seed: np.ndarray) -> np.ndarray:
-        q = inverse_kinematics(grasp_pose(x, y, z, yaw), q_seed, variant=fk_variant)
+    def ik(at: tuple[float, float], heading: float, z: float, q_seed: np.ndarray) -> np.ndarray:
+        q = inverse_kinematics(grasp_pose(at[0], at[1], z, heading), q_seed, variant=fk_variant)
         if q is None:
-            raise ValueError(f"{obj.name!r} at ({x:.3f}, {y:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
+            what = f"{obj.name!r} at" if at == (x, y) else f"placing {obj.name!r} at"
+            raise ValueError(f"{what} ({at[0]:.3f}, {at[1]:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
         return q
 
-    def line(z0: float, z1: float, q0: np.ndarray) -> np.ndarray:
+    def line(at: tuple[float, float], heading: float, z0: float, z1: float, q0: np.ndarray) -> np.ndarray:
         """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
         points = [q0]
         for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
-            points.append(ik(float(z), points[-1]))
+            points.append(ik(at, heading, float(z), points[-1]))
         return np.stack(points)
 
-    above = ik(grasp_z + ABOVE_M, seed)
-    descent = line(grasp_z + ABOVE_M, grasp_z, above)
-    lift = line(grasp_z, grasp_z + LIFT_M, descent[-1])
+    above = ik((x, y), yaw, grasp_z + ABOVE_M, seed)
+    descent = line((x, y), yaw, grasp_z + ABOVE_M, grasp_z, above)
+    lift = line((x, y), yaw, grasp_z, grasp_z + LIFT_M, descent[-1])
     approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
     t = 0.0
     # Open at once: the fingers must be wide before they reach the object.
@@ -154,6 +160,24 @@ def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_var
         t += duration
     t += SETTLE_S
     segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
+    t += LIFT_S
+    if place_at is not None:
+        spot = (float(place_at[0]), float(place_at[1]))
+        # The held object keeps its turn relative to the gripper's heading.
+        heading = math.atan2(spot[1], spot[0]) + (yaw - math.atan2(y, x))
+        carry_seed = lift[-1].copy()
+        carry_seed[0] = math.atan2(spot[1], spot[0])
+        over = ik(spot, heading, grasp_z + LIFT_M, carry_seed)
+        lower = line(spot, heading, grasp_z + LIFT_M, grasp_z + PLACE_CLEARANCE_M, over)
+        carry_s = max(MIN_APPROACH_S, float(np.abs(over - lift[-1]).max()) / APPROACH_SPEED_RAD_S)
+        segments.append(_Segment(t, carry_s, np.stack([lift[-1], over]), (0.0, 0.0)))
+        t += carry_s
+        segments.append(_Segment(t, DESCEND_S, lower, (0.0, 0.0)))
+        t += DESCEND_S + SETTLE_S
+        segments.append(_Segment(t, RELEASE_S, np.stack([lower[-1], lower[-1]]), (0.0, GRIPPER_MAX_M)))
+        t += RELEASE_S + SETTLE_S
+        retreat = line(spot, heading, grasp_z + PLACE_CLEARANCE_M, grasp_z + ABOVE_M, lower[-1])
+        segments.append(_Segment(t, DESCEND_S, retreat, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
     return PickPlan(tuple(segments))
 
 
@@ -197,16 +221,18 @@ class SimExpert(BusNode):
 
     # ------------------------------------------------------------ demonstrations
 
-    def demonstrate(self, target: str) -> float:
-        """Pick up the scene object `target`, starting now from where the leader is.
-        Returns the planned duration in seconds; raises ValueError naming what is wrong."""
+    def demonstrate(self, target: str, place_at: tuple[float, float] | None = None) -> float:
+        """Pick up the scene object `target`, starting now from where the leader is, and put it
+        down at `place_at` (x, y) when given. Returns the planned duration in seconds; raises
+        ValueError naming what is wrong."""
         if target not in self.scene.objects:
             raise ValueError(f"no object {target!r} in the scene; objects: {', '.join(self.scene.objects)}")
         with self._lock:
             current = self._target
         if current is None:
             raise RuntimeError("start the expert before asking for a demonstration")
-        plan = plan_pick(self.scene.objects[target], self.scene.table_height_m, current[0], self.fk_variant)
+        plan = plan_pick(self.scene.objects[target], self.scene.table_height_m, current[0], self.fk_variant,
+                         place_at=place_at)
         with self._lock:
             self._t0 = time.monotonic()
             self._plan = plan

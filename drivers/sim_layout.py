@@ -124,3 +124,22 @@ def _free_spot(rng: np.random.Generator, spec: LayoutSpec, obj: SceneObject,
             return x, y
     raise ValueError(f"no room for {obj.name!r} in the layout area after {PLACEMENT_TRIES} tries: "
                      "widen [scene.random] area_x_m/area_y_m, lower min_gap_m or drop objects")
+
+
+def spots_beside(anchor: SceneObject, obj: SceneObject, others: Sequence[SceneObject], *, gap_m: float,
+                 area: tuple[tuple[float, float], tuple[float, float]] = TABLE_EXTENT_M) -> list[tuple[float, float]]:
+    """Where `obj` could be put down next to `anchor`: spots around it, `gap_m` from its
+    footprint and from every other object's, inside `area`, nearest the arm's base first."""
+    distance = anchor.footprint_radius_m + obj.footprint_radius_m + gap_m
+    r = obj.footprint_radius_m
+    (x0, x1), (y0, y1) = area
+    spots = []
+    for angle in np.linspace(0.0, 2 * math.pi, 12, endpoint=False):
+        x = anchor.position_m[0] + distance * math.cos(angle)
+        y = anchor.position_m[1] + distance * math.sin(angle)
+        if not (x0 + r <= x <= x1 - r and y0 + r <= y <= y1 - r):
+            continue
+        if all(math.hypot(x - o.position_m[0], y - o.position_m[1]) >= r + o.footprint_radius_m + gap_m
+               for o in others if o.name not in (anchor.name, obj.name)):
+            spots.append((float(x), float(y)))
+    return sorted(spots, key=lambda spot: math.hypot(*spot))

@@ -15,7 +15,8 @@ End of input counts as `quit`. Typing the decision is also the operator's "ready
 next episode starts right after it, so reset the scene first.
 
 In the simulated cell a scripted expert plays the leader (drivers.sim_expert) and picks up
-the scene object the task names, so the whole path runs without hardware. Each take is set
+the scene object the task names (and, for "... next to the NAME" or "... beside the NAME",
+puts it down on a free spot beside that object), so the whole path runs without hardware. Each take is set
 out anew from the seed (take k: the layout of seed + k - 1, with the task's object in it)
 and its layout goes into the episode metadata.
 """
@@ -55,10 +56,22 @@ class DemonstrationError(RuntimeError):
     """The demonstration session cannot go on; the message says why."""
 
 
-def target_object(task: str, names: Sequence[str]) -> str:
-    """The scene object a task names: the longest object name found in it as whole words
-    ("pick up the second red cup" names "second red cup", not "red cup")."""
+def place_anchor(task: str, names: Sequence[str]) -> str | None:
+    """The object a task puts its object down next to ("... and put it next to the blue cup",
+    "... beside the green block"), the longest name that fits; None for a task that only picks."""
     text = " ".join(task.lower().split())
+    found = [n for n in names if re.search(rf"\b(?:next to|beside) the {re.escape(n.lower())}(?![\w-])", text)]
+    return max(found, key=len) if found else None
+
+
+def target_object(task: str, names: Sequence[str]) -> str:
+    """The scene object a task picks: the longest object name found in it as whole words
+    ("pick up the second red cup" names "second red cup", not "red cup"), not counting the
+    one it is put down next to."""
+    text = " ".join(task.lower().split())
+    anchor = place_anchor(task, names)
+    if anchor is not None:
+        text = re.sub(rf"\b(?:next to|beside) the {re.escape(anchor.lower())}(?![\w-])", " ", text)
     found = [n for n in names if re.search(rf"(?<![\w-]){re.escape(n.lower())}(?![\w-])", text)]
     if not found:
         raise ValueError(f"task {task!r} names no object of the simulated scene; objects: {', '.join(names)}")
@@ -125,7 +138,9 @@ class DemonstrationCell:
 def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 0) -> DemonstrationCell:
     """The simulated cell with the scripted expert as the leader arm on its virtual bus."""
     from drivers.sim_cell import SimCell
-    from drivers.sim_expert import SimExpert
+    from drivers.sim_expert import SimExpert, plan_pick
+    from drivers.sim_layout import spots_beside
+    from drivers.sim_scene import TABLE_EXTENT_M
 
     first = scene_layout(config, seed)
     models = camera_models(config)
@@ -151,18 +166,41 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
     names = [o.name for o in scene_objects(config)]
 
     def check_task(task: str) -> None:
-        target_object(task, names)
+        target = target_object(task, names)
+        if place_anchor(task, names) == target:
+            raise ValueError(f"task {task!r} puts the {target} next to itself")
+
+    place: dict[str, tuple[float, float] | None] = {}
 
     def set_scene(task: str, index: int) -> dict[str, Any]:
-        """Take `index` (from 1) is laid out by seed + index - 1, always with the task's object;
+        """Take `index` (from 1) is laid out by seed + index - 1, always with the task's objects;
         its start pose is where the arm is (the first take's is the drawn one)."""
-        layout = scene_layout(config, seed + index - 1, include=(target_object(task, names),))
+        target, anchor = target_object(task, names), place_anchor(task, names)
+        layout = scene_layout(config, seed + index - 1, include=(target,) + ((anchor,) if anchor else ()))
         sim.scene.relayout(layout.objects, layout.appearance)
-        q_now = tuple(float(q) for q in sim.firmware.true_state()[0])
-        return {"layout": dataclasses.replace(layout, start_q_rad=q_now).as_metadata()}
+        q_now = np.array(sim.firmware.true_state()[0])
+        start = tuple(float(q) for q in q_now)
+        metadata: dict[str, Any] = {"layout": dataclasses.replace(layout, start_q_rad=start).as_metadata()}
+        place[task] = None if anchor is None else reachable_spot(layout, target, anchor, q_now)
+        if anchor is not None:
+            metadata["place"] = {"next_to": anchor, "x_m": place[task][0], "y_m": place[task][1]}
+        return metadata
+
+    def reachable_spot(layout: Any, target: str, anchor: str, q_now: np.ndarray) -> tuple[float, float]:
+        random = config.scene.random
+        area = (random.area_x_m, random.area_y_m) if random is not None else TABLE_EXTENT_M
+        obj = layout.named(target)
+        for spot in spots_beside(layout.named(anchor), obj, layout.objects, gap_m=random.min_gap_m if random else 0.04,
+                                 area=area):
+            try:
+                plan_pick(obj, config.scene.table_height_m, q_now, config.arm.fk_variant, place_at=spot)
+            except ValueError:
+                continue
+            return spot
+        raise ValueError(f"no free spot next to the {anchor} that the arm reaches with the {target}")
 
     def begin_episode(task: str) -> None:
-        expert.demonstrate(target_object(task, names))
+        expert.demonstrate(target_object(task, names), place_at=place.get(task))
 
     return DemonstrationCell(
         follower=sim.arm, leader=leader, cameras=dict(sim.cameras), models=models, kind="sim",
@@ -247,8 +285,12 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
     path = default_recording_path(options.output_dir, task)
     metadata = {
         **options.metadata, "task": task, "kind": DEMONSTRATION_KIND, "episode": index, "source": cell.kind,
-        "bus": cell.where, "duration_s": options.duration_s, **cell.set_scene(task, index),
+        "bus": cell.where, "duration_s": options.duration_s,
     }
+    try:
+        metadata |= cell.set_scene(task, index)
+    except ValueError as exc:
+        raise DemonstrationError(f"cannot record {task!r}: {exc}") from None
     recorder = Recorder(path, metadata, jpeg_quality=options.jpeg_quality, flush_interval_s=options.flush_interval_s,
                         queue_size=options.queue_size, cameras=tuple(cell.cameras))
     for model in cell.models.values():

@@ -22,7 +22,7 @@ from drivers.piper.sim import SimPiper
 from drivers.sim_expert import SimExpert
 from gta_app.cli import app
 from gta_app.config import load_config
-from gta_app.demonstrations import target_object
+from gta_app.demonstrations import place_anchor, target_object
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.state_cycles import check_state_cycles
@@ -301,3 +301,30 @@ def test_a_task_change_applies_to_the_next_episode_and_redo_keeps_the_task(tmp_p
     assert tasks == ["pick up the red cup", "pick up the blue cup"]
     assert "task unchanged: no hats here" in said
     assert len(list(tmp_path.iterdir())) == 2
+
+
+def test_a_task_names_what_to_pick_and_what_to_put_it_next_to() -> None:
+    names = ["red cup", "blue cup", "second red cup"]
+    task = "pick up the red cup and put it next to the second red cup"
+    assert target_object(task, names) == "red cup" and place_anchor(task, names) == "second red cup"
+    assert place_anchor("put the blue cup beside the red cup", names) == "red cup"
+    assert place_anchor("pick up the second red cup", names) is None
+
+
+def test_a_placing_demonstration_puts_the_object_down_beside_the_other(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    result = CliRunner().invoke(app, ["record", "--sim", "--task", "pick up the red cup and put it next to the blue cup",
+                                      "--duration", "10", "--output-dir", str(out), "--seed", "4"], input="keep\n")
+    assert result.exit_code == 0, result.output
+    (path,) = out.iterdir()
+    with open_recording(path) as recording:
+        place = json.loads(recording.metadata["place"])
+        layout = json.loads(recording.metadata["layout"])
+        kinds = [m.data["kind"] for m in recording.messages(topics.EVENTS)]
+        drops = [m.data["message"] for m in recording.messages(topics.EVENTS) if m.data["kind"] == "drop"]
+    assert kinds.index("grasp") < kinds.index("success") < kinds.index("drop")
+    assert drops == ["released red cup; it dropped to the table"]
+    blue = next(o for o in layout["objects"] if o["name"] == "blue cup")["pose"]
+    assert place["next_to"] == "blue cup"
+    gap = math.hypot(place["x_m"] - blue["x_m"], place["y_m"] - blue["y_m"]) - 0.055
+    assert gap == pytest.approx(load_config().scene.random.min_gap_m, abs=1e-6)

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from drivers.sim_cell import SimCell
-from drivers.sim_expert import SimExpert, grasp_yaw
+from drivers.sim_expert import SimExpert, grasp_yaw, plan_pick
 from drivers.sim_layout import LayoutSpec, ObjectChoice, sample_layout
 from drivers.sim_scene import TABLE_RGB, SceneObject, SimScene
 from gta_app.cli import app
@@ -162,3 +162,29 @@ def test_a_negative_seed_is_refused_before_anything_starts(tmp_path) -> None:
     result = CliRunner().invoke(app, ["run", "--sim", "--task", "pick the red cup", "--seed", "-3", "--record", str(path)])
     assert result.exit_code == 2 and "error: seed -3: a layout seed is a whole number >= 0" in result.output
     assert "loading the policy" not in result.output and not path.exists()
+
+
+def test_the_expert_places_what_it_picked_where_it_is_asked() -> None:
+    events: list[Event] = []
+    layout = scene_layout(CONFIG, 11)
+    cell = SimCell(MODELS, layout.objects, on_event=events.append, q0=np.array(layout.start_q_rad))
+    cell.start(listen_only=True)
+    expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
+    expert.start()
+    spot = (0.3, -0.25)  # off the layout area, still in reach
+    try:
+        planned_s = expert.demonstrate("red cup", place_at=spot)
+        deadline = time.monotonic() + planned_s + 2.0
+        while expert.busy() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        state = cell.scene.update()
+    finally:
+        expert.stop()
+        cell.stop()
+    assert [e.kind for e in events] == ["grasp", "success", "drop"], events
+    assert state.held is None
+    pose = state.poses["red cup"]
+    assert math.dist(pose[:2, 3], spot) < 0.01 and pose[2, 3] == 0.0
+    with pytest.raises(ValueError, match=r"placing 'red cup' at \(1.200, 0.000\) m: no joint solution"):
+        plan_pick(layout.named("red cup"), 0.0, np.zeros(6), place_at=(1.2, 0.0))
