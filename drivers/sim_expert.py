@@ -10,7 +10,7 @@ A pick has four phases: move above the object while opening the gripper, descend
 straight onto it, close the gripper (gently across the object's width), lift straight up. Joint targets come from the
 kinematics' IK along the Cartesian path, fingers closing across the radial direction and
 the gripper leaning 30 degrees away from the base (the Piper's wrist cannot point straight
-down close to the table). Between demonstrations the leader stays where it last was.
+down close to the table), turned onto a block's faces when it stands at a yaw. Between demonstrations the leader stays where it last was.
 
 On the bench the follower is enabled before teleoperation starts; the simulated firmware
 starts unpowered and has no leader/follower linkage, so `start()` sends the enable (0x471) a
@@ -45,6 +45,8 @@ SETTLE_S = 0.2
 CLOSE_NEAR_S, CLOSE_CONTACT_S, CLOSE_SHUT_S = 0.2, 0.5, 0.2
 CONTACT_BAND_M = 0.01
 LIFT_S = 0.8
+RELEASE_S = 0.4  # placing: the fingers open over this long, the object resting on the table
+PLACE_CLEARANCE_M = 0.003  # placing: how far above the table the object is let go
 PATH_STEPS = 10  # IK points along each straight segment
 
 
@@ -78,10 +80,22 @@ def grasp_point(obj: SceneObject, table_height_m: float) -> np.ndarray:
     return np.array([x, y, table_height_m + max(obj.height_m / 2.0, 0.025)])
 
 
-def grasp_pose(x: float, y: float, tcp_z: float) -> np.ndarray:
+def grasp_yaw(obj: SceneObject) -> float:
+    """Heading of the gripper for `obj`: away from the base, turned (by at most 45 degrees)
+    so that on a block the fingers close onto two opposite faces."""
+    x, y = obj.position_m
+    radial = math.atan2(y, x)
+    if obj.shape == "cup":
+        return radial
+    quarter = math.pi / 2
+    turn = (obj.yaw_rad - radial + quarter / 2) % quarter - quarter / 2
+    return radial + turn
+
+
+def grasp_pose(x: float, y: float, tcp_z: float, yaw: float | None = None) -> np.ndarray:
     """Flange pose putting the grasp centre at (x, y, tcp_z), fingers closing across the
-    line from the base, approach leaning TILT_RAD away from the base."""
-    yaw = math.atan2(y, x)
+    heading `yaw` (default: the line from the base), approach leaning TILT_RAD along it."""
+    yaw = math.atan2(y, x) if yaw is None else yaw
     c, s = math.cos(yaw), math.sin(yaw)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     tilted = np.column_stack(
@@ -91,6 +105,86 @@ def grasp_pose(x: float, y: float, tcp_z: float) -> np.ndarray:
     pose[:3, :3] = rz @ tilted
     pose[:3, 3] = np.array([x, y, tcp_z]) - FINGER_CENTER_Z_M * pose[:3, 2]
     return pose
+
+
+@dataclass(frozen=True)
+class PickPlan:
+    """The joint targets and gripper openings of one pick, as a function of time."""
+
+    segments: tuple[_Segment, ...]
+
+    @property
+    def duration_s(self) -> float:
+        return self.segments[-1].end_s
+
+    def at(self, t: float) -> tuple[np.ndarray, float]:
+        """Joints (rad) and gripper opening (m) `t` seconds into the pick."""
+        active = next((seg for seg in self.segments if t < seg.end_s), self.segments[-1])
+        return active.at(t)
+
+
+def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_variant: str = "2deg", *,
+              place_at: tuple[float, float] | None = None) -> PickPlan:
+    """A pick of `obj` from the joints `q_now` and, given `place_at` (x, y on the table), its
+    place there: carried over the spot, lowered onto the table, let go, the gripper raised.
+    ValueError names an object or a spot out of reach."""
+    x, y, grasp_z = (float(c) for c in grasp_point(obj, table_height_m))
+    seed = REACH_SEED.copy()
+    seed[0] = math.atan2(y, x)
+    yaw = grasp_yaw(obj)
+
+    def ik(at: tuple[float, float], heading: float, z: float, q_seed: np.ndarray) -> np.ndarray:
+        q = inverse_kinematics(grasp_pose(at[0], at[1], z, heading), q_seed, variant=fk_variant)
+        if q is None:
+            what = f"{obj.name!r} at" if at == (x, y) else f"placing {obj.name!r} at"
+            raise ValueError(f"{what} ({at[0]:.3f}, {at[1]:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
+        return q
+
+    def line(at: tuple[float, float], heading: float, z0: float, z1: float, q0: np.ndarray) -> np.ndarray:
+        """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
+        points = [q0]
+        for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
+            points.append(ik(at, heading, float(z), points[-1]))
+        return np.stack(points)
+
+    above = ik((x, y), yaw, grasp_z + ABOVE_M, seed)
+    descent = line((x, y), yaw, grasp_z + ABOVE_M, grasp_z, above)
+    lift = line((x, y), yaw, grasp_z, grasp_z + LIFT_M, descent[-1])
+    approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
+    t = 0.0
+    # Open at once: the fingers must be wide before they reach the object.
+    segments = [_Segment(t, approach_s, np.stack([q_now, above]), (GRIPPER_MAX_M, GRIPPER_MAX_M))]
+    t += approach_s
+    segments.append(_Segment(t, DESCEND_S, descent, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
+    t += DESCEND_S + SETTLE_S
+    hold = np.stack([descent[-1], descent[-1]])
+    near = min(obj.width_m + CONTACT_BAND_M, GRIPPER_MAX_M)
+    past = max(obj.width_m - CONTACT_BAND_M, 0.0)
+    for duration, opening in ((CLOSE_NEAR_S, (GRIPPER_MAX_M, near)), (CLOSE_CONTACT_S, (near, past)),
+                              (CLOSE_SHUT_S, (past, 0.0))):
+        segments.append(_Segment(t, duration, hold, opening))
+        t += duration
+    t += SETTLE_S
+    segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
+    t += LIFT_S
+    if place_at is not None:
+        spot = (float(place_at[0]), float(place_at[1]))
+        # The held object keeps its turn relative to the gripper's heading.
+        heading = math.atan2(spot[1], spot[0]) + (yaw - math.atan2(y, x))
+        carry_seed = lift[-1].copy()
+        carry_seed[0] = math.atan2(spot[1], spot[0])
+        over = ik(spot, heading, grasp_z + LIFT_M, carry_seed)
+        lower = line(spot, heading, grasp_z + LIFT_M, grasp_z + PLACE_CLEARANCE_M, over)
+        carry_s = max(MIN_APPROACH_S, float(np.abs(over - lift[-1]).max()) / APPROACH_SPEED_RAD_S)
+        segments.append(_Segment(t, carry_s, np.stack([lift[-1], over]), (0.0, 0.0)))
+        t += carry_s
+        segments.append(_Segment(t, DESCEND_S, lower, (0.0, 0.0)))
+        t += DESCEND_S + SETTLE_S
+        segments.append(_Segment(t, RELEASE_S, np.stack([lower[-1], lower[-1]]), (0.0, GRIPPER_MAX_M)))
+        t += RELEASE_S + SETTLE_S
+        retreat = line(spot, heading, grasp_z + PLACE_CLEARANCE_M, grasp_z + ABOVE_M, lower[-1])
+        segments.append(_Segment(t, DESCEND_S, retreat, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
+    return PickPlan(tuple(segments))
 
 
 class SimExpert(BusNode):
@@ -117,7 +211,7 @@ class SimExpert(BusNode):
         self.fk_variant = fk_variant
         self._arm_state = arm_state
         self._lock = threading.Lock()
-        self._segments: list[_Segment] = []
+        self._plan: PickPlan | None = None
         self._t0 = 0.0
         self._target: tuple[np.ndarray, float] | None = None
 
@@ -133,64 +227,27 @@ class SimExpert(BusNode):
 
     # ------------------------------------------------------------ demonstrations
 
-    def demonstrate(self, target: str) -> float:
-        """Pick up the scene object `target`, starting now from where the leader is.
-        Returns the planned duration in seconds; raises ValueError naming what is wrong."""
+    def demonstrate(self, target: str, place_at: tuple[float, float] | None = None) -> float:
+        """Pick up the scene object `target`, starting now from where the leader is, and put it
+        down at `place_at` (x, y) when given. Returns the planned duration in seconds; raises
+        ValueError naming what is wrong."""
         if target not in self.scene.objects:
             raise ValueError(f"no object {target!r} in the scene; objects: {', '.join(self.scene.objects)}")
         with self._lock:
             current = self._target
         if current is None:
             raise RuntimeError("start the expert before asking for a demonstration")
-        segments = self._plan(target, current[0])
+        plan = plan_pick(self.scene.objects[target], self.scene.table_height_m, current[0], self.fk_variant,
+                         place_at=place_at)
         with self._lock:
             self._t0 = time.monotonic()
-            self._segments = segments
-        return segments[-1].end_s
+            self._plan = plan
+        return plan.duration_s
 
     def busy(self) -> bool:
         """True while a demonstration is being played."""
         with self._lock:
-            return bool(self._segments) and time.monotonic() - self._t0 < self._segments[-1].end_s
-
-    def _plan(self, target: str, q_now: np.ndarray) -> list[_Segment]:
-        obj = self.scene.objects[target]
-        x, y, grasp_z = (float(c) for c in grasp_point(obj, self.scene.table_height_m))
-        seed = REACH_SEED.copy()
-        seed[0] = math.atan2(y, x)
-        above = self._ik(x, y, grasp_z + ABOVE_M, seed, target)
-        descent = self._line(x, y, grasp_z + ABOVE_M, grasp_z, above, target)
-        lift = self._line(x, y, grasp_z, grasp_z + LIFT_M, descent[-1], target)
-        approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
-        t = 0.0
-        # Open at once: the fingers must be wide before they reach the object.
-        segments = [_Segment(t, approach_s, np.stack([q_now, above]), (GRIPPER_MAX_M, GRIPPER_MAX_M))]
-        t += approach_s
-        segments.append(_Segment(t, DESCEND_S, descent, (GRIPPER_MAX_M, GRIPPER_MAX_M)))
-        t += DESCEND_S + SETTLE_S
-        hold = np.stack([descent[-1], descent[-1]])
-        near = min(obj.width_m + CONTACT_BAND_M, GRIPPER_MAX_M)
-        past = max(obj.width_m - CONTACT_BAND_M, 0.0)
-        for duration, opening in ((CLOSE_NEAR_S, (GRIPPER_MAX_M, near)), (CLOSE_CONTACT_S, (near, past)),
-                                  (CLOSE_SHUT_S, (past, 0.0))):
-            segments.append(_Segment(t, duration, hold, opening))
-            t += duration
-        t += SETTLE_S
-        segments.append(_Segment(t, LIFT_S, lift, (0.0, 0.0)))
-        return segments
-
-    def _ik(self, x: float, y: float, z: float, seed: np.ndarray, target: str) -> np.ndarray:
-        q = inverse_kinematics(grasp_pose(x, y, z), seed, variant=self.fk_variant)
-        if q is None:
-            raise ValueError(f"{target!r} at ({x:.3f}, {y:.3f}) m: no joint solution puts the gripper at z = {z:.3f} m")
-        return q
-
-    def _line(self, x: float, y: float, z0: float, z1: float, q0: np.ndarray, target: str) -> np.ndarray:
-        """IK along a vertical line, each point seeded by the previous one (no branch jumps)."""
-        points = [q0]
-        for z in np.linspace(z0, z1, PATH_STEPS + 1)[1:]:
-            points.append(self._ik(x, y, float(z), points[-1], target))
-        return np.stack(points)
+            return self._plan is not None and time.monotonic() - self._t0 < self._plan.duration_s
 
     # ------------------------------------------------------------ streaming
 
@@ -207,10 +264,8 @@ class SimExpert(BusNode):
             if now - deadline > 10 * period:  # fell far behind (paused process): resynchronise
                 deadline = now
             with self._lock:
-                if self._segments:
-                    t = now - self._t0
-                    active = next((seg for seg in self._segments if t < seg.end_s), self._segments[-1])
-                    self._target = active.at(t)
+                if self._plan is not None:
+                    self._target = self._plan.at(now - self._t0)
                 q, gripper_m = self._target  # type: ignore[misc]
             self._send_cycle(q, gripper_m)
 

@@ -65,8 +65,10 @@ def scene_truth(metadata: Mapping[str, str]) -> SceneTruth | None:
     if metadata.get("source") != "sim" or "config" not in metadata:
         return None
     config = AppConfig.model_validate(json.loads(metadata["config"]))
-    return SceneTruth(tuple(scene_objects(config)), config.scene.table_height_m, camera_models(config)[PRIMARY],
-                      config.arm.fk_variant)
+    layout = json.loads(metadata.get("layout") or "null")  # where the episode's objects stood
+    objects = (tuple(SceneObject.from_metadata(o) for o in layout["objects"]) if layout
+               else tuple(scene_objects(config)))
+    return SceneTruth(objects, config.scene.table_height_m, camera_models(config)[PRIMARY], config.arm.fk_variant)
 
 
 def object_box(camera: CameraModel, obj: SceneObject, pose: np.ndarray) -> PixelBox | None:

@@ -14,16 +14,19 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+import tomlkit
 from typer.testing import CliRunner
 
 import drivers.sim_cell
 from drivers.piper.sim import SimPiper
 from drivers.sim_expert import SimExpert
 from gta_app.cli import app
-from gta_app.demonstrations import target_object
+from gta_app.config import load_config
+from gta_app.demonstrations import place_anchor, target_object
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.state_cycles import check_state_cycles
+from gta_app.runtime.cell import scene_layout
 
 DURATION_S = "4.5"  # the expert's pick lifts the cup about 3.5 s in
 
@@ -96,6 +99,11 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
         assert meta["kind"] == "demonstration"
         assert meta["task"] == "pick up the red cup"  # redo re-records the same task
         assert meta["source"] == "sim" and meta["episode"] == "3"
+        # Take 3 is laid out by seed 0 + 3 - 1, with the task's object in it.
+        layout = json.loads(meta["layout"])
+        drawn = scene_layout(load_config(), 2, include=("red cup",)).as_metadata()
+        assert layout["seed"] == 2 and layout["objects"] == drawn["objects"] and layout["table_rgb"] == drawn["table_rgb"]
+        assert "red cup" in [o["name"] for o in layout["objects"]] and len(layout["start_q_rad"]) == 6
         assert json.loads(recording.summary_metadata["dropped"]) == {}
         counts: dict[str, int] = {}
         for message in recording.messages(decode=False):
@@ -192,7 +200,9 @@ def test_a_task_must_name_a_scene_object_in_the_simulated_cell(tmp_path: Path) -
 def test_an_object_out_of_reach_ends_the_session_with_no_file_left(tmp_path: Path) -> None:
     setup = tmp_path / "far.toml"
     sim_toml = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
-    setup.write_text(sim_toml.read_text() + '\n[[scene.objects]]\nname = "far cup"\nshape = "cup"\n'
+    document = tomlkit.parse(sim_toml.read_text())
+    del document["scene"]["random"]  # the fixed layout: objects stand where the file puts them
+    setup.write_text(tomlkit.dumps(document) + '\n[[scene.objects]]\nname = "far cup"\nshape = "cup"\n'
                      'color_rgb = [10, 10, 10]\nposition_m = [1.5, 0.0]\nsize_m = [0.055, 0.08]\n')
     out = tmp_path / "o"
     result = CliRunner().invoke(app, ["record", "--sim", "-c", str(setup), "--task", "pick up the far cup",
@@ -291,3 +301,30 @@ def test_a_task_change_applies_to_the_next_episode_and_redo_keeps_the_task(tmp_p
     assert tasks == ["pick up the red cup", "pick up the blue cup"]
     assert "task unchanged: no hats here" in said
     assert len(list(tmp_path.iterdir())) == 2
+
+
+def test_a_task_names_what_to_pick_and_what_to_put_it_next_to() -> None:
+    names = ["red cup", "blue cup", "second red cup"]
+    task = "pick up the red cup and put it next to the second red cup"
+    assert target_object(task, names) == "red cup" and place_anchor(task, names) == "second red cup"
+    assert place_anchor("put the blue cup beside the red cup", names) == "red cup"
+    assert place_anchor("pick up the second red cup", names) is None
+
+
+def test_a_placing_demonstration_puts_the_object_down_beside_the_other(tmp_path: Path) -> None:
+    out = tmp_path / "o"
+    result = CliRunner().invoke(app, ["record", "--sim", "--task", "pick up the red cup and put it next to the blue cup",
+                                      "--duration", "10", "--output-dir", str(out), "--seed", "4"], input="keep\n")
+    assert result.exit_code == 0, result.output
+    (path,) = out.iterdir()
+    with open_recording(path) as recording:
+        place = json.loads(recording.metadata["place"])
+        layout = json.loads(recording.metadata["layout"])
+        kinds = [m.data["kind"] for m in recording.messages(topics.EVENTS)]
+        drops = [m.data["message"] for m in recording.messages(topics.EVENTS) if m.data["kind"] == "drop"]
+    assert kinds.index("grasp") < kinds.index("success") < kinds.index("drop")
+    assert drops == ["released red cup; it dropped to the table"]
+    blue = next(o for o in layout["objects"] if o["name"] == "blue cup")["pose"]
+    assert place["next_to"] == "blue cup"
+    gap = math.hypot(place["x_m"] - blue["x_m"], place["y_m"] - blue["y_m"]) - 0.055
+    assert gap == pytest.approx(load_config().scene.random.min_gap_m, abs=1e-6)

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+from drivers.sim_layout import Layout
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
 from gta_app.exit_codes import (
@@ -36,7 +37,8 @@ from gta_app.exit_codes import (
 )
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
-from gta_app.runtime.cell import CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, sim_cell
+from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, scene_layout,
+                                  sim_cell)
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
@@ -82,6 +84,7 @@ class RunOptions:
     guidance_flags: str | None = None  # the up-front flags as typed, for /operator/guidance
     seed: int = 0
     faults: tuple[SimFault, ...] = ()
+    layout: Layout | None = None  # the simulated scene (default: the layout of `seed`)
 
 
 def safety_filter(config: AppConfig) -> SafetyFilter:
@@ -136,8 +139,11 @@ class Session:
     """Runs one episode; `run()` returns the process exit code."""
 
     def __init__(self, config: AppConfig, options: RunOptions, *, stdin: IO[Any] | None = None,
-                 stdout: IO[str] | None = None) -> None:
+                 stdout: IO[str] | None = None, policy: Any = None) -> None:
+        """`policy`: one to run instead of the setup's checkpoint (e.g. the evaluation's
+        scripted expert); it has the `Policy` API."""
         self.config = config
+        self._given_policy = policy
         self.options = options
         self._stdin = stdin if stdin is not None else sys.stdin
         self._stdout = stdout if stdout is not None else sys.stdout
@@ -228,11 +234,15 @@ class Session:
         config, opts = self.config, self.options
         if opts.replay is not None:
             self._check_replay(opts.replay)
+        if opts.source == "sim":
+            _ = self.sim_layout  # a seed or [scene.random] that cannot be laid out fails before anything loads
         self._open_viewer()
         # The policy loads before anything live starts: loading holds the GIL for seconds,
         # which would starve the CAN and camera threads and trip every watchdog. It also loads
         # before the recording opens, so a bad checkpoint leaves no file behind.
-        self.say(f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
+        given = self._given_policy
+        self.say(f"policy: {given.checkpoint_id}" if given is not None
+                 else f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
         from gta_app.guidance import GuidanceError, clean_task
         from gta_app.policy.checkpoint import CheckpointError
         from gta_app.policy.prompt import build_instruction
@@ -242,7 +252,7 @@ class Session:
         except GuidanceError as exc:
             raise ConfigError(str(exc)) from None
         try:
-            self.policy = load_policy(config, opts.seed, self.say)
+            self.policy = given if given is not None else load_policy(config, opts.seed, self.say)
             self.policy.check_image_size(*self._image_size())
         except (CheckpointError, OSError) as exc:
             raise ConfigError(str(exc)) from exc
@@ -345,12 +355,14 @@ class Session:
             "source": opts.source,
             "replay_of": str(opts.replay) if opts.replay else "",
             "config": config.model_dump(mode="json"),
-            "checkpoint": str(config.policy.checkpoint or "built-in tiny model"),
+            "checkpoint": (self.policy.checkpoint_id if self._given_policy is not None
+                           else str(config.policy.checkpoint or "built-in tiny model")),
             "checkpoint_id": self.policy.checkpoint_id,
             "action_mode": self.policy.action_mode,
             "image_geometry": self.policy.geometry.as_metadata(),
             "execution": self.policy.execution,
             "seed": opts.seed,
+            "layout": self.sim_layout.as_metadata() if opts.source == "sim" else None,
             "serials": {name: cam.serial for name, cam in config.cameras.items()},
         }
         try:
@@ -409,11 +421,15 @@ class Session:
     def _build_cell(self) -> Cell:
         opts = self.options
         if opts.source == "sim":
-            return sim_cell(self.config, tap=self.on_can, on_event=self.on_event, seed=opts.seed)
+            return sim_cell(self.config, tap=self.on_can, on_event=self.on_event, seed=opts.seed, layout=self.sim_layout)
         if opts.source == "replay":
             assert opts.replay is not None
             return replay_cell(self.config, opts.replay)
         return hardware_cell(self.config, tap=self.on_can, on_event=self.on_event)
+
+    @functools.cached_property
+    def sim_layout(self) -> Layout:
+        return self.options.layout or scene_layout(self.config, self.options.seed)
 
     def _image_size(self) -> tuple[int, int]:
         cam = self.config.cameras["primary"]
