@@ -243,6 +243,7 @@ def record(
     """Record teleoperated demonstrations: a Piper leader arm drives the follower, the app only listens.
 
     After each episode type keep, discard, redo or quit (one word per line; `task TEXT` changes the task)."""
+    import signal
     import sys
 
     from drivers.piper.arm import PiperConnectionError
@@ -257,6 +258,7 @@ def record(
         sim_demonstration_cell,
     )
     from gta_app.recording.writer import RecorderError
+    from gta_app.runtime.stop_signals import SIGNAL_EXIT, SIGNAL_WHAT, StopSignal, raise_stop, set_signals
 
     task = _task(task)
     setup = load_setup(config)
@@ -284,9 +286,14 @@ def record(
     except (PiperConnectionError, LeaderSilentError, ConnectionError, RuntimeError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_HARDWARE) from None
+    installed = set_signals(raise_stop, (signal.SIGTERM, signal.SIGHUP))
     try:
         run_session(cell, sink, task=task, episodes=episodes, options=options,
                     lines=iter(sys.stdin.readline, ""), say=typer.echo)
+    except StopSignal as exc:
+        typer.echo(f"stopped by {SIGNAL_WHAT[exc.signum]}: every episode recorded so far is closed and kept",
+                   err=True)
+        raise typer.Exit(SIGNAL_EXIT[exc.signum]) from None
     except (DemonstrationError, OSError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_FAILED) from None
@@ -294,6 +301,7 @@ def record(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_RECORDING) from None
     finally:
+        set_signals(None, installed)
         cell.stop()
 
 

@@ -44,6 +44,7 @@ from gta_app.recording import topics
 from gta_app.recording.writer import Recorder, default_recording_path
 from gta_app.runtime.cell import camera_models, realsense_cameras, scene_layout, scene_objects, staged
 from gta_app.runtime.pumps import FramePump, state_on_status_frame
+from gta_app.runtime.stop_signals import SIGNAL_WHAT, StopSignal, signal_of
 
 DEMONSTRATION_KIND = "demonstration"
 DECISIONS = ("keep", "discard", "redo", "quit")
@@ -302,6 +303,7 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
     sink.recorder = recorder
     started = time.monotonic()
     reason = f"duration of {options.duration_s:g} s reached"
+    stopped: StopSignal | None = None
     try:
         sink.event(Event(wall_ns(), "episode_start", f"demonstration {index}: {task!r} on the {cell.kind} cell"))
         for pump in pumps:
@@ -314,11 +316,14 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
             while (left := options.duration_s - (time.monotonic() - started)) > 0:
                 time.sleep(min(left, HEALTH_PERIOD_S))
                 health.check()
-        except KeyboardInterrupt:
-            reason = "ended early (Ctrl-C)"
+        except KeyboardInterrupt as exc:  # Ctrl-C ends the take; SIGTERM and SIGHUP also the session
+            reason = f"ended early ({SIGNAL_WHAT[signal_of(exc)]})"
+            stopped = exc if isinstance(exc, StopSignal) else None
         if cell.still_demonstrating():
             reason += "; the scripted demonstration was still running"
         sink.event(Event(wall_ns(), "episode_end", reason))
+        if stopped is not None:
+            raise stopped  # after the recording is closed below, with its end event
     except DemonstrationError:
         _close(pumps, sink, recorder)
         path.unlink(missing_ok=True)
@@ -391,7 +396,9 @@ def _decide(cell: DemonstrationCell, next_task: str, lines: Iterator[str], say: 
         say(PROMPT)
         try:
             line = next(lines)
-        except (StopIteration, KeyboardInterrupt):
+        except (StopIteration, KeyboardInterrupt) as exc:
+            if isinstance(exc, StopSignal):
+                raise
             say("console closed: keeping this episode and stopping")
             return "quit", next_task
         word, _, rest = line.strip().partition(" ")

@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import signal
+import subprocess
+import sys
 import time
 import uuid
 from pathlib import Path
@@ -328,3 +332,28 @@ def test_a_placing_demonstration_puts_the_object_down_beside_the_other(tmp_path:
     assert place["next_to"] == "blue cup"
     gap = math.hypot(place["x_m"] - blue["x_m"], place["y_m"] - blue["y_m"]) - 0.055
     assert gap == pytest.approx(load_config().scene.random.min_gap_m, abs=1e-6)
+
+
+@pytest.mark.parametrize(("signum", "code", "what"), [(signal.SIGTERM, 143, "SIGTERM"), (signal.SIGHUP, 129, "SIGHUP")])
+def test_a_stop_signal_ends_the_take_closed_and_kept_and_stops_recording(tmp_path: Path, signum, code, what) -> None:
+    out = tmp_path / "rec"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "gta_app", "record", "--sim", "--task", "pick up the red cup", "--duration", "30",
+         "--episodes", "3", "--output-dir", str(out)],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        deadline = time.monotonic() + 30
+        while not list(out.glob("*.mcap")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        time.sleep(2.0)
+        process.send_signal(signum)  # stdin stays open: the stop must not wait for a keep/discard
+        _, stderr = process.communicate(timeout=20)
+    finally:
+        process.kill()
+    assert process.returncode == code, stderr
+    assert f"stopped by {what}" in stderr and "Traceback" not in stderr
+    [path] = out.glob("*.mcap")  # the one take, kept; no second one began
+    with open_recording(path) as recording:  # reopens: footer written
+        ends = [m.data["message"] for m in recording.messages(topics.EVENTS) if m.data["kind"] == "episode_end"]
+    assert len(ends) == 1 and ends[0].startswith(f"ended early ({what})")

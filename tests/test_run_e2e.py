@@ -286,7 +286,8 @@ def test_an_unreachable_arm_exits_3_saying_what_to_check(tmp_path):
 
 def test_a_stop_signal_while_starting_still_closes_the_recording_with_its_end(tmp_path, monkeypatch):
     from gta_app.config import load_config
-    from gta_app.runtime.session import RunOptions, Session, StopSignal
+    from gta_app.runtime.session import RunOptions, Session
+    from gta_app.runtime.stop_signals import StopSignal
 
     def signalled(self):
         raise StopSignal(signal.SIGTERM)  # arrives after the recording opened, before the cell ran

@@ -27,12 +27,9 @@ from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
 from gta_app.exit_codes import (
     EXIT_FAILED,
-    EXIT_HANGUP,
     EXIT_HARDWARE,
-    EXIT_INTERRUPTED,
     EXIT_OK,
     EXIT_RECORDING,
-    EXIT_TERMINATED,
     EXIT_USAGE,
 )
 from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
@@ -44,29 +41,15 @@ from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+from gta_app.runtime.stop_signals import STOP_SIGNALS, SIGNAL_EXIT, SIGNAL_WHAT, raise_stop, set_signals, signal_of
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
-STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
-SIGNAL_EXIT = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_TERMINATED, signal.SIGHUP: EXIT_HANGUP}
-SIGNAL_WHAT = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "SIGHUP"}
 FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
 
 
 class HardwareUnreachable(RuntimeError):
     """The arm or a camera could not be brought up at start (exit code 3)."""
-
-
-class StopSignal(KeyboardInterrupt):
-    """SIGTERM or SIGHUP, raised in the main thread like Ctrl-C's KeyboardInterrupt."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signal.Signals(signum)
-
-
-def _raise_stop(signum: int, frame: Any) -> None:
-    raise StopSignal(signum)
 
 
 @dataclass(frozen=True)
@@ -193,12 +176,12 @@ class Session:
         code = EXIT_OK
         stopped_by: signal.Signals | None = None
         failure: str | None = None
-        installed = self._set_signals(_raise_stop, (signal.SIGTERM, signal.SIGHUP))
+        installed = set_signals(raise_stop, (signal.SIGTERM, signal.SIGHUP))
         try:
             self._start()
             stopped_by = self._supervise()
         except KeyboardInterrupt as exc:
-            stopped_by = getattr(exc, "signum", signal.SIGINT)
+            stopped_by = signal_of(exc)
         except HardwareUnreachable as exc:
             _print(f"error: {exc}", sys.stderr)
             code, failure = EXIT_HARDWARE, str(exc)
@@ -206,26 +189,17 @@ class Session:
             _print(f"error: {exc}", sys.stderr)
             code, failure = EXIT_USAGE, str(exc)
         finally:
-            previous = self._set_signals(self._interrupt_during_stop, STOP_SIGNALS)
+            previous = set_signals(self._interrupt_during_stop, STOP_SIGNALS)
             try:
                 self._stop(stopped_by, failure)
             finally:
-                self._set_signals(None, previous)
-                self._set_signals(None, installed)
+                set_signals(None, previous)
+                set_signals(None, installed)
         if code == EXIT_OK and self.recording_failed:
             return EXIT_RECORDING
         if code == EXIT_OK and self.source_failed:
             return EXIT_FAILED
         return SIGNAL_EXIT[stopped_by] if stopped_by is not None and code == EXIT_OK else code
-
-    @staticmethod
-    def _set_signals(handler: Any, signals: Any) -> dict[signal.Signals, Any]:
-        """Install `handler` for `signals` (or a {signal: handler} mapping when handler is None);
-        returns what was installed before. Only the main thread may; elsewhere nothing changes."""
-        if not _main_thread():
-            return {}
-        wanted = dict(signals) if handler is None else {signum: handler for signum in signals}
-        return {signum: signal.signal(signum, h) for signum, h in wanted.items()}
 
     def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
         _print("still stopping: the arm is being left holding and the recording closed", sys.stderr)
@@ -508,7 +482,7 @@ class Session:
                     self.event("fault" if self.source_failed else "episode_end", reason)
                     return None
         except KeyboardInterrupt as exc:
-            signum = getattr(exc, "signum", signal.SIGINT)
+            signum = signal_of(exc)
             self.event("episode_end", f"interrupted ({SIGNAL_WHAT[signum]})")
             return signum
         self.event("episode_end", "operator quit")
@@ -541,10 +515,6 @@ class Session:
                 stats = self.recorder.stats()
                 _print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
                        + (f" ({stats.total_dropped} dropped)" if stats.total_dropped else ""), self._stdout)
-
-
-def _main_thread() -> bool:
-    return threading.current_thread() is threading.main_thread()
 
 
 def _print(text: str, stream: IO[str]) -> None:
