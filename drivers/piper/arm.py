@@ -311,7 +311,7 @@ class PiperArm:
             raise RuntimeError(f"PiperArm on {self.interface}:{self.channel} is listening only; it never transmits")
         try:
             bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False), timeout=TX_TIMEOUT_S)
-        except (can.CanError, OSError) as exc:
+        except (can.CanError, OSError):
             self.tx_errors += 1
             self._tx_failed = True
             return False

@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+import numpy as np
+
 from drivers.sim_layout import Layout
 from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
@@ -32,7 +34,7 @@ from gta_app.exit_codes import (
     EXIT_RECORDING,
     EXIT_USAGE,
 )
-from gta_app.messages import ArmState, Event, Frame, Guidance, GuidanceEvent, ReasoningState, frozen_array
+from gta_app.messages import ArmState, Event, Guidance, GuidanceEvent, ReasoningState
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
 from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, scene_layout,
                                   sim_cell)
