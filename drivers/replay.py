@@ -20,7 +20,7 @@ import numpy as np
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
 from gta_app.clock import monotonic_ns, wall_ns
 from gta_app.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
-from gta_app.recording import topics
+from gta_app.recording import payloads, topics
 from gta_app.recording.reader import RecordedMessage, Recording, RecordingError, open_recording
 from gta_app.runtime.slots import LatestSlot
 
@@ -149,7 +149,7 @@ class ReplayCamera:
                     if self._stop.wait(max(0.0, self.clock.seconds_until(due))):
                         return
                     seq = self._slot.latest_with_seq()[0] + 1
-                    frame = topics.decode_frame(
+                    frame = payloads.decode_frame(
                         message.data, self.name, seq, stamp_ns=self.clock.wall_ns_for(due), intrinsics=intrinsics
                     )
                     self._recorded_stamps[seq] = message.log_time_ns

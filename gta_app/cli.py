@@ -192,7 +192,9 @@ def replay(
     import time
 
     from gta_app.recording.reader import RecordingError, open_recording
-    from gta_app.viewer import Viewer, ViewerError, has_display, play
+    from gta_app.viewer.playback import play
+    from gta_app.viewer.process import ViewerError, has_display
+    from gta_app.viewer.sink import Viewer
 
     if viewer is None:
         if not has_display():

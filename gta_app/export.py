@@ -61,7 +61,7 @@ import cv2
 import h5py
 import numpy as np
 
-from gta_app.recording import topics
+from gta_app.recording import payloads, topics
 from gta_app.recording.reader import Recording, RecordingError, open_recording
 from gta_app.recording.state_cycles import check_state_cycles
 from gta_app.sim_cot import episode_annotation, pick_target, scene_truth
@@ -235,7 +235,7 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
         image_topics = {topics.image_topic(camera): camera for camera in CAMERA_KEYS}
         for message in recording.messages(REQUIRED_TOPICS):
             if message.topic == topics.ROBOT_STATE:
-                state = topics.arm_state_from_message(message.data)
+                state = payloads.arm_state_from_message(message.data)
                 state_ns.append(message.log_time_ns)
                 values.append([*state.q, state.gripper_m])
             else:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import ClassVar
 
 from gta_app.messages import Box, Guidance, Point, Trace
 from gta_app.policy.prompt import place_phrase_written, reserved_token_in
@@ -290,21 +290,6 @@ def apply(command: GuidanceCommand, guidance: Guidance) -> Guidance:
     if isinstance(command, ClearGuidance):
         return Guidance()
     raise TypeError(f"{type(command).__name__} does not change guidance")
-
-
-def describe(command: Command) -> dict[str, Any]:
-    """JSON-ready form of a command: the `parsed` field of /operator/guidance."""
-    parsed: dict[str, Any] = {"command": command.name}
-    if isinstance(command, SetPoint):
-        parsed |= {"point": [command.point.x, command.point.y], "phrase": command.point.phrase}
-    elif isinstance(command, SetPick | SetPlace):
-        b = command.box
-        parsed |= {"box": [b.x1, b.y1, b.x2, b.y2], "phrase": b.phrase}
-    elif isinstance(command, SetTrace):
-        parsed["points"] = [[x, y] for x, y in command.trace.points]
-    elif isinstance(command, NewTask):
-        parsed["text"] = command.text
-    return parsed
 
 
 # --------------------------------------------------------------------------- run flags

@@ -23,7 +23,6 @@ flange origin. A pick demonstration is one subtask, "pick up <object>", over the
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +35,7 @@ from drivers.sim_expert import grasp_point
 from drivers.sim_scene import NEAR_M, SceneObject, SimScene, object_mesh, transform
 from gta_app.policy.cot import CoT
 from gta_app.policy.prompt import PATH_POINTS, resample_path, to_model_point
+from gta_app.recording.payloads import metadata_value
 
 DETECTOR = "seed_vl"  # the first of the reference's detector_priority
 PRIMARY = "primary"
@@ -64,8 +64,8 @@ def scene_truth(metadata: Mapping[str, str]) -> SceneTruth | None:
 
     if metadata.get("source") != "sim" or "config" not in metadata:
         return None
-    config = AppConfig.model_validate(json.loads(metadata["config"]))
-    layout = json.loads(metadata.get("layout") or "null")  # where the episode's objects stood
+    config = AppConfig.model_validate(metadata_value(metadata, "config"))
+    layout = metadata_value(metadata, "layout")  # where the episode's objects stood
     objects = (tuple(SceneObject.from_metadata(o) for o in layout["objects"]) if layout
                else tuple(scene_objects(config)))
     return SceneTruth(objects, config.scene.table_height_m, camera_models(config)[PRIMARY], config.arm.fk_variant)

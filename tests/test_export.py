@@ -18,7 +18,7 @@ from gta_app.cli import app
 from gta_app.export import ExportError, export_gta_hdf5, nearest, tick_stamps
 from gta_app.messages import CanFrame, Frame
 from gta_app.policy.action_space import JointSpace
-from gta_app.recording import topics
+from gta_app.recording import payloads, topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
 
@@ -285,10 +285,10 @@ def write_rollout(path: Path) -> None:
                   frame_queue_size=1000) as recorder, open_recording(path) as recording:
         for message in recording.messages(["/robot/state", "/camera/primary/image", "/camera/wrist/image"]):
             if message.topic == "/robot/state":
-                recorder.record_state(topics.arm_state_from_message(message.data))
+                recorder.record_state(payloads.arm_state_from_message(message.data))
             else:
                 camera = message.topic.split("/")[2]
-                recorder.record_frame(topics.decode_frame(message.data, camera, message.sequence, stamp_ns=message.log_time_ns))
+                recorder.record_frame(payloads.decode_frame(message.data, camera, message.sequence, stamp_ns=message.log_time_ns))
     rewritten.replace(path)
 
 

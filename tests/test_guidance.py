@@ -24,12 +24,12 @@ from gta_app.guidance import (
     apply,
     check_place_phrase,
     clean_task,
-    describe,
     guidance_from_flags,
     parse_line,
 )
 from gta_app.messages import Box, Guidance, Point, Trace
 from gta_app.policy.prompt import build_instruction
+from gta_app.recording.payloads import parsed_command
 
 SIZE = (640, 480)
 KNOWN = "p, b, place, t, clear, task, stop, go, quit, help"
@@ -116,8 +116,8 @@ def test_console_box_reaches_the_policy_instruction() -> None:
     assert build_instruction("pick the red cup", guidance, SIZE) == "pick the <|box_start|>(312,312),(468,520)<|box_end|>"
 
 
-def test_describe_is_json_for_the_recording() -> None:
-    parsed = [describe(parse_line(line, SIZE)) for line in ("p 1 2 cup", "b 3 4 1 2", "t 1 2 3 4", "task go home", "stop")]
+def test_parsed_command_is_json_for_the_recording() -> None:
+    parsed = [parsed_command(parse_line(line, SIZE)) for line in ("p 1 2 cup", "b 3 4 1 2", "t 1 2 3 4", "task go home", "stop")]
     assert json.loads(json.dumps(parsed)) == [
         {"command": "point", "point": [1.0, 2.0], "phrase": "cup"},
         {"command": "pick", "box": [1.0, 2.0, 3.0, 4.0], "phrase": None},

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from gta_app.messages import ActionChunk, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 from gta_app.policy.cot import CoT
-from gta_app.recording import topics
+from gta_app.recording import payloads, topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder, default_recording_path
 from recording_samples import INTRINSICS, SampleCamera, arm_state, textured_image
@@ -58,9 +58,9 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
         recorder.record_can(CanFrame(T0 + 8, 0x2A5, bytes.fromhex("0011223344556677"), "rx"))
         recorder.record_can(CanFrame(T0 + 9, 0x155, bytes.fromhex("ff00"), "tx"))
         recorder.record_reasoning(reasoning, T0 + 10)
-        recorder.record_annotations(T0, boxes=[(Box(1.5, 2.5, 30.0, 40.0, "cup"), topics.COLORS["cot"])],
-                                    points=[((210.0, 305.0), topics.COLORS["affordance"], "grasp")],
-                                    paths=[([(10.0, 20.0), (30.0, 40.0), (50.0, 45.0)], topics.COLORS["path"])])
+        recorder.record_annotations(T0, boxes=[(Box(1.5, 2.5, 30.0, 40.0, "cup"), payloads.COLORS["cot"])],
+                                    points=[((210.0, 305.0), payloads.COLORS["affordance"], "grasp")],
+                                    paths=[([(10.0, 20.0), (30.0, 40.0), (50.0, 45.0)], payloads.COLORS["path"])])
         recorder.record_chunk(chunk, T0 + 11)
         recorder.record_guidance(guidance)
         recorder.record_event(Event(T0 + 12, "episode_end", "operator stop"))
@@ -76,21 +76,21 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
 
         image_msg = by_topic[topics.image_topic("primary")]
         assert (image_msg.log_time_ns, image_msg.sequence) == (T0, 42)
-        assert topics.timestamp_ns(image_msg.data.timestamp) == T0 and image_msg.data.format == "jpeg"
+        assert payloads.timestamp_ns(image_msg.data.timestamp) == T0 and image_msg.data.format == "jpeg"
         (frame,) = recording.frames("primary")
         assert frame.stamp_ns == T0 and frame.seq == 42 and frame.rgb.shape == (480, 640, 3)
         # RGB survives the BGR encoder: a channel swap would cost ~60 grey levels on average.
         assert np.abs(frame.rgb.astype(int) - image.astype(int)).mean() < 4.0
 
         calibration = by_topic[topics.calibration_topic("wrist")].data
-        assert topics.intrinsics_from_calibration(calibration) == INTRINSICS
+        assert payloads.intrinsics_from_calibration(calibration) == INTRINSICS
         assert calibration.frame_id == "wrist_camera"
 
         transforms = [m for m in recording.messages(topics.TF)]
         assert [(m.data.parent_frame_id, m.data.child_frame_id) for m in transforms] == [
             ("flange", "wrist_camera"), ("base", "flange")]
-        np.testing.assert_allclose(topics.pose_from_transform(transforms[0].data), wrist_pose, atol=1e-12)
-        np.testing.assert_allclose(topics.pose_from_transform(transforms[1].data), rotation_z(-1.0), atol=1e-12)
+        np.testing.assert_allclose(payloads.pose_from_transform(transforms[0].data), wrist_pose, atol=1e-12)
+        np.testing.assert_allclose(payloads.pose_from_transform(transforms[1].data), rotation_z(-1.0), atol=1e-12)
 
         state_msg = by_topic[topics.ROBOT_STATE]
         assert [j.name for j in state_msg.data.joints] == list(("joint1", "joint2", "joint3", "joint4", "joint5",
@@ -102,7 +102,7 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
 
         rx, tx = by_topic[topics.CAN_RX], by_topic[topics.CAN_TX]
         assert rx.log_time_ns == T0 + 8 and rx.data == {"id": 0x2A5, "data": "0011223344556677", "dlc": 8}
-        assert topics.can_from_json(json.dumps(tx.data).encode(), tx.log_time_ns, "tx") == CanFrame(
+        assert payloads.can_from_json(tx.data, tx.log_time_ns, "tx") == CanFrame(
             T0 + 9, 0x155, b"\xff\x00", "tx")
 
         r = by_topic[topics.REASONING]
@@ -118,10 +118,10 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
         assert box.type == box.LINE_LOOP and point.type == point.POINTS and path_shape.type == path_shape.LINE_STRIP
         assert [(p.x, p.y) for p in path_shape.points] == [(10.0, 20.0), (30.0, 40.0), (50.0, 45.0)]
         assert [t.text for t in annotations.texts] == ["cup", "grasp"]
-        assert (box.outline_color.r, box.outline_color.g) == pytest.approx(topics.COLORS["cot"][:2])
+        assert (box.outline_color.r, box.outline_color.g) == pytest.approx(payloads.COLORS["cot"][:2])
 
         c = by_topic[topics.CHUNK]
-        decoded = topics.chunk_from_json(json.dumps(c.data).encode())
+        decoded = payloads.chunk_from_json(c.data)
         assert np.array_equal(decoded.actions, chunk_actions) and decoded.dt == 1 / 30 and decoded.epoch == 2
 
         g = by_topic[topics.GUIDANCE]
@@ -146,14 +146,14 @@ def test_json_channels_carry_their_json_schema(tmp_path):
 
 
 def test_full_queue_drops_and_counts_without_blocking_and_logs_the_drops(tmp_path, monkeypatch):
-    real = topics.can_json
+    real = payloads.can_json
     gate = threading.Event()
 
     def stuck_can_json(frame):
         gate.wait(10)  # the writer is stuck on its first message until the gate opens
         return real(frame)
 
-    monkeypatch.setattr(topics, "can_json", stuck_can_json)
+    monkeypatch.setattr(payloads, "can_json", stuck_can_json)
     path = tmp_path / "drops.mcap"
     recorder = Recorder(path, {"task": "drops"}, queue_size=20, flush_interval_s=0.1)
     sent = 5000
@@ -176,13 +176,13 @@ def test_full_queue_drops_and_counts_without_blocking_and_logs_the_drops(tmp_pat
 
 
 def test_slow_writer_keeps_up_with_what_fits_and_counts_the_rest(tmp_path, monkeypatch):
-    real = topics.can_json
+    real = payloads.can_json
 
     def slow_can_json(frame):
         time.sleep(0.002)
         return real(frame)
 
-    monkeypatch.setattr(topics, "can_json", slow_can_json)
+    monkeypatch.setattr(payloads, "can_json", slow_can_json)
     path = tmp_path / "slow.mcap"
     recorder = Recorder(path, {"task": "slow"}, queue_size=50, flush_interval_s=0.1)
     results = []

@@ -10,20 +10,15 @@ import pytest
 from typer.testing import CliRunner
 
 from gta_app.cli import app
-from gta_app.guidance import describe, parse_line
+from gta_app.guidance import parse_line
 from gta_app.messages import ActionChunk, Event, Frame, GuidanceEvent, JointCommand, ReasoningState, frozen_array
 from gta_app.policy.cot import CoT, format_cot, model_box_to_pixels
+from gta_app.recording.payloads import parsed_command
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
-from gta_app.viewer import (
-    GUIDANCE_COLOR,
-    Viewer,
-    cot_overlay_path,
-    guidance_overlay_path,
-    image_path,
-    joint_path,
-    play,
-)
+from gta_app.viewer.drawing import GUIDANCE_COLOR, cot_overlay_path, guidance_overlay_path, image_path, joint_path
+from gta_app.viewer.playback import play
+from gta_app.viewer.sink import Viewer
 from recording_samples import INTRINSICS, arm_state, textured_image
 from rrd_contents import read_rrd, rgba, timed
 
@@ -45,7 +40,7 @@ def frame_stamp(i: int) -> int:
 
 
 def guidance_event(stamp_ns: int, line: str) -> GuidanceEvent:
-    return GuidanceEvent(stamp_ns, line, describe(parse_line(line, (640, 480))), True, None, "put the cup on the plate")
+    return GuidanceEvent(stamp_ns, line, parsed_command(parse_line(line, (640, 480))), True, None, "put the cup on the plate")
 
 
 def write_episode(path: Path, chunk_size: int = 4 * 1024 * 1024) -> None:

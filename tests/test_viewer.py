@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import io
 import shutil
 import socket
 import subprocess
@@ -18,7 +19,7 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from gta_app.guidance import describe, parse_line
+from gta_app.guidance import parse_line
 from gta_app.messages import (
     STATE_NAMES,
     ActionChunk,
@@ -35,16 +36,20 @@ from gta_app.messages import (
     frozen_array,
 )
 from gta_app.policy.cot import CoT, format_cot, model_box_to_pixels, model_to_pixels
-from gta_app.viewer import (
+from gta_app.recording.payloads import parsed_command, parsed_guidance
+from gta_app.runtime.console import Console
+from gta_app.runtime.slots import DirectiveHolder
+from gta_app.viewer.drawing import (
     GUIDANCE_COLOR,
     MODEL_COLOR,
-    Viewer,
-    ViewerError,
     cot_overlay_path,
+    guidance_after,
     guidance_overlay_path,
     image_path,
     joint_path,
 )
+from gta_app.viewer.process import ViewerError
+from gta_app.viewer.sink import Viewer
 from rrd_contents import read_rrd, rgba, timed
 
 T0 = 1_765_000_000_000_000_000
@@ -226,7 +231,27 @@ def test_guidance_lines_and_flags_redraw_the_guidance_overlay(tmp_path):
 
 def guidance_line(stamp_ns: int, line: str) -> GuidanceEvent:
     """A console line as the console reports it: parsed by the real grammar."""
-    return GuidanceEvent(stamp_ns, line, describe(parse_line(line, (W, H))), True, None, None)
+    return GuidanceEvent(stamp_ns, line, parsed_command(parse_line(line, (W, H))), True, None, None)
+
+
+def test_viewer_and_console_agree_on_every_guidance_change():
+    """The viewer rebuilds the active guidance from the recorded lines; it must be the console's."""
+    flags = Guidance(pick=Box(10.0, 20.0, 110.0, 120.0, "red cube"))
+    holder, reported = DirectiveHolder("put the red cube in the bowl", flags), []
+    console = Console(io.StringIO(), io.StringIO(), holder, image_size=(W, H), on_guidance_event=reported.append)
+    up_front = GuidanceEvent(T0, "--box 10,20,110,120", parsed_guidance(flags), True, None, "i")
+    seen = guidance_after(up_front, Guidance())
+    assert seen == flags
+    lines = ["p 320 200 cube", "t 1 2 30 40 50 60", "place 400 300 500 400 the bowl", "p 9999 1", "stop", "go",
+             "task put the red cube in the bowl", "b 5 5 60 70", "place 1 1 9 9 the sink", "clear", "p 1 1",
+             "b 2 2 3 3 cube", "t 0 0 640 480", "help"]
+    for line in lines:
+        before = len(reported)
+        console.handle_line(line)
+        for event in reported[before:]:
+            seen = guidance_after(event, seen)
+        assert seen == holder.current().guidance, f"after {line!r}"
+    assert seen != Guidance() and any(not event.applied for event in reported)
 
 
 def test_events_log_with_levels_by_kind(logged):

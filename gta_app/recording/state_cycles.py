@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from drivers.piper import codec
 from drivers.piper.arm import CYCLE_SPAN_S
 from drivers.piper.feedback_cycle import CycleAssembler
-from gta_app.recording import topics
+from gta_app.recording import payloads, topics
 from gta_app.recording.reader import Recording
 
 _JOINT_SHAPED = {**{i: k for k, i in enumerate(codec.JOINT_FEEDBACK_IDS)},
@@ -53,7 +53,8 @@ def check_state_cycles(recording: Recording) -> StateCycleReport | None:
     pending: list[tuple[int, tuple[float, ...]]] = []
     for message in recording.messages([topics.CAN_RX, topics.ROBOT_STATE]):
         if message.topic == topics.CAN_RX:
-            can_id = message.data["id"]
+            frame = payloads.can_from_json(message.data, message.log_time_ns, "rx")
+            can_id = frame.arbitration_id
             part = _JOINT_SHAPED.get(can_id)
             if part is None:
                 continue
@@ -61,7 +62,7 @@ def check_state_cycles(recording: Recording) -> StateCycleReport | None:
             if can_id in codec.JOINT_TARGET_IDS:
                 lone.add(stamp)
                 continue
-            value = codec.decode_frame(can_id, bytes.fromhex(message.data["data"]))
+            value = codec.decode_frame(can_id, frame.data)
             reading = assembler.add(part, stamp, value.first_rad, value.second_rad)
             if reading is None:
                 lone.add(stamp)
@@ -69,7 +70,7 @@ def check_state_cycles(recording: Recording) -> StateCycleReport | None:
                 whole[reading.stamp_ns] = reading.values
         else:
             states += 1
-            pending.append((message.log_time_ns, tuple(topics.arm_state_from_message(message.data).q)))
+            pending.append((message.log_time_ns, tuple(payloads.arm_state_from_message(message.data).q)))
     if not whole:
         return None
     for stamp, q in pending:  # judged after every frame is in: a lone part may complete later

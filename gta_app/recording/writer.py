@@ -29,7 +29,7 @@ from mcap.writer import CompressionType, Writer
 from gta_app import __version__
 from gta_app.clock import monotonic, wall_ns
 from gta_app.messages import ActionChunk, ArmState, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
-from gta_app.recording import topics
+from gta_app.recording import payloads, topics
 
 FSYNC_EVENT_KINDS = frozenset({"episode_start", "episode_end", "fault", "success"})
 """Events after which the file is forced to disk: the marks an episode must never lose."""
@@ -77,10 +77,7 @@ def _metadata_record(metadata: Mapping[str, Any]) -> dict[str, str]:
     clash = [key for key in RESERVED_METADATA if key in metadata]
     if clash:
         raise ValueError(f"episode metadata keys {clash} are set by the recorder; remove them")
-    record = {
-        key: value if isinstance(value, str) else json.dumps(value, sort_keys=True, default=str)
-        for key, value in metadata.items()
-    }
+    record = payloads.metadata_strings(metadata)
     record["schema_version"] = str(topics.SCHEMA_VERSION)
     record["app_version"] = __version__
     record["started_ns"] = str(wall_ns())
@@ -195,48 +192,48 @@ class Recorder:
         """Queue one camera frame; it is JPEG-encoded on the writer thread."""
         quality = self.jpeg_quality
         item = (topics.image_topic(frame.camera), frame.stamp_ns, frame.seq,
-                lambda: topics.encode_frame(frame, quality).SerializeToString())
+                lambda: payloads.encode_frame(frame, quality).SerializeToString())
         return self._put(self._frames, self._frame_queue_size, item)
 
     def record_state(self, state: ArmState) -> bool:
-        return self._message(topics.ROBOT_STATE, state.stamp_ns, lambda: topics.state_message(state).SerializeToString())
+        return self._message(topics.ROBOT_STATE, state.stamp_ns, lambda: payloads.state_message(state).SerializeToString())
 
     def record_command(self, command: JointCommand) -> bool:
         return self._message(
-            topics.ROBOT_COMMAND, command.stamp_ns, lambda: topics.command_message(command).SerializeToString()
+            topics.ROBOT_COMMAND, command.stamp_ns, lambda: payloads.command_message(command).SerializeToString()
         )
 
     def record_can(self, frame: CanFrame) -> bool:
         topic = topics.CAN_RX if frame.direction == "rx" else topics.CAN_TX
-        return self._message(topic, frame.stamp_ns, lambda: topics.can_json(frame))
+        return self._message(topic, frame.stamp_ns, lambda: payloads.can_json(frame))
 
     def record_reasoning(self, state: ReasoningState, stamp_ns: int | None = None) -> bool:
         """Log time is when the reasoning finished (now, unless given); the JSON keeps the source stamp."""
         return self._message(topics.REASONING, wall_ns() if stamp_ns is None else stamp_ns,
-                             lambda: topics.reasoning_json(state))
+                             lambda: payloads.reasoning_json(state))
 
     def record_annotations(
         self,
         stamp_ns: int,
         *,
-        boxes: Sequence[tuple[Box, topics.RGBA]] = (),
-        points: Sequence[tuple[tuple[float, float], topics.RGBA, str | None]] = (),
-        paths: Sequence[tuple[Sequence[tuple[float, float]], topics.RGBA]] = (),
+        boxes: Sequence[tuple[Box, payloads.RGBA]] = (),
+        points: Sequence[tuple[tuple[float, float], payloads.RGBA, str | None]] = (),
+        paths: Sequence[tuple[Sequence[tuple[float, float]], payloads.RGBA]] = (),
     ) -> bool:
         """Overlays for the primary image at `stamp_ns` (the frame they describe)."""
         return self._message(
             topics.ANNOTATIONS, stamp_ns,
-            lambda: topics.annotations_message(stamp_ns, boxes=boxes, points=points, paths=paths).SerializeToString(),
+            lambda: payloads.annotations_message(stamp_ns, boxes=boxes, points=points, paths=paths).SerializeToString(),
         )
 
     def record_chunk(self, chunk: ActionChunk, stamp_ns: int | None = None) -> bool:
-        return self._message(topics.CHUNK, wall_ns() if stamp_ns is None else stamp_ns, lambda: topics.chunk_json(chunk))
+        return self._message(topics.CHUNK, wall_ns() if stamp_ns is None else stamp_ns, lambda: payloads.chunk_json(chunk))
 
     def record_guidance(self, event: GuidanceEvent) -> bool:
-        return self._message(topics.GUIDANCE, event.stamp_ns, lambda: topics.guidance_json(event))
+        return self._message(topics.GUIDANCE, event.stamp_ns, lambda: payloads.guidance_event_json(event))
 
     def record_event(self, event: Event) -> bool:
-        return self._message(topics.EVENTS, event.stamp_ns, lambda: topics.event_json(event))
+        return self._message(topics.EVENTS, event.stamp_ns, lambda: payloads.event_json(event))
 
     def record_calibration(self, camera: topics.CameraLike, stamp_ns: int | None = None) -> bool:
         """A camera's intrinsics (calibration topic) and extrinsics (/tf, parent -> camera
@@ -244,7 +241,7 @@ class Recorder:
         stamp = wall_ns() if stamp_ns is None else stamp_ns
         intrinsics_queued = self._message(
             topics.calibration_topic(camera.name), stamp,
-            lambda: topics.calibration_message(camera.name, camera.intrinsics, stamp).SerializeToString(),
+            lambda: payloads.calibration_message(camera.name, camera.intrinsics, stamp).SerializeToString(),
         )
         pose_queued = self.record_transform(camera.parent, topics.camera_frame_id(camera.name), camera.T_parent_camera, stamp)
         return intrinsics_queued and pose_queued
@@ -253,7 +250,7 @@ class Recorder:
         """Pose of `child` in `parent` (4x4, metres): camera extrinsics, the flange pose
         (`topics.BASE_FRAME` -> `topics.FLANGE_FRAME`)."""
         return self._message(
-            topics.TF, stamp_ns, lambda: topics.transform_message(parent, child, pose, stamp_ns).SerializeToString()
+            topics.TF, stamp_ns, lambda: payloads.transform_message(parent, child, pose, stamp_ns).SerializeToString()
         )
 
     # -- health -----------------------------------------------------------------------------
@@ -290,11 +287,12 @@ class Recorder:
             sequence = self._sequences[topic]
         self._writer.add_message(self._channel(topic), stamp_ns, data, stamp_ns, sequence)
         self._written[topic] += 1
-        if topic == topics.EVENTS and json.loads(data)["kind"] in FSYNC_EVENT_KINDS:
+        if topic == topics.EVENTS and payloads.event_from_json(payloads.load_json(data), stamp_ns).kind in \
+                FSYNC_EVENT_KINDS:
             self._sync()
 
     def _emit_event(self, kind: str, message: str) -> None:
-        self._write((topics.EVENTS, wall_ns(), 0, lambda: topics.event_json(Event(wall_ns(), kind, message))))
+        self._write((topics.EVENTS, wall_ns(), 0, lambda: payloads.event_json(Event(wall_ns(), kind, message))))
 
     def _sync(self) -> None:
         self._writer.flush()

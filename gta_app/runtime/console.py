@@ -45,11 +45,11 @@ from gta_app.guidance import (
     SetTrace,
     apply,
     check_place_phrase,
-    describe,
     parse_line,
 )
 from gta_app.messages import Event, Guidance, GuidanceEvent, ReasoningState
 from gta_app.policy.prompt import build_instruction
+from gta_app.recording.payloads import parsed_command
 from gta_app.runtime.control import ControlStats, TransitionInfo
 from gta_app.runtime.slots import Directive, DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import WorkerStats
@@ -399,7 +399,7 @@ class Console:
         except GuidanceError as error:
             self._refuse(line, None, error)
             return
-        parsed = describe(command)
+        parsed = parsed_command(command)
         if isinstance(command, NewTask | SetPoint | SetPick | SetPlace | SetTrace | ClearGuidance):
             try:
                 directive, instruction = self._change(command)

@@ -35,6 +35,7 @@ from gta_app.exit_codes import (
     EXIT_USAGE,
 )
 from gta_app.messages import ArmState, Event, Guidance, GuidanceEvent, ReasoningState
+from gta_app.recording.payloads import parsed_guidance
 from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
 from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, scene_layout,
                                   sim_cell)
@@ -373,7 +374,8 @@ class Session:
         self.recorder.record_annotations(state.source_stamp_ns, **layers)
 
     def _open_viewer(self) -> None:
-        from gta_app.viewer import Viewer, ViewerError
+        from gta_app.viewer.process import ViewerError
+        from gta_app.viewer.sink import Viewer
 
         sink = self.options.viewer or self.config.viewer.sink
         try:
@@ -462,7 +464,7 @@ class Session:
         if opts.guidance_flags is None:
             return
         instruction = build_instruction(opts.task, opts.guidance, self._image_size())
-        self.on_guidance(GuidanceEvent(wall_ns(), opts.guidance_flags, dataclasses.asdict(opts.guidance),
+        self.on_guidance(GuidanceEvent(wall_ns(), opts.guidance_flags, parsed_guidance(opts.guidance),
                                        True, None, instruction))
         self.say(f"guidance from flags: {instruction}")
 
