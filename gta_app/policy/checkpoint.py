@@ -19,7 +19,7 @@ import copy
 import hashlib
 import json
 from collections.abc import Iterable, Iterator, Mapping
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -106,60 +106,17 @@ def load_checkpoint(
     config = read_gtavla_config(checkpoint_dir)
     files = weight_files(checkpoint_dir)
     shapes = tensor_shapes(files)
-    # The weights are hashed on another thread while the model is built and filled (hashlib
-    # and file reads release the GIL).
-    hashing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint-id")
-    identity = hashing.submit(checkpoint_id, checkpoint_dir, files)
-    hashing.shutdown(wait=False)
+    identity = _identify_meanwhile(checkpoint_dir, files)
     vlm_config = read_base_config(base_dir)
     tokenizer = load_tokenizer(base_dir, use_cot=bool(config.get("use_cot_training", False)))
-    try:
-        geometry = resolve_geometry(config, image_size, image_filter)
-    except ValueError as error:
-        raise CheckpointError(f"{checkpoint_dir / 'config.json'}: {error}") from None
-    image_preprocessor = _image_preprocessor(base_dir, geometry)
-
-    rows = _embedding_rows(shapes)
-    accepted = accepted_vocab_rows(len(tokenizer), vlm_config.text_config.vocab_size)
-    if rows not in accepted:
-        use_cot = config.get("use_cot_training", False)
-        raise CheckpointError(
-            f"vocabulary mismatch: {EMBEDDING_KEY} in {files[_owner(shapes, EMBEDDING_KEY)].name} has "
-            f"{rows} rows but the tokenizer of {base_dir}"
-            + (f" plus the {len(COT_TOKENS)} CoT tokens" if use_cot else "")
-            + f" needs {' or '.join(map(str, sorted(accepted)))}; is this the base model the checkpoint was trained from?"
-        )
-    vlm_config.text_config.vocab_size = rows
-
-    try:
-        action_space = build_action_space(config)
-        head_config = HeadConfig.from_config(
-            config, vlm_dim=vlm_config.text_config.hidden_size,
-            vision_dim=vlm_config.vision_config.out_hidden_size,
-        )
-    except ValueError as error:
-        raise CheckpointError(f"{checkpoint_dir / 'config.json'}: {error}") from None
-
-    vlm_dtype = dtype or default_dtype(reasoner_device)
+    image_preprocessor = _image_preprocessor(base_dir, _geometry(checkpoint_dir, config, image_size, image_filter))
+    vlm_config.text_config.vocab_size = _vocab_rows(config, shapes, files, len(tokenizer), vlm_config, base_dir)
+    action_space, head_config = _action_parts(checkpoint_dir, config, vlm_config)
     head_dtype = dtype or default_dtype(actor_device)
-    with no_init_weights(), torch.device(reasoner_device), _default_dtype(vlm_dtype):
-        vlm = Qwen3VLForConditionalGeneration(vlm_config)
-    with torch.device(actor_device), _default_dtype(head_dtype):
-        head = SoftPromptedTransformer(head_config)
-    targets = {f"vlm.{k}": v for k, v in vlm.state_dict().items()}
-    targets.update({f"transformer.{k}": v for k, v in head.state_dict().items()})
-    check_keys(targets, shapes, files, optional={LM_HEAD_KEY} if vlm_config.tie_word_embeddings else set())
-    copy_tensors(targets, shapes, files)
-    if vlm_config.tie_word_embeddings:
-        vlm.lm_head.weight = vlm.model.language_model.embed_tokens.weight
-    vlm.eval()
-    head.eval()
-
-    wrist_visual = vlm.model.visual
-    if actor_device != reasoner_device:
-        wrist_visual = copy.deepcopy(wrist_visual).to(actor_device)
-        for parameter in wrist_visual.parameters():
-            parameter.data = parameter.data.to(head_dtype)
+    vlm = _build_vlm(vlm_config, reasoner_device, dtype or default_dtype(reasoner_device))
+    head = _build_head(head_config, actor_device, head_dtype)
+    _load_weights(vlm, head, vlm_config, shapes, files)
+    wrist_visual = _wrist_visual(vlm, reasoner_device, actor_device, head_dtype)
     return LoadedCheckpoint(
         checkpoint_dir=checkpoint_dir,
         checkpoint_id=identity.result(),
@@ -171,6 +128,105 @@ def load_checkpoint(
         tokenizer=tokenizer,
         image_preprocessor=image_preprocessor,
     )
+
+
+def _identify_meanwhile(checkpoint_dir: Path, files: list[Path]) -> Future[str]:
+    """`checkpoint_id` on another thread while the model is built and filled (hashlib and
+    file reads release the GIL)."""
+    hashing = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint-id")
+    identity = hashing.submit(checkpoint_id, checkpoint_dir, files)
+    hashing.shutdown(wait=False)
+    return identity
+
+
+def _geometry(
+    checkpoint_dir: Path, config: Mapping[str, Any], image_size: tuple[int, int] | None, image_filter: str | None
+) -> ImageGeometry:
+    try:
+        return resolve_geometry(config, image_size, image_filter)
+    except ValueError as error:
+        raise CheckpointError(f"{checkpoint_dir / 'config.json'}: {error}") from None
+
+
+def _vocab_rows(
+    config: Mapping[str, Any],
+    shapes: Mapping[str, tuple[int, tuple[int, ...]]],
+    files: list[Path],
+    tokenizer_length: int,
+    vlm_config: Qwen3VLConfig,
+    base_dir: Path,
+) -> int:
+    """The embedding rows the weights hold, checked against the base tokenizer (plus the CoT
+    tokens) so a checkpoint of another base model fails here, by name."""
+    rows = _embedding_rows(shapes)
+    accepted = accepted_vocab_rows(tokenizer_length, vlm_config.text_config.vocab_size)
+    if rows not in accepted:
+        use_cot = config.get("use_cot_training", False)
+        raise CheckpointError(
+            f"vocabulary mismatch: {EMBEDDING_KEY} in {files[_owner(shapes, EMBEDDING_KEY)].name} has "
+            f"{rows} rows but the tokenizer of {base_dir}"
+            + (f" plus the {len(COT_TOKENS)} CoT tokens" if use_cot else "")
+            + f" needs {' or '.join(map(str, sorted(accepted)))}; is this the base model the checkpoint was trained from?"
+        )
+    return rows
+
+
+def _action_parts(
+    checkpoint_dir: Path, config: Mapping[str, Any], vlm_config: Qwen3VLConfig
+) -> tuple[ActionSpace, HeadConfig]:
+    """The action space and the head's configuration, both from the checkpoint's config."""
+    try:
+        action_space = build_action_space(config)
+        head_config = HeadConfig.from_config(
+            config, vlm_dim=vlm_config.text_config.hidden_size,
+            vision_dim=vlm_config.vision_config.out_hidden_size,
+        )
+    except ValueError as error:
+        raise CheckpointError(f"{checkpoint_dir / 'config.json'}: {error}") from None
+    return action_space, head_config
+
+
+def _build_vlm(vlm_config: Qwen3VLConfig, device: torch.device, dtype: torch.dtype) -> Qwen3VLForConditionalGeneration:
+    """The VLM on its device, its weights left uninitialised: every one is copied in."""
+    with no_init_weights(), torch.device(device), _default_dtype(dtype):
+        return Qwen3VLForConditionalGeneration(vlm_config)
+
+
+def _build_head(head_config: HeadConfig, device: torch.device, dtype: torch.dtype) -> SoftPromptedTransformer:
+    with torch.device(device), _default_dtype(dtype):
+        return SoftPromptedTransformer(head_config)
+
+
+def _load_weights(
+    vlm: Qwen3VLForConditionalGeneration,
+    head: SoftPromptedTransformer,
+    vlm_config: Qwen3VLConfig,
+    shapes: Mapping[str, tuple[int, tuple[int, ...]]],
+    files: list[Path],
+) -> None:
+    """Check every name and shape, then copy the tensors in; both models end in eval mode."""
+    targets = {f"vlm.{k}": v for k, v in vlm.state_dict().items()}
+    targets.update({f"transformer.{k}": v for k, v in head.state_dict().items()})
+    check_keys(targets, shapes, files, optional={LM_HEAD_KEY} if vlm_config.tie_word_embeddings else set())
+    copy_tensors(targets, shapes, files)
+    if vlm_config.tie_word_embeddings:
+        vlm.lm_head.weight = vlm.model.language_model.embed_tokens.weight
+    vlm.eval()
+    head.eval()
+
+
+def _wrist_visual(
+    vlm: Qwen3VLForConditionalGeneration, reasoner_device: torch.device, actor_device: torch.device,
+    head_dtype: torch.dtype,
+) -> torch.nn.Module:
+    """The vision tower the actor encodes wrist frames with: the VLM's own on a shared
+    device, else a copy on the actor's device in the head's dtype."""
+    wrist_visual = vlm.model.visual
+    if actor_device != reasoner_device:
+        wrist_visual = copy.deepcopy(wrist_visual).to(actor_device)
+        for parameter in wrist_visual.parameters():
+            parameter.data = parameter.data.to(head_dtype)
+    return wrist_visual
 
 
 @contextmanager

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import heapq
 import io
-import json
 import os
 import struct
 from collections.abc import Iterable, Iterator
@@ -129,7 +128,7 @@ def _scan(stream: IO[bytes], file_size: int) -> _Scan:
 
 class _JsonDecoder:
     def decoder_for(self, message_encoding: str, schema: Schema | None) -> Any:
-        return json.loads if message_encoding == topics.JSON else None
+        return payloads.load_json if message_encoding == topics.JSON else None
 
 
 class Recording:
