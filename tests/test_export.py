@@ -18,7 +18,7 @@ from gta_app.cli import app
 from gta_app.export import ExportError, export_gta_hdf5, nearest, tick_stamps
 from gta_app.messages import CanFrame, Frame
 from gta_app.policy.action_space import JointSpace
-from gta_app.recording import payloads, topics
+from gta_app.recording import payloads
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
 
