@@ -29,14 +29,17 @@ import torch
 from drivers.piper.arm import PiperArm
 from drivers.piper.sim import SimPiper
 from gta_app.clock import wall_ns
+from gta_app.config import LimitsConfig
 from gta_app.messages import ActionChunk, ArmState, Frame, frozen_array
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
+from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, safety_limits
 from gta_app.runtime.slots import DirectiveHolder, LatestSlot, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
 SPIN_S = 0.0005  # the loop's default; --spin-ms overrides
 HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.3, 0.0])
+# The arm's whole range, 1.5 rad/s and 0.1 m/s, steps of 0.02 rad and 2 mm a tick.
+LIMITS = safety_limits(LimitsConfig(max_step_rad=(0.02,) * 6, max_gripper_step_m=0.002))
 
 
 class RecordingArm:
@@ -106,7 +109,7 @@ class Tuning:
 
 
 def run_scenario(arm, load: bool, seconds: float, policy, tuning: Tuning) -> dict[str, float]:
-    safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
+    safety = SafetyFilter(LIMITS, WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
     events: list = []
     loop = ControlLoop(arm, safety, rate_hz=200, blend_s=0.2, ease_in_s=0.5, on_event=events.append, spin_s=SPIN_S,
                        realtime_priority=tuning.realtime_priority, gil_switch_interval_s=tuning.switch_interval_s)
@@ -153,7 +156,7 @@ def run_scenario(arm, load: bool, seconds: float, policy, tuning: Tuning) -> dic
 
 def tick_cost_us(arm, repeats: int = 20000) -> float:
     """Median Python cost of one tick with a chunk active, outside the thread."""
-    safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
+    safety = SafetyFilter(LIMITS, WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
     loop = ControlLoop(arm, safety, rate_hz=200, blend_s=0.2, ease_in_s=0.0)
     now = wall_ns()
     loop.step(now)

@@ -292,16 +292,16 @@ def bench_actor(policy: Policy, wrist: Frame, arm: ArmState, state: ReasoningSta
 def bench_together(policy: Policy, seconds: float, device: torch.device) -> dict[str, float]:
     """The app's two workers on one device, each warming up on its own thread and stream, feeding a
     running 200 Hz control loop (the shipped control settings) on a recording arm; static cameras."""
-    from bench_control import RecordingArm, StillCamera
+    from bench_control import LIMITS, RecordingArm, StillCamera
 
     from gta_app.runtime.control import ControlLoop
-    from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
+    from gta_app.runtime.safety import SafetyFilter, WatchdogConfig
     from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
     from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 
     control, steps = ControlConfig(), PolicyConfig().flow_steps
     arm, events = RecordingArm(), []
-    safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
+    safety = SafetyFilter(LIMITS, WatchdogConfig(frame_s=0, reasoning_s=0, chunk_s=0))
     loop = ControlLoop(arm, safety, rate_hz=control.rate_hz, blend_s=control.blend_s, ease_in_s=control.ease_in_s,
                        realtime_priority=control.realtime_priority or None,
                        gil_switch_interval_s=control.gil_switch_interval_s, on_event=events.append)

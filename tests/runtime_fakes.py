@@ -7,8 +7,18 @@ import threading
 import numpy as np
 
 from gta_app.clock import wall_ns
+from gta_app.config import LimitsConfig
 from gta_app.messages import ArmState, Frame, frozen_array
+from gta_app.runtime.safety import SafetyLimits, safety_limits
 from gta_app.runtime.slots import LatestSlot
+
+
+def arm_limits(max_velocity_rad_s: float = 1.5, max_gripper_velocity_m_s: float = 0.1) -> SafetyLimits:
+    """The arm's whole range, these velocity caps and steps of 0.02 rad and 2 mm a tick,
+    built by the app's own factory from a `[limits]` section."""
+    return safety_limits(LimitsConfig(max_velocity_rad_s=(max_velocity_rad_s,) * 6,
+                                      max_gripper_velocity_m_s=max_gripper_velocity_m_s,
+                                      max_step_rad=(0.02,) * 6, max_gripper_step_m=0.002))
 
 
 class FakeArm:

@@ -5,12 +5,12 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
-from runtime_fakes import FakeArm, FakeCamera
+from runtime_fakes import FakeArm, FakeCamera, arm_limits
 
 from gta_app.clock import wall_ns
 from gta_app.messages import ActionChunk, ReasoningState, frozen_array
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig, piper_limits
+from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import ReasoningCache
 
 TICK_NS = 5_000_000
@@ -141,7 +141,7 @@ def test_start_eases_in_from_the_measured_pose():
 
 def test_velocity_limit_is_applied_to_every_command():
     arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
-    limits = piper_limits([0.5] * 6, 0.05)
+    limits = arm_limits(0.5, 0.05)
     loop = make_loop(arm, limits=limits, blend_s=0.0)
     t0 = 1_000_000_000_000
     loop.step(t0)
@@ -408,7 +408,7 @@ operations = st.lists(
 @settings(max_examples=60, deadline=None)
 @given(ops=operations, start=arrays(np.float64, 7, elements=st.floats(0.0, 1.0)))
 def test_every_command_is_within_limits_and_one_step_of_the_last_whatever_arrives(ops, start):
-    limits = piper_limits([1.5] * 6, 0.1)
+    limits = arm_limits()
     pose = limits.lower + start * (limits.upper - limits.lower)
     arm = FakeArm(q=pose[:6], gripper_m=pose[6])
     arm.follow = True  # resume eases in from the measured pose: here, where the commands took it

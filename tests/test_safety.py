@@ -4,12 +4,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
+from runtime_fakes import arm_limits
+
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from gta_app.messages import ArmState, frozen_array
-from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig, piper_limits
+from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import ReasoningPace
 
-LIMITS = piper_limits([1.5] * 6, 0.1)
+LIMITS = arm_limits()
 LOWER, UPPER = LIMITS.lower, LIMITS.upper
 PERIOD = 0.005
 BOUND = np.minimum(LIMITS.max_step, LIMITS.max_velocity * PERIOD)

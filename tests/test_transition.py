@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from runtime_fakes import FakeArm, FakeCamera
+from runtime_fakes import FakeArm, FakeCamera, arm_limits
 
 from gta_app.messages import ActionChunk, ReasoningState, frozen_array
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.safety import SafetyFilter, Transition, WatchdogConfig, piper_limits
+from gta_app.runtime.safety import SafetyFilter, Transition, WatchdogConfig
 from gta_app.runtime.slots import ReasoningCache
 
 TICK_NS = 5_000_000
@@ -42,7 +42,7 @@ class Cell:
         self.chunk_epoch = 0
         self.version = 0
         self.loop = ControlLoop(
-            self.arm, SafetyFilter(piper_limits([1.5] * 6, 0.1), watchdogs), rate_hz=200, blend_s=0.25,
+            self.arm, SafetyFilter(arm_limits(), watchdogs), rate_hz=200, blend_s=0.25,
             ease_in_s=0.5, cameras=[self.camera], reasoning=self.cache, epoch=lambda: self.epoch,
             on_event=self.events.append,
         )
@@ -185,7 +185,7 @@ def test_a_change_while_held_waits_for_go_then_for_the_chunk():
 
 
 def test_the_safety_filter_swaps_the_chunk_watchdog_for_the_transition_watchdog():
-    safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), SHIPPED)
+    safety = SafetyFilter(arm_limits(), SHIPPED)
     now = 10_000_000_000
     old_chunk = now - 2_500_000_000  # 2.5 s: the chunk watchdog alone would trip
     assert [c.key for c in safety.check(now, None, (), None, old_chunk)] == ["chunk"]

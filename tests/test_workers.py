@@ -7,7 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from runtime_fakes import FakeArm, FakeCamera
+from runtime_fakes import FakeArm, FakeCamera, arm_limits
 
 from drivers.piper.kinematics import flange_pose, inverse_kinematics
 from gta_app.clock import wall_ns
@@ -15,7 +15,7 @@ from gta_app.config import load_config
 from gta_app.messages import ActionChunk, Guidance, Point, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
+from gta_app.runtime.safety import SafetyFilter, WatchdogConfig
 from gta_app.runtime.session import RunOptions, Session
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker, ee6d_chunk_to_joints
@@ -199,7 +199,7 @@ def test_injected_reasoner_crash_makes_the_control_loop_hold_on_stale_reasoning(
     arm.follow = True
     holder = DirectiveHolder("pick")
     events = []
-    safety = SafetyFilter(piper_limits([1.5] * 6, 0.1), WatchdogConfig(reasoning_s=0.3, frame_s=0, chunk_s=0))
+    safety = SafetyFilter(arm_limits(), WatchdogConfig(reasoning_s=0.3, frame_s=0, chunk_s=0))
     loop = ControlLoop(arm, safety, blend_s=0.05, ease_in_s=0.05, reasoning=cache, on_event=events.append)
     stop = threading.Event()
     feeders = [feed(camera, stop), feed(wrist, stop)]

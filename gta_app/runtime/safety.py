@@ -24,14 +24,17 @@ the change itself. Every other watchdog keeps running unchanged.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from gta_app.messages import STATE_NAMES, ArmState
 from gta_app.runtime.slots import ReasoningPace
+
+if TYPE_CHECKING:
+    from gta_app.config import LimitsConfig
 
 JOINT_FEEDBACK_IDS: tuple[int, ...] = (0x2A5, 0x2A6, 0x2A7)
 
@@ -66,22 +69,13 @@ class SafetyLimits:
                 raise ValueError(f"{name} must be positive on every axis, got {getattr(self, name).tolist()}")
 
 
-def piper_limits(
-    max_velocity_rad_s: Sequence[float],
-    max_gripper_velocity_m_s: float,
-    *,
-    lower_rad: Sequence[float] = tuple(JOINT_LOWER_RAD),
-    upper_rad: Sequence[float] = tuple(JOINT_UPPER_RAD),
-    gripper_max_m: float = GRIPPER_MAX_M,
-    max_step_rad: float = 0.02,
-    max_gripper_step_m: float = 0.002,
-) -> SafetyLimits:
-    """Limits for a Piper from the setup's velocity caps (defaults: the arm's own range)."""
+def safety_limits(limits: LimitsConfig) -> SafetyLimits:
+    """The setup's `[limits]` per axis: the six joints, then the gripper (closed at 0 m)."""
     return SafetyLimits(
-        lower=[*lower_rad, 0.0],
-        upper=[*upper_rad, gripper_max_m],
-        max_step=[max_step_rad] * 6 + [max_gripper_step_m],
-        max_velocity=[*max_velocity_rad_s, max_gripper_velocity_m_s],
+        lower=[*limits.joint_lower_rad, 0.0],
+        upper=[*limits.joint_upper_rad, limits.gripper_max_m],
+        max_step=[*limits.max_step_rad, limits.max_gripper_step_m],
+        max_velocity=[*limits.max_velocity_rad_s, limits.max_gripper_velocity_m_s],
     )
 
 

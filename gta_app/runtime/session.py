@@ -41,7 +41,7 @@ from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, h
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
-from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
+from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, safety_limits
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.stop_signals import STOP_SIGNALS, SIGNAL_EXIT, SIGNAL_WHAT, raise_stop, set_signals, signal_of
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
@@ -73,14 +73,8 @@ class RunOptions:
 
 
 def safety_filter(config: AppConfig) -> SafetyFilter:
-    lim, wd = config.limits, config.watchdog
-    limits = SafetyLimits(
-        lower=[*lim.joint_lower_rad, 0.0],
-        upper=[*lim.joint_upper_rad, lim.gripper_max_m],
-        max_step=[*lim.max_step_rad, lim.max_gripper_step_m],
-        max_velocity=[*lim.max_velocity_rad_s, lim.max_gripper_velocity_m_s],
-    )
-    return SafetyFilter(limits, WatchdogConfig(wd.feedback_s, wd.frame_s, wd.reasoning_s, wd.chunk_s))
+    wd = config.watchdog
+    return SafetyFilter(safety_limits(config.limits), WatchdogConfig(wd.feedback_s, wd.frame_s, wd.reasoning_s, wd.chunk_s))
 
 
 def actor_ik(config: AppConfig) -> Callable[[np.ndarray, np.ndarray], np.ndarray | None]:
