@@ -15,18 +15,16 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
-from calibration.camera_model import load_camera_models
 from calibration.charuco import BoardSpec, observe_board
 from calibration.handeye import HandEyeView, park_closed_form, rotation_angle_deg, setup_for, solve_hand_eye
 from calibration.poses import CellGeometry, find_start, plan_views, start_candidates, viewing_distances
 from calibration.synthetic import render_board, sim_board_mount
 from drivers.piper.kinematics import flange_pose
-
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+from gta_app.config import load_config
+from gta_app.runtime.devices import camera_models
 
 
 def pose_error(estimate: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
@@ -47,7 +45,7 @@ def main() -> None:
     args = parser.parse_args()
     spec, geometry = BoardSpec(), CellGeometry()
     rng = np.random.default_rng(0)
-    models = load_camera_models(SIM_SETUP)
+    models = camera_models(load_config())
     for name in ("primary", "wrist"):
         model = models[name]
         setup = setup_for(model)

@@ -14,10 +14,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from calibration.camera_model import load_camera_models
 from drivers.piper.kinematics import inverse_kinematics
-from drivers.sim_scene import FINGER_CENTER_Z_M, SimScene, load_scene
-from gta_app.config import SIM_SETUP
+from drivers.sim_scene import FINGER_CENTER_Z_M, SimScene
+from gta_app.config import load_config
+from gta_app.runtime.cell import scene_objects
+from gta_app.runtime.devices import camera_models, table_height_m
 
 
 def sweep(frames: int) -> list[np.ndarray]:
@@ -53,8 +54,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--frames", type=int, default=300)
     args = parser.parse_args()
-    models = load_camera_models(SIM_SETUP)
-    objects, table = load_scene(SIM_SETUP)
+    config = load_config()
+    models = camera_models(config)
+    objects, table = scene_objects(config), table_height_m(config)
     path = sweep(args.frames + 1)
     step = {"i": 0}
 

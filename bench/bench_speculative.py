@@ -23,14 +23,15 @@ import time
 import numpy as np
 import torch
 
-from calibration.camera_model import load_camera_models
-from drivers.sim_scene import SimScene, load_scene
-from gta_app.config import SIM_SETUP
+from drivers.sim_scene import SimScene
+from gta_app.config import load_config
 from gta_app.messages import Box, Frame, Guidance
 from gta_app.policy.cot import CoT, format_cot
 from gta_app.policy.policy import Policy
 from gta_app.policy.reasoner import Decoding, Step
 from gta_app.policy.speculative import CPU_MAX_SPAN, GPU_MAX_SPAN, decode_with_draft
+from gta_app.runtime.cell import scene_objects
+from gta_app.runtime.devices import camera_models, table_height_m
 
 TASK = "pick up the red cube and put it in the blue bowl"
 GUIDANCE = Guidance(pick=Box(250, 200, 330, 270, phrase="red cube"))
@@ -40,10 +41,10 @@ DQ_PER_CYCLE = np.array([0.03, 0.015, -0.01, 0.0, 0.01, 0.02])  # ~0.06 rad/s at
 
 def moving_frames(cycles: int) -> list[Frame]:
     """The sim cell's primary view, the arm one trajectory step further each cycle."""
-    objects, table = load_scene(SIM_SETUP)
+    config = load_config()
     step = {"k": 0}
-    scene = SimScene(objects, table, arm_state=lambda: (Q0 + step["k"] * DQ_PER_CYCLE, 0.05))
-    model = load_camera_models(SIM_SETUP)["primary"]
+    scene = SimScene(scene_objects(config), table_height_m(config), arm_state=lambda: (Q0 + step["k"] * DQ_PER_CYCLE, 0.05))
+    model = camera_models(config)["primary"]
     frames = []
     for k in range(cycles):
         step["k"] = k

@@ -273,25 +273,6 @@ def calibration_table(model: CameraModel) -> dict[str, Any]:
     return table
 
 
-def load_camera_models(path: str | Path) -> dict[str, CameraModel]:
-    """Every camera model of a setup file, by name."""
-    path = Path(path)
-    document = tomlkit.parse(path.read_text()).unwrap()
-    cameras = document.get("cameras", {})
-    try:
-        return {name: camera_model_from_table(name, table) for name, table in cameras.items()}
-    except ValueError as exc:
-        raise ValueError(f"{path}: {exc}") from None
-
-
-def load_camera_model(path: str | Path, name: str) -> CameraModel:
-    """One camera model of a setup file; the error lists the cameras the file does have."""
-    models = load_camera_models(path)
-    if name not in models:
-        raise ValueError(f"{path}: no [cameras.{name}] section; the file has {', '.join(models) or 'no cameras'}")
-    return models[name]
-
-
 def save_camera_model(path: str | Path, model: CameraModel) -> None:
     """Write a model into its `[cameras.<name>]` section of an existing setup file.
 

@@ -18,11 +18,9 @@ import logging
 import math
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
-from pathlib import Path
 from typing import Literal
 
 import cv2
@@ -147,35 +145,6 @@ class Appearance:
 
     def as_metadata(self) -> dict[str, object]:
         return {"table_rgb": list(self.table_rgb), "ambient": self.ambient, "light_dir": list(self.light_dir)}
-
-
-def load_scene(path: str | Path) -> tuple[list[SceneObject], float]:
-    """The `[scene]` section of a setup file: its objects and the table height (m)."""
-    path = Path(path)
-    with path.open("rb") as f:
-        scene = tomllib.load(f).get("scene")
-    if scene is None:
-        raise ValueError(f"{path}: no [scene] section (table_height_m and [[scene.objects]])")
-    names: set[str] = set()
-    objects = []
-    for i, entry in enumerate(scene.get("objects", [])):
-        try:
-            obj = SceneObject(
-                name=str(entry["name"]),
-                shape=entry["shape"],
-                color_rgb=tuple(int(c) for c in entry["color_rgb"]),  # type: ignore[arg-type]
-                position_m=tuple(float(c) for c in entry["position_m"]),  # type: ignore[arg-type]
-                size_m=tuple(float(c) for c in entry["size_m"]),  # type: ignore[arg-type]
-            )
-        except KeyError as exc:
-            raise ValueError(f"{path}: [[scene.objects]] entry {i} is missing {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"{path}: [[scene.objects]] entry {i}: {exc}") from None
-        if obj.name in names:
-            raise ValueError(f"{path}: two scene objects are named {obj.name!r}; names must be unique")
-        names.add(obj.name)
-        objects.append(obj)
-    return objects, float(scene.get("table_height_m", 0.0))
 
 
 # --- meshes ------------------------------------------------------------------------------

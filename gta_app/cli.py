@@ -249,14 +249,7 @@ def record(
     from drivers.piper.arm import PiperConnectionError
     from drivers.piper.leader import LeaderSilentError
     from gta_app.config import ConfigError
-    from gta_app.demonstrations import (
-        DemonstrationError,
-        EpisodeSink,
-        RecordOptions,
-        hardware_demonstration_cell,
-        run_session,
-        sim_demonstration_cell,
-    )
+    from gta_app.demonstrations import DemonstrationError, EpisodeSink, RecordOptions, demonstration_cell, run_session
     from gta_app.recording.writer import RecorderError
     from gta_app.runtime.stop_signals import SIGNAL_EXIT, SIGNAL_WHAT, StopSignal, raise_stop, set_signals
 
@@ -266,9 +259,8 @@ def record(
         _usage(f"--output-dir {output_dir} is a file, not a folder")
     sink = EpisodeSink()
     try:
-        use_sim = sim or setup.arm.driver == "sim"
-        cell = sim_demonstration_cell(setup, sink, seed=seed) if use_sim else hardware_demonstration_cell(setup, sink)
-        cell.check_task(task)
+        cell, takes = demonstration_cell(setup, sink, sim=sim or setup.arm.driver == "sim", seed=seed)
+        takes.check_task(task)
     except (ConfigError, ValueError) as exc:
         _usage(str(exc))
     except RuntimeError as exc:  # a camera library that cannot load
@@ -288,7 +280,7 @@ def record(
         raise typer.Exit(EXIT_HARDWARE) from None
     installed = set_signals(raise_stop, (signal.SIGTERM, signal.SIGHUP))
     try:
-        run_session(cell, sink, task=task, episodes=episodes, options=options,
+        run_session(cell, takes, sink, task=task, episodes=episodes, options=options,
                     lines=iter(sys.stdin.readline, ""), say=typer.echo)
     except StopSignal as exc:
         typer.echo(f"stopped by {SIGNAL_WHAT[exc.signum]}: every episode recorded so far is closed and kept",
@@ -504,74 +496,44 @@ def calibrate(
 ) -> None:
     """Find a camera's pose by hand-eye calibration from views of a ChArUco board, and write it into
     the setup file (cameras.<name>.calibration) with the date and residuals."""
-    import click
-
     from calibration.capture import MotionError
-    from calibration.charuco import BoardSpec, write_printable
     from calibration.handeye import CalibrationError
-    from calibration.procedure import CalibrationRequest, run_calibration
     from drivers.piper.arm import PiperConnectionError
-    from gta_app.config import SIM_SETUP
+    from gta_app.calibrate import TerminalOperator, board_spec, calibration_request, report, run_calibration
+    from gta_app.config import ConfigError
 
     try:
-        across, down = (int(n) for n in squares.lower().split("x"))
-        spec = BoardSpec(across, down, square_mm / 1000.0, marker_mm / 1000.0, dictionary, legacy_pattern)
-    except ValueError as exc:
-        _usage(f"board: {exc}" if "x" in squares else f"--squares {squares!r}: expected e.g. 7x5")
+        spec = board_spec(squares, square_mm, marker_mm, dictionary, legacy_pattern)
+    except ConfigError as exc:
+        _usage(str(exc))
     if board_image is not None:
-        try:
-            width_mm, height_mm = write_printable(board_image, spec)
-        except (OSError, ValueError) as exc:
-            _usage(f"--board-image {board_image}: {exc}")
-        typer.echo(f"wrote {board_image}: {spec.describe()}; it prints "
-                   f"{width_mm:.0f} x {height_mm:.0f} mm at 100 %: measure a printed square and pass --square-mm")
+        _write_board_image(board_image, spec)
         return
     setup = load_setup(config)
-    if camera is None:
-        _usage("--camera is required: primary or wrist")
-    if camera not in setup.cameras:
-        _usage(f"--camera {camera!r}: the setup has cameras {', '.join(setup.cameras)}")
-    if poses not in ("auto", "teach"):
-        _usage(f"--poses {poses!r}: use auto or teach")
-    use_sim = sim or setup.arm.driver == "sim"
-    if use_sim and poses == "teach":
-        _usage("--poses teach needs a person moving the real arm; the simulated cell calibrates with --poses auto")
-    if max_speed > min(setup.limits.max_velocity_rad_s):
-        _usage(f"--max-speed {max_speed} rad/s is above the setup's joint velocity limit {min(setup.limits.max_velocity_rad_s)} rad/s")
-    source = config or SIM_SETUP
-    if output is not None and output.exists():
-        _usage(f"--output {output} exists; pass --config {output} to update it in place")
-    if output is None and source.resolve() == SIM_SETUP.resolve():
-        _usage(f"the shipped setup {SIM_SETUP} is not overwritten: pass --output PATH for the calibrated copy")
-
-    class Console:
-        def say(self, text: str) -> None:
-            typer.echo(text)
-
-        def confirm(self, question: str) -> bool:
-            return yes or typer.confirm(question, default=True)
-
-        def ready(self, prompt: str) -> bool:
-            try:
-                answer = typer.prompt(prompt, default="", show_default=False)
-            except click.exceptions.Abort:
-                return False
-            return answer.strip().lower() not in ("q", "quit", "done")
-
-    request = CalibrationRequest(camera, source, output or source, use_sim, views, poses, max_speed, spec)  # type: ignore[arg-type]
     try:
-        result, model = run_calibration(request, setup, Console())
+        request = calibration_request(setup, spec, camera=camera, config=config, output=output, sim=sim, views=views,
+                                      poses=poses, max_speed=max_speed)
+    except ConfigError as exc:
+        _usage(str(exc))
+    try:
+        result, model = run_calibration(request, setup, TerminalOperator(yes))
     except PiperConnectionError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_HARDWARE) from None
     except (CalibrationError, MotionError, RuntimeError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(EXIT_FAILED) from None
-    typer.echo(f"{'view':>8} {'board mm':>9} {'board deg':>9} {'reproj px':>9}")
-    for view in result.views:
-        typer.echo(f"{view.label:>8} {view.board_mm:9.2f} {view.board_deg:9.3f} {view.reprojection_px:9.2f}")
-    t = model.T_parent_camera[:3, 3]
-    typer.echo(f"{camera} camera in the {model.parent} frame: translation [{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m")
-    typer.echo(f"residuals over {len(result.views)} views: {result.residual_mm:.2f} mm, {result.residual_deg:.3f} deg "
-               f"(board pose consistency), reprojection {result.reprojection_rms_px:.2f} px")
-    typer.echo(f"wrote [cameras.{camera}.calibration] to {request.target}")
+    for line in report(result, model, request):
+        typer.echo(line)
+
+
+def _write_board_image(path: Path, spec) -> None:
+    """`calibrate --board-image`: the board as a PNG that prints at true size."""
+    from calibration.charuco import write_printable
+
+    try:
+        width_mm, height_mm = write_printable(path, spec)
+    except (OSError, ValueError) as exc:
+        _usage(f"--board-image {path}: {exc}")
+    typer.echo(f"wrote {path}: {spec.describe()}; it prints "
+               f"{width_mm:.0f} x {height_mm:.0f} mm at 100 %: measure a printed square and pass --square-mm")

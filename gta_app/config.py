@@ -14,8 +14,9 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from calibration.camera_model import camera_model_from_table
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
 
 SETUPS_DIR = Path(__file__).resolve().parent.parent / "calibration" / "setups"
@@ -175,15 +176,16 @@ class ViewerConfig(Section):
 
 
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
+Channel = Annotated[int, Field(ge=0, le=255)]
 Interval = tuple[float, float]
 
 
 class SceneObjectConfig(Section):
     name: str
     shape: Literal["cup", "block"]
-    color_rgb: tuple[Annotated[int, Field(ge=0, le=255)], ...]
+    color_rgb: tuple[Channel, Channel, Channel]
     position_m: Vec2  # where it stands in the fixed layout (a setup without [scene.random])
-    size_m: Vec2
+    size_m: tuple[Positive, Positive]  # (diameter or width, height)
     # Chance that a drawn layout contains this object ([scene.random]); 1: always there.
     presence: Probability = 1.0
 
@@ -214,6 +216,14 @@ class SceneConfig(Section):
     objects: tuple[SceneObjectConfig, ...] = ()
     random: SceneRandomConfig | None = None  # absent: every episode uses the fixed layout
 
+    @model_validator(mode="after")
+    def _unique_names(self) -> SceneConfig:
+        names = [o.name for o in self.objects]
+        twice = next((name for name in names if names.count(name) > 1), None)
+        if twice is not None:
+            raise ValueError(f"two scene objects are named {twice!r}; names must be unique")
+        return self
+
 
 class AppConfig(Section):
     arm: ArmConfig = ArmConfig()
@@ -225,6 +235,15 @@ class AppConfig(Section):
     recording: RecordingConfig = RecordingConfig()
     viewer: ViewerConfig = ViewerConfig()
     scene: SceneConfig | None = None
+
+    @field_validator("cameras")
+    @classmethod
+    def _camera_models(cls, cameras: dict[str, CameraConfig]) -> dict[str, CameraConfig]:
+        """What only a camera model checks (a lens model's coefficient count, ...) is refused
+        here like any bad value, so every setup that validates yields its camera models."""
+        for name, camera in cameras.items():
+            camera_model_from_table(name, camera.model_dump())
+        return cameras
 
     @model_validator(mode="after")
     def _cameras_present(self) -> AppConfig:

@@ -33,16 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from calibration.camera_model import CameraModel
-from drivers.base import Camera
 from drivers.piper.arm import PiperArm
-from drivers.piper.leader import PiperLeader
+from drivers.sim_layout import Layout
 from gta_app.clock import wall_ns
-from gta_app.config import AppConfig, ConfigError
+from gta_app.config import AppConfig
 from gta_app.messages import ArmState, CanFrame, Event, JointCommand
 from gta_app.recording import topics
 from gta_app.recording.writer import Recorder, default_recording_path
-from gta_app.runtime.cell import camera_models, realsense_cameras, scene_layout, scene_objects, staged
+from gta_app.runtime.cell import Cell, LeaderSinks, hardware_cell, scene_layout, scene_objects, sim_cell
 from gta_app.runtime.pumps import FramePump, state_on_status_frame
 from gta_app.runtime.stop_signals import SIGNAL_WHAT, StopSignal, signal_of
 
@@ -118,76 +116,60 @@ class EpisodeSink:
             recorder.record_event(event)
 
 
-@dataclass
-class DemonstrationCell:
-    """A follower to listen to, the leader's command stream, the cameras and their models."""
+class Takes:
+    """What a demonstration session does around each take on its cell. On the real cell:
+    nothing, the operator resets the scene and any task goes."""
 
-    follower: PiperArm
-    leader: PiperLeader
-    cameras: dict[str, Camera]
-    models: dict[str, CameraModel]
-    kind: str  # "sim" or "hardware"
-    where: str  # interface:channel
-    start: Callable[[], None]
-    stop: Callable[[], None]
-    check_task: Callable[[str], None] = lambda task: None  # raises ValueError for a task the cell cannot do
-    set_scene: Callable[[str, int], dict[str, Any]] = lambda task, index: {}  # sim: lay out take `index`; its metadata
-    begin_episode: Callable[[str], None] = lambda task: None  # sim: reset the scene, the expert starts
-    still_demonstrating: Callable[[], bool] = lambda: False
+    def check_task(self, task: str) -> None:
+        """Raises ValueError for a task the cell cannot do."""
+
+    def set_scene(self, task: str, index: int) -> dict[str, Any]:
+        """Lay out take `index` (from 1) for `task`; its metadata."""
+        return {}
+
+    def begin(self, task: str) -> None:
+        """The take starts: the leader may move."""
+
+    def still_demonstrating(self) -> bool:
+        return False
 
 
-def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 0) -> DemonstrationCell:
-    """The simulated cell with the scripted expert as the leader arm on its virtual bus."""
-    from drivers.sim_cell import SimCell
-    from drivers.sim_expert import SimExpert, plan_pick
-    from drivers.sim_layout import spots_beside
-    from drivers.sim_scene import TABLE_EXTENT_M
+class ScriptedTakes(Takes):
+    """The simulated cell: each take laid out anew from the seed, the scripted expert (the
+    cell's leader arm) picking the object the task names and placing it where asked."""
 
-    first = scene_layout(config, seed)
-    models = camera_models(config)
-    sim = SimCell(
-        models, first.objects, table_height_m=config.scene.table_height_m, on_event=sink.event, seed=seed,
-        appearance=first.appearance, q0=np.array(first.start_q_rad),
-        tap=sink.follower_tap(lambda: sim.arm),
-        fps={name: float(cam.fps) for name, cam in config.cameras.items()},
-        speed_percent=config.arm.speed_percent, gripper_effort_nm=config.arm.gripper_effort_nm,
-        fk_variant=config.arm.fk_variant,
-    )
-    expert = SimExpert(
-        sim.channel, sim.scene, sim.firmware.true_state, speed_percent=config.arm.speed_percent,
-        gripper_effort_nm=config.arm.gripper_effort_nm, fk_variant=config.arm.fk_variant,
-    )
-    leader = PiperLeader("virtual", sim.channel, tap=sink.can, on_command=sink.command)
-    timeout = config.arm.connect_timeout_s
-    start, stop = staged([
-        (lambda: sim.start(connect_timeout=timeout, listen_only=True), sim.stop),
-        (expert.start, expert.stop),
-        (lambda: leader.start(timeout=timeout), leader.close),
-    ])
-    names = [o.name for o in scene_objects(config)]
+    def __init__(self, config: AppConfig, cell: Cell, seed: int) -> None:
+        assert cell.sim is not None and cell.expert is not None
+        self.config, self.seed = config, seed
+        self.scene, self.firmware, self.expert = cell.sim.scene, cell.sim.firmware, cell.expert
+        self.names = [o.name for o in scene_objects(config)]
+        self.place: dict[str, tuple[float, float] | None] = {}
 
-    def check_task(task: str) -> None:
-        target = target_object(task, names)
-        if place_anchor(task, names) == target:
+    def check_task(self, task: str) -> None:
+        target = target_object(task, self.names)
+        if place_anchor(task, self.names) == target:
             raise ValueError(f"task {task!r} puts the {target} next to itself")
 
-    place: dict[str, tuple[float, float] | None] = {}
-
-    def set_scene(task: str, index: int) -> dict[str, Any]:
+    def set_scene(self, task: str, index: int) -> dict[str, Any]:
         """Take `index` (from 1) is laid out by seed + index - 1, always with the task's objects;
         its start pose is where the arm is (the first take's is the drawn one)."""
-        target, anchor = target_object(task, names), place_anchor(task, names)
-        layout = scene_layout(config, seed + index - 1, include=(target,) + ((anchor,) if anchor else ()))
-        sim.scene.relayout(layout.objects, layout.appearance)
-        q_now = np.array(sim.firmware.true_state()[0])
+        target, anchor = target_object(task, self.names), place_anchor(task, self.names)
+        layout = scene_layout(self.config, self.seed + index - 1, include=(target,) + ((anchor,) if anchor else ()))
+        self.scene.relayout(layout.objects, layout.appearance)
+        q_now = np.array(self.firmware.true_state()[0])
         start = tuple(float(q) for q in q_now)
         metadata: dict[str, Any] = {"layout": dataclasses.replace(layout, start_q_rad=start).as_metadata()}
-        place[task] = None if anchor is None else reachable_spot(layout, target, anchor, q_now)
+        self.place[task] = None if anchor is None else self._reachable_spot(layout, target, anchor, q_now)
         if anchor is not None:
-            metadata["place"] = {"next_to": anchor, "x_m": place[task][0], "y_m": place[task][1]}
+            metadata["place"] = {"next_to": anchor, "x_m": self.place[task][0], "y_m": self.place[task][1]}
         return metadata
 
-    def reachable_spot(layout: Any, target: str, anchor: str, q_now: np.ndarray) -> tuple[float, float]:
+    def _reachable_spot(self, layout: Layout, target: str, anchor: str, q_now: np.ndarray) -> tuple[float, float]:
+        from drivers.sim_expert import plan_pick
+        from drivers.sim_layout import spots_beside
+        from drivers.sim_scene import TABLE_EXTENT_M
+
+        config = self.config
         random = config.scene.random
         area = (random.area_x_m, random.area_y_m) if random is not None else TABLE_EXTENT_M
         obj = layout.named(target)
@@ -200,50 +182,42 @@ def sim_demonstration_cell(config: AppConfig, sink: EpisodeSink, *, seed: int = 
             return spot
         raise ValueError(f"no free spot next to the {anchor} that the arm reaches with the {target}")
 
-    def begin_episode(task: str) -> None:
-        expert.demonstrate(target_object(task, names), place_at=place.get(task))
+    def begin(self, task: str) -> None:
+        self.expert.demonstrate(target_object(task, self.names), place_at=self.place.get(task))
 
-    return DemonstrationCell(
-        follower=sim.arm, leader=leader, cameras=dict(sim.cameras), models=models, kind="sim",
-        where=f"virtual:{sim.channel}", start=start, stop=stop,
-        check_task=check_task, set_scene=set_scene,
-        begin_episode=begin_episode, still_demonstrating=expert.busy,
-    )
+    def still_demonstrating(self) -> bool:
+        return self.expert.busy()
 
 
-def hardware_demonstration_cell(config: AppConfig, sink: EpisodeSink) -> DemonstrationCell:
-    """The follower Piper and the leader arm on the setup's CAN bus, and the RealSense cameras."""
-    if config.arm.driver != "piper":
-        raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim the setup must use driver = \"piper\"")
-    arm = config.arm
-    follower = PiperArm(interface=arm.interface, channel=arm.channel, speed_percent=arm.speed_percent,
-                        gripper_effort_nm=arm.gripper_effort_nm, tap=sink.follower_tap(lambda: follower))
-    leader = PiperLeader(arm.interface, arm.channel, tap=sink.can, on_command=sink.command)
-    cameras = realsense_cameras(config, sink.event)
-    start, stop = staged([
-        (lambda: follower.listen(timeout=arm.connect_timeout_s), follower.close),
-        (lambda: leader.start(timeout=arm.connect_timeout_s), leader.close),
-        *((camera.start, camera.stop) for camera in cameras.values()),
-    ])
-    return DemonstrationCell(follower, leader, cameras, camera_models(config), "hardware",
-                             f"{arm.interface}:{arm.channel}", start, stop)
+def demonstration_cell(config: AppConfig, sink: EpisodeSink, *, sim: bool, seed: int = 0) -> tuple[Cell, Takes]:
+    """The cell with its leader arm, the follower only listened to, everything it hears going to
+    `sink`: the simulated cell laid out by `seed` with the scripted expert as the leader, or the
+    follower Piper and the leader arm on the setup's CAN bus with the RealSense cameras."""
+    sinks = LeaderSinks(sink.can, sink.command)
+    tap = sink.follower_tap(lambda: cell.arm)  # type: ignore[arg-type]
+    if not sim:
+        cell = hardware_cell(config, tap=tap, on_event=sink.event, leader=sinks, without="--sim")
+        return cell, Takes()
+    cell = sim_cell(config, seed=seed, tap=tap, on_event=sink.event, leader=sinks)
+    return cell, ScriptedTakes(config, cell, seed)
 
 
 class _HealthWatch:
     """Events when the follower's faults change or the leader falls silent or comes back."""
 
-    def __init__(self, cell: DemonstrationCell, sink: EpisodeSink) -> None:
+    def __init__(self, cell: Cell, sink: EpisodeSink) -> None:
         self.cell, self.sink = cell, sink
         self.faults: tuple[str, ...] = ()
         self.leader_silent = False
 
     def check(self) -> None:
-        state = self.cell.follower.state()
+        state = self.cell.arm.state()
         faults = () if state is None else state.faults
         if faults != self.faults:
             self.faults = faults
             self.sink.event(Event(wall_ns(), "fault" if faults else "resume",
                                   f"follower faults: {', '.join(faults)}" if faults else "follower faults cleared"))
+        assert self.cell.leader is not None
         command = self.cell.leader.latest()
         silent = command is None or wall_ns() - command.stamp_ns > LEADER_STALE_S * 1e9
         if silent != self.leader_silent:
@@ -281,15 +255,15 @@ class RecordOptions:
     metadata: dict[str, Any] = field(default_factory=dict)
 
 
-def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index: int, options: RecordOptions) -> Episode:
+def record_episode(cell: Cell, takes: Takes, sink: EpisodeSink, task: str, index: int, options: RecordOptions) -> Episode:
     """Record one episode of `task` for `options.duration_s` (Ctrl-C ends it early)."""
     path = default_recording_path(options.output_dir, task)
     metadata = {
         **options.metadata, "task": task, "kind": DEMONSTRATION_KIND, "episode": index, "source": cell.kind,
-        "bus": cell.where, "duration_s": options.duration_s,
+        "bus": cell.bus, "duration_s": options.duration_s,
     }
     try:
-        metadata |= cell.set_scene(task, index)
+        metadata |= takes.set_scene(task, index)
     except ValueError as exc:
         raise DemonstrationError(f"cannot record {task!r}: {exc}") from None
     recorder = Recorder(path, metadata, jpeg_quality=options.jpeg_quality, flush_interval_s=options.flush_interval_s,
@@ -309,7 +283,7 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
         for pump in pumps:
             pump.start()
         try:
-            cell.begin_episode(task)
+            takes.begin(task)
         except ValueError as exc:
             raise DemonstrationError(f"cannot record {task!r}: {exc}") from None
         try:
@@ -319,7 +293,7 @@ def record_episode(cell: DemonstrationCell, sink: EpisodeSink, task: str, index:
         except KeyboardInterrupt as exc:  # Ctrl-C ends the take; SIGTERM and SIGHUP also the session
             reason = f"ended early ({SIGNAL_WHAT[signal_of(exc)]})"
             stopped = exc if isinstance(exc, StopSignal) else None
-        if cell.still_demonstrating():
+        if takes.still_demonstrating():
             reason += "; the scripted demonstration was still running"
         sink.event(Event(wall_ns(), "episode_end", reason))
         if stopped is not None:
@@ -348,7 +322,8 @@ def remove_episode(episode: Episode) -> None:
 
 
 def run_session(
-    cell: DemonstrationCell,
+    cell: Cell,
+    takes: Takes,
     sink: EpisodeSink,
     *,
     task: str,
@@ -359,7 +334,7 @@ def run_session(
 ) -> list[Path]:
     """Record until `episodes` are kept or the operator quits; returns the kept files.
     `lines` are the operator's console lines (a closed console counts as quit)."""
-    cell.check_task(task)
+    takes.check_task(task)
     kept: list[Path] = []
     attempt = 0
     next_task = task
@@ -367,12 +342,12 @@ def run_session(
     while len(kept) < episodes:
         attempt += 1
         say(f"episode {len(kept) + 1}/{episodes} (take {attempt}): {episode_task!r}, recording {options.duration_s:g} s ...")
-        episode = record_episode(cell, sink, episode_task, attempt, options)
+        episode = record_episode(cell, takes, sink, episode_task, attempt, options)
         outcome = "lifted the object" if episode.succeeded else "no success event" if cell.kind == "sim" else ""
         say(f"recorded {episode.path.name}: {episode.duration_s:.1f} s, {episode.states} states, {episode.frames} frames"
             + (f", {outcome}" if outcome else "")
             + (f"; WARNING: the recorder dropped {episode.dropped} messages (see its /events)" if episode.dropped else ""))
-        decision, next_task = _decide(cell, next_task, lines, say)
+        decision, next_task = _decide(takes, next_task, lines, say)
         if decision == "redo":
             remove_episode(episode)
             say(f"removed {episode.path.name}; recording {episode_task!r} again")
@@ -390,7 +365,7 @@ def run_session(
     return kept
 
 
-def _decide(cell: DemonstrationCell, next_task: str, lines: Iterator[str], say: Callable[[str], None]) -> tuple[str, str]:
+def _decide(takes: Takes, next_task: str, lines: Iterator[str], say: Callable[[str], None]) -> tuple[str, str]:
     """Read console lines until a decision; `task TEXT` lines change the next task."""
     while True:
         say(PROMPT)
@@ -411,7 +386,7 @@ def _decide(cell: DemonstrationCell, next_task: str, lines: Iterator[str], say: 
                 say("task needs the new task text, e.g. task pick up the blue cup")
                 continue
             try:
-                cell.check_task(text)
+                takes.check_task(text)
             except ValueError as exc:
                 say(f"task unchanged: {exc}")
                 continue

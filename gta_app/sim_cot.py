@@ -60,7 +60,8 @@ def scene_truth(metadata: Mapping[str, str]) -> SceneTruth | None:
     """The scene of a recording made in the simulated cell (from the setup it recorded in
     its metadata); None for a recording of anything else, which has no simulator truth."""
     from gta_app.config import AppConfig
-    from gta_app.runtime.cell import camera_models, scene_objects
+    from gta_app.runtime.cell import scene_objects
+    from gta_app.runtime.devices import camera_models
 
     if metadata.get("source") != "sim" or "config" not in metadata:
         return None

@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from calibration.camera_model import load_camera_model
 from calibration.handeye import rotation_angle_deg
 from gta_app.cli import app
+from gta_app.config import load_config
+from gta_app.runtime.devices import camera_models
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 FAST = ["--sim", "--yes", "--views", "6", "--max-speed", "1.5"]
@@ -34,8 +35,8 @@ def test_calibrates_the_simulated_camera_within_tolerance(camera, in_place, tmp_
     for i in range(1, 7):
         assert f"view {i}: board seen" in result.output
     assert f"wrote [cameras.{camera}.calibration] to {written}" in result.output
-    truth = load_camera_model(SIM_SETUP, camera)
-    found = load_camera_model(written, camera)
+    truth = camera_models(load_config(SIM_SETUP))[camera]
+    found = camera_models(load_config(written))[camera]
     delta = np.linalg.inv(truth.T_parent_camera) @ found.T_parent_camera
     assert 1000.0 * np.linalg.norm(delta[:3, 3]) < 2.0
     assert rotation_angle_deg(delta[:3, :3]) < 0.5

@@ -11,9 +11,6 @@ import tomllib
 
 from calibration.camera_model import (
     CameraModel,
-    calibration_table,
-    load_camera_model,
-    load_camera_models,
     look_at,
     matrix_to_quaternion,
     pose_matrix,
@@ -21,8 +18,9 @@ from calibration.camera_model import (
     save_camera_model,
 )
 from drivers.piper.kinematics import flange_pose
-from gta_app.config import load_config
+from gta_app.config import ConfigError, load_config
 from gta_app.messages import Intrinsics
+from gta_app.runtime.devices import camera_models
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 
@@ -134,7 +132,7 @@ def test_models_are_immutable() -> None:
 
 
 def test_sim_setup_loads_here_and_in_the_app_config() -> None:
-    models = load_camera_models(SIM_SETUP)
+    models = camera_models(load_config(SIM_SETUP))
     assert set(models) == {"primary", "wrist"}
     assert models["primary"].parent == "base" and models["wrist"].parent == "flange"
     config = load_config(SIM_SETUP)
@@ -155,7 +153,7 @@ def test_save_changes_only_the_camera_and_keeps_comments(tmp_path: Path) -> None
     pose = np.eye(4)
     pose[:3, :3] = random_rotation(rng)
     pose[:3, 3] = (0.91, -0.37, 0.66)
-    calibrated = load_camera_model(path, "primary").with_pose(
+    calibrated = camera_models(load_config(path))["primary"].with_pose(
         pose, calibrated="2026-12-13", residual_mm=1.25, residual_deg=0.31
     )
     save_camera_model(path, calibrated)
@@ -169,14 +167,14 @@ def test_save_changes_only_the_camera_and_keeps_comments(tmp_path: Path) -> None
     assert after["cameras"]["wrist"] == before["cameras"]["wrist"]
     assert after["cameras"]["primary"]["driver"] == "sim"
     assert after["cameras"]["primary"]["calibration"]["calibrated"] == "2026-12-13"
-    reloaded = load_camera_model(path, "primary")
+    reloaded = camera_models(load_config(path))["primary"]
     np.testing.assert_allclose(reloaded.T_parent_camera, pose, atol=1e-9)
     assert (reloaded.residual_mm, reloaded.residual_deg, reloaded.calibrated) == (1.25, 0.31, "2026-12-13")
     load_config(path)  # still a valid setup for the application
     # A pose saved without provenance must not keep the previous calibration's.
     save_camera_model(path, reloaded.with_pose(np.eye(4)))
     assert "calibrated" not in tomllib.loads(path.read_text())["cameras"]["primary"]["calibration"]
-    assert load_camera_model(path, "primary").residual_mm is None
+    assert camera_models(load_config(path))["primary"].residual_mm is None
 
 
 def test_saving_an_undeclared_camera_changes_nothing(tmp_path: Path) -> None:
@@ -191,13 +189,13 @@ def test_saving_an_undeclared_camera_changes_nothing(tmp_path: Path) -> None:
 
 def test_loading_reports_the_file_and_key(tmp_path: Path) -> None:
     path = tmp_path / "bad.toml"
-    table = calibration_table(model())
-    table["rotation_xyzw"] = [0.0, 0.0, 0.0, 3.0]
-    lines = ["[cameras.primary]", "width = 640", "height = 480", "[cameras.primary.calibration]"]
-    lines += [f"{k} = {v!r}".replace("'", '"') for k, v in table.items()]
-    path.write_text("\n".join(lines) + "\n")
-    with pytest.raises(ValueError, match=r"bad.toml: \[cameras.primary.calibration\]: rotation_xyzw must be a unit"):
-        load_camera_models(path)
-    shutil.copy(SIM_SETUP, path)
-    with pytest.raises(ValueError, match=r"no \[cameras.wrist-left\] section; the file has primary, wrist"):
-        load_camera_model(path, "wrist-left")
+    text = SIM_SETUP.read_text()
+    start = text.index("rotation_xyzw = [")
+    path.write_text(text[:start] + "rotation_xyzw = [0.0, 0.0, 0.0, 3.0]" + text[text.index("\n", start):])
+    with pytest.raises(ConfigError, match=r"bad.toml: cameras.primary.calibration: rotation_xyzw must be a unit"):
+        load_config(path)
+    # What only the camera model checks is refused as bad setup too: a lens model's coefficient count.
+    path.write_text(text.replace('distortion_model = "plumb_bob"', 'distortion_model = "rational_polynomial"', 1))
+    with pytest.raises(ConfigError, match=r"bad.toml: cameras: \[cameras.primary.calibration\]: distortion_model "
+                                          r"'rational_polynomial' takes 0 or 8 coefficients, got 5"):
+        load_config(path)

@@ -10,12 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.camera_model import load_camera_model
 from calibration.capture import CaptureSession, MotionError, move_to, still_frame
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError
 from calibration.procedure import firmware_speed_percent
+from gta_app.config import load_config
 from gta_app.messages import ArmState, Frame
+from gta_app.runtime.devices import camera_models
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 START = np.array([0.0, 1.4, -1.1, 0.0, 1.0, 0.0])
@@ -146,7 +147,7 @@ def test_teach_mode_ignores_the_arms_teach_status(blank_camera) -> None:
 
 
 def test_session_names_the_views_without_the_board(blank_camera) -> None:
-    model = load_camera_model(SIM_SETUP, "wrist")
+    model = camera_models(load_config(SIM_SETUP))["wrist"]
     session = CaptureSession(ScriptedArm(), blank_camera, model, BoardSpec())
     for _ in range(3):
         outcome = session.capture()
@@ -157,7 +158,7 @@ def test_session_names_the_views_without_the_board(blank_camera) -> None:
 
 
 def test_session_adopts_the_devices_intrinsics(blank_camera) -> None:
-    model = load_camera_model(SIM_SETUP, "wrist")
+    model = camera_models(load_config(SIM_SETUP))["wrist"]
     device = type(model.intrinsics)(640, 480, 431.5, 430.9, 321.2, 239.4, "brown_conrady", (0.0,) * 5)
     blank_camera.intrinsics = device
     session = CaptureSession(ScriptedArm(), blank_camera, model, BoardSpec())
@@ -180,7 +181,7 @@ def test_teach_mode_captures_where_the_person_put_the_arm_and_solves() -> None:
     from calibration.synthetic import render_board, sim_board_mount
     from drivers.piper.kinematics import flange_pose
 
-    model = load_camera_model(SIM_SETUP, "primary")
+    model = camera_models(load_config(SIM_SETUP))["primary"]
     spec, geometry = BoardSpec(), CellGeometry()
     mount = sim_board_mount("base", spec, 0.0)
     candidates = start_candidates(spec, viewing_distances(model, spec))

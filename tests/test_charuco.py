@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.camera_model import load_camera_models, look_at
+from calibration.camera_model import look_at
 from calibration.charuco import (
     BoardNotFoundError,
     BoardSpec,
@@ -19,6 +19,8 @@ from calibration.charuco import (
 )
 from calibration.handeye import rotation_angle_deg
 from calibration.synthetic import draw_board, flange_board, render_board, table_board
+from gta_app.config import load_config
+from gta_app.runtime.devices import camera_models
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 SPEC = BoardSpec()
@@ -26,7 +28,7 @@ SPEC = BoardSpec()
 
 @pytest.fixture(scope="module")
 def models():
-    return load_camera_models(SIM_SETUP)
+    return camera_models(load_config(SIM_SETUP))
 
 
 def camera_board(distance: float, tilt_deg: float = 0.0, azimuth_deg: float = 0.0) -> np.ndarray:

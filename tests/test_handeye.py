@@ -11,8 +11,6 @@ import numpy as np
 import pytest
 
 from calibration.camera_model import (
-    load_camera_model,
-    load_camera_models,
     look_at,
     save_camera_model,
 )
@@ -39,6 +37,7 @@ from calibration.poses import (
 from calibration.synthetic import MountedBoard, render_board, sim_board_mount
 from drivers.piper.kinematics import flange_pose
 from gta_app.config import load_config
+from gta_app.runtime.devices import camera_models
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 SPEC = BoardSpec()
@@ -57,7 +56,7 @@ def observe(model, mount: MountedBoard, flange_poses, noise_std: float = 1.0) ->
 
 @pytest.fixture(scope="module")
 def models():
-    return load_camera_models(SIM_SETUP)
+    return camera_models(load_config(SIM_SETUP))
 
 
 @pytest.fixture(scope="module", params=["primary", "wrist"])
@@ -178,7 +177,7 @@ def test_calibration_written_to_the_setup_keeps_everything_else(planned, tmp_pat
     assert calibration["calibrated"] == "2026-12-13"
     assert calibration["residual_mm"] == pytest.approx(result.residual_mm, abs=1e-3)
     assert calibration["residual_deg"] == pytest.approx(result.residual_deg, abs=1e-4)
-    reloaded = load_camera_model(setup, model.name)
+    reloaded = camera_models(load_config(setup))[model.name]
     assert np.allclose(reloaded.T_parent_camera, result.T_parent_camera, atol=1e-8)
     load_config(setup)  # the application still accepts the file
 

@@ -237,15 +237,15 @@ def test_a_leader_that_falls_silent_mid_episode_is_recorded_as_a_fault(tmp_path:
     import threading
 
     from gta_app.config import load_config
-    from gta_app.demonstrations import EpisodeSink, RecordOptions, record_episode, sim_demonstration_cell
+    from gta_app.demonstrations import EpisodeSink, RecordOptions, demonstration_cell, record_episode
 
     experts = spy(monkeypatch, SimExpert)
     sink = EpisodeSink()
-    cell = sim_demonstration_cell(load_config(None), sink)
+    cell, takes = demonstration_cell(load_config(None), sink, sim=True)
     cell.start()
     try:
         threading.Timer(0.8, experts[0].stop).start()  # the leader arm loses power
-        episode = record_episode(cell, sink, "pick up the red cup", 1, RecordOptions(tmp_path, duration_s=1.6))
+        episode = record_episode(cell, takes, sink, "pick up the red cup", 1, RecordOptions(tmp_path, duration_s=1.6))
     finally:
         cell.stop()
     # (A loaded machine may add follower feedback_stale faults; the leader's silence must be there.)
@@ -269,15 +269,17 @@ class _Silent:
 
 
 def _session_words(tmp_path: Path, words: str, episodes: int) -> tuple[list[Path], list[str], list[str]]:
-    from gta_app.demonstrations import DemonstrationCell, EpisodeSink, RecordOptions, run_session
+    from gta_app.demonstrations import EpisodeSink, RecordOptions, Takes, run_session
+    from gta_app.runtime.cell import Cell
 
-    def check(task: str) -> None:
-        if "hat" in task:
-            raise ValueError("no hats here")
+    class NoHats(Takes):
+        def check_task(self, task: str) -> None:
+            if "hat" in task:
+                raise ValueError("no hats here")
 
-    cell = DemonstrationCell(_Silent(), _Silent(), {}, {}, "test", "none", lambda: None, lambda: None, check_task=check)
+    cell = Cell(_Silent(), {}, {}, "test", bus="none", leader=_Silent())  # type: ignore[arg-type]
     said: list[str] = []
-    kept = run_session(cell, EpisodeSink(), task="pick up the red cup", episodes=episodes,
+    kept = run_session(cell, NoHats(), EpisodeSink(), task="pick up the red cup", episodes=episodes,
                        options=RecordOptions(tmp_path, duration_s=0.05), lines=iter(words.splitlines(keepends=True)),
                        say=said.append)
     tasks = []

@@ -4,21 +4,27 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
 from sim_poses import grasp_q
 
-from calibration.camera_model import load_camera_models
+import drivers.sim_cell
 from drivers.base import Arm, Camera
 from drivers.piper.arm import PiperConnectionError
-from drivers.sim_cell import SimCell
 from drivers.piper.kinematics import flange_pose
-from drivers.sim_scene import FINGER_CENTER_Z_M, FINGER_SIZE_M, GRIPPER_RGB, load_scene
+from drivers.sim_layout import fixed_layout
+from drivers.sim_scene import FINGER_CENTER_Z_M, FINGER_SIZE_M, GRIPPER_RGB
+from gta_app.config import ConfigError, load_config
 from gta_app.messages import CanFrame, Event
+from gta_app.runtime.cell import Cell, SimFault, parse_sim_fault, scene_objects, sim_cell
 
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+CONFIG = load_config()
+
+
+def setup_cell(**kwargs) -> Cell:
+    """The simulated cell as the app builds it, its objects where the setup places them."""
+    return sim_cell(CONFIG, seed=0, layout=fixed_layout(scene_objects(CONFIG)), **kwargs)
 
 
 class Recorder:
@@ -28,9 +34,9 @@ class Recorder:
 
 
 @pytest.fixture()
-def cell() -> Iterator[tuple[SimCell, Recorder]]:
+def cell() -> Iterator[tuple[Cell, Recorder]]:
     seen = Recorder()
-    sim = SimCell.from_setup(SIM_SETUP, tap=seen.frames.append, on_event=seen.events.append)
+    sim = setup_cell(tap=seen.frames.append, on_event=seen.events.append)
     sim.start()
     try:
         yield sim, seen
@@ -38,14 +44,14 @@ def cell() -> Iterator[tuple[SimCell, Recorder]]:
         sim.stop()
 
 
-def drive(cell: SimCell, q: np.ndarray, gripper_m: float, timeout: float = 3.0, stall_m: float | None = None) -> None:
+def drive(cell: Cell, q: np.ndarray, gripper_m: float, timeout: float = 3.0, stall_m: float | None = None) -> None:
     """Command a target at 100 Hz through the driver until the firmware's true state is there
     (the gripper at `stall_m` instead, where its fingers stop on a held object)."""
     expected = gripper_m if stall_m is None else stall_m
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         cell.arm.command(q, gripper_m)
-        true_q, true_gripper = cell.firmware.true_state()
+        true_q, true_gripper = cell.sim.firmware.true_state()
         if np.abs(true_q - q).max() < 2e-3 and abs(true_gripper - expected) < 1e-3:
             return
         time.sleep(0.01)
@@ -64,7 +70,7 @@ def fresh_frame(camera: Camera, after_ns: int):
         seq = frame.seq
 
 
-def test_connect_command_and_the_rendered_arm_moves(cell: tuple[SimCell, Recorder]) -> None:
+def test_connect_command_and_the_rendered_arm_moves(cell: tuple[Cell, Recorder]) -> None:
     sim, seen = cell
     assert isinstance(sim.arm, Arm) and all(isinstance(c, Camera) for c in sim.cameras.values())
     deadline = time.monotonic() + 1.0  # the gripper reports enabled one feedback cycle after connect
@@ -90,9 +96,9 @@ def test_connect_command_and_the_rendered_arm_moves(cell: tuple[SimCell, Recorde
     assert np.any(before["wrist"].rgb != after["wrist"].rgb, axis=2).mean() > 0.3
 
 
-def test_grasp_and_lift_through_the_driver_reports_success(cell: tuple[SimCell, Recorder]) -> None:
+def test_grasp_and_lift_through_the_driver_reports_success(cell: tuple[Cell, Recorder]) -> None:
     sim, seen = cell
-    objects = {o.name: o for o in load_scene(SIM_SETUP)[0]}
+    objects = {o.name: o for o in scene_objects(CONFIG)}
     x, y = objects["blue cup"].position_m
     above, at = grasp_q(x, y, 0.15), grasp_q(x, y, 0.045)
     drive(sim, above, 0.07)
@@ -102,68 +108,67 @@ def test_grasp_and_lift_through_the_driver_reports_success(cell: tuple[SimCell, 
     drive(sim, grasp_q(x, y, 0.16, seed=at), 0.0, stall_m=width)
     kinds = [(e.kind, e.message) for e in seen.events]
     assert [k for k, _ in kinds] == ["grasp", "success"] and "blue cup" in kinds[1][1]
-    assert sim.scene.update().poses["blue cup"][2, 3] > 0.1
+    assert sim.sim.scene.update().poses["blue cup"][2, 3] > 0.1
     drive(sim, grasp_q(x, y, 0.16, seed=at), 0.07)
     assert [e.kind for e in seen.events] == ["grasp", "success", "drop"]
-    assert sim.scene.update().poses["blue cup"][2, 3] == 0.0
+    assert sim.sim.scene.update().poses["blue cup"][2, 3] == 0.0
 
 
-def test_can_silence_shows_as_a_driver_fault(cell: tuple[SimCell, Recorder]) -> None:
+def test_can_silence_shows_as_a_driver_fault(cell: tuple[Cell, Recorder]) -> None:
     sim, _ = cell
-    sim.inject("can-silence")
+    sim.inject(SimFault("can-silence", 0.0))
     time.sleep(0.2)
     state = sim.arm.state()
     assert state is not None and "bus_silent" in state.faults
-    sim.clear_faults()
+    sim.sim.firmware.clear_faults()
     time.sleep(0.2)
     assert "bus_silent" not in sim.arm.state().faults
 
 
-def test_camera_freeze_stops_only_that_camera(cell: tuple[SimCell, Recorder]) -> None:
+def test_camera_freeze_stops_only_that_camera(cell: tuple[Cell, Recorder]) -> None:
     sim, _ = cell
     wrist, primary = sim.cameras["wrist"], sim.cameras["primary"]
     assert wrist.wait_newer(0, 1.0) is not None
-    sim.inject("camera-freeze", at_s=sim.firmware.clock_s() + 0.4, camera="wrist")
-    assert wrist.wait_newer(wrist.latest().seq, 0.2) is not None  # not yet
-    time.sleep(0.4)
+    sim.inject(SimFault("camera-freeze", 0.0, "wrist"))
     stalled = wrist.latest().seq
     assert wrist.wait_newer(stalled, 0.3) is None
     assert primary.wait_newer(primary.latest().seq, 0.3) is not None
-    sim.clear_faults()
+    wrist.unfreeze()
     assert wrist.wait_newer(stalled, 0.5) is not None
 
 
-def test_bad_faults_and_models_are_rejected(cell: tuple[SimCell, Recorder]) -> None:
-    sim, _ = cell
-    with pytest.raises(ValueError, match="unknown simulated fault 'bus-off'; known: can-silence, camera-freeze"):
-        sim.inject("bus-off")
-    with pytest.raises(ValueError, match="no camera 'side'"):
-        sim.inject("camera-freeze", camera="side")
-    models = load_camera_models(SIM_SETUP)
-    with pytest.raises(ValueError, match="missing: wrist"):
-        SimCell({"primary": models["primary"]}, [])
-    with pytest.raises(ValueError, match="wrist camera model must have parent 'flange'"):
-        SimCell({"primary": models["primary"], "wrist": models["primary"]}, [])
+def test_bad_faults_are_rejected_and_faults_need_the_simulated_cell() -> None:
+    with pytest.raises(ConfigError, match="unknown kind 'bus-off'; known: can-silence, camera-freeze"):
+        parse_sim_fault("bus-off@1")
+    with pytest.raises(ConfigError, match="camera must be primary or wrist, not 'side'"):
+        parse_sim_fault("camera-freeze:side@1")
+    replayed = Cell(arm=None, cameras={}, models={}, kind="replay")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="--sim-fault can-silence needs the simulated cell"):
+        replayed.inject(SimFault("can-silence", 0.0))
 
 
-def test_stop_tears_everything_down_and_is_safe_twice() -> None:
-    sim = SimCell.from_setup(SIM_SETUP)
-    with pytest.raises(RuntimeError, match="start the cell before injecting faults"):
-        sim.inject("can-silence")
-    with sim:
-        assert sim.cameras["primary"].wait_newer(0, 1.0) is not None
+def test_stop_tears_everything_down_and_is_safe_twice(monkeypatch: pytest.MonkeyPatch) -> None:
+    sim = setup_cell()
+    sim.start()
+    assert sim.cameras["primary"].wait_newer(0, 1.0) is not None
+    sim.stop()
     sim.stop()
     assert sim.arm.state() is not None  # the last feedback stays readable
     seq = sim.cameras["primary"].latest().seq
     assert sim.cameras["primary"].wait_newer(seq, 0.2) is None
     # The bus is released: a new cell can start on the same channel.
-    again = SimCell.from_setup(SIM_SETUP, channel=sim.channel)
-    with again:
+    monkeypatch.setattr(drivers.sim_cell, "unique_channel", lambda: sim.sim.channel)
+    again = setup_cell()
+    assert again.sim.channel == sim.sim.channel
+    again.start()
+    try:
         assert again.arm.state().enabled[:6] == (True,) * 6
+    finally:
+        again.stop()
 
 
 def test_a_failed_start_leaves_nothing_running(monkeypatch: pytest.MonkeyPatch) -> None:
-    sim = SimCell.from_setup(SIM_SETUP)
+    sim = setup_cell()
 
     def unplugged(timeout: float = 5.0) -> None:
         raise PiperConnectionError("no feedback from the arm")
@@ -171,10 +176,13 @@ def test_a_failed_start_leaves_nothing_running(monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(sim.arm, "connect", unplugged)
     with pytest.raises(PiperConnectionError, match="no feedback"):
         sim.start()
-    sent = sim.firmware.frames_sent
+    sent = sim.sim.firmware.frames_sent
     time.sleep(0.1)
-    assert sim.firmware.frames_sent == sent  # the firmware was stopped again
+    assert sim.sim.firmware.frames_sent == sent  # the firmware was stopped again
     assert all(c.wait_newer(0, 0.1) is None for c in sim.cameras.values())
     monkeypatch.undo()  # plugged back in, the same cell comes up
-    with sim:
+    sim.start()
+    try:
         assert sim.cameras["wrist"].wait_newer(0, 1.0) is not None
+    finally:
+        sim.stop()

@@ -3,54 +3,54 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import can
 import numpy as np
 import pytest
 
-from calibration.camera_model import load_camera_models
 from drivers.piper import codec
 from drivers.piper.leader import LeaderDecoder
 from drivers.sim_cell import SimCell
 from drivers.sim_expert import SimExpert
+from drivers.sim_layout import fixed_layout
 from drivers.sim_scene import SceneObject, SimScene
+from gta_app.config import load_config
 from gta_app.messages import Event
+from gta_app.runtime.cell import LeaderSinks, scene_objects, sim_cell
 
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+CONFIG = load_config()
 
 
 def test_the_expert_lifts_the_named_object_through_the_follower_firmware() -> None:
     events: list[Event] = []
-    cell = SimCell.from_setup(SIM_SETUP, on_event=events.append)
-    witness = can.Bus(interface="virtual", channel=cell.channel)
+    unheard = LeaderSinks(frames=lambda frame: None, commands=lambda command: None)
+    cell = sim_cell(CONFIG, seed=0, layout=fixed_layout(scene_objects(CONFIG)), on_event=events.append, leader=unheard)
+    sim, expert = cell.sim, cell.expert
+    witness = can.Bus(interface="virtual", channel=sim.channel)
     heard = can.BufferedReader()
     notifier = can.Notifier(witness, [heard], timeout=0.05)
-    cell.start(listen_only=True)
-    expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
     try:
-        expert.start()
+        cell.start()
         planned_s = expert.demonstrate("blue cup")
         assert 3.0 < planned_s < 6.0 and expert.busy()
         started = time.monotonic()
         while expert.busy() and time.monotonic() - started < planned_s + 2.0:
             time.sleep(0.05)
         time.sleep(0.2)  # the follower settles on the leader's last command
-        state = cell.scene.update()
-        q_true, gripper_true = cell.firmware.true_state()
+        state = sim.scene.update()
+        q_true, gripper_true = sim.firmware.true_state()
     finally:
-        expert.stop()
         cell.stop()
         notifier.stop()
         witness.shutdown()
     assert [e.kind for e in events] == ["grasp", "success"], events
     assert "blue cup" in events[1].message
     assert state.held == "blue cup"
-    lift = state.poses["blue cup"][2, 3] - cell.scene.table_height_m
+    lift = state.poses["blue cup"][2, 3] - sim.scene.table_height_m
     assert lift > 0.05
     # The fingers closed onto the cup and stalled there, short of the commanded 0 m, as a real
     # gripper does: the follower's measured opening is the cup's width.
-    width = cell.scene.objects["blue cup"].width_m
+    width = sim.scene.objects["blue cup"].width_m
     assert width - 0.004 <= gripper_true <= width
     # On the bus: the follower's control cycle, as a leader arm sends it, at about 200 Hz.
     frames = []
@@ -68,13 +68,12 @@ def test_the_expert_lifts_the_named_object_through_the_follower_firmware() -> No
 
 
 def test_unknown_and_unreachable_objects_are_refused_by_name() -> None:
-    models = load_camera_models(SIM_SETUP)
     far = SceneObject("far cup", "cup", (200, 30, 30), (1.5, 0.0), (0.055, 0.08))
     scene = SimScene([far], 0.0, arm_state=lambda: (np.zeros(6), 0.0))
     expert = SimExpert("unused", scene, lambda: (np.zeros(6), 0.0))
     with pytest.raises(RuntimeError, match="start the expert"):
         expert.demonstrate("far cup")
-    cell = SimCell(models, [far])
+    cell = SimCell([far])
     cell.firmware.start()
     expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
     expert.start()

@@ -15,19 +15,20 @@ from sim_poses import ArmStub
 from typer.testing import CliRunner
 
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
-from drivers.sim_cell import SimCell
-from drivers.sim_expert import SimExpert, grasp_yaw, plan_pick
+from drivers.sim_expert import grasp_yaw, plan_pick
 from drivers.sim_layout import LayoutSpec, ObjectChoice, sample_layout
 from drivers.sim_scene import TABLE_RGB, SceneObject, SimScene
 from gta_app.cli import app
 from gta_app.config import SIM_SETUP, ConfigError, load_config
 from gta_app.messages import Event
-from gta_app.runtime.cell import camera_models, scene_layout
+from gta_app.runtime.cell import LeaderSinks, scene_layout, sim_cell
+from gta_app.runtime.devices import camera_models
 
 CONFIG = load_config()
 RANDOM = CONFIG.scene.random
 MODELS = camera_models(CONFIG)
 SEEDS = range(150)
+UNHEARD = LeaderSinks(frames=lambda frame: None, commands=lambda command: None)  # the scripted expert leads
 
 
 def render(layout, q=np.zeros(6)) -> np.ndarray:
@@ -132,16 +133,14 @@ def test_the_expert_picks_each_object_in_seeded_layouts() -> None:
     events: list[Event] = []
     names = [o.name for o in CONFIG.scene.objects]
     first = scene_layout(CONFIG, 100, include=(names[0],))
-    cell = SimCell(MODELS, first.objects, on_event=events.append, q0=np.array(first.start_q_rad),
-                   appearance=first.appearance)
-    cell.start(listen_only=True)
-    expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
-    expert.start()
+    cell = sim_cell(CONFIG, seed=100, layout=first, on_event=events.append, leader=UNHEARD)
+    cell.start()
+    expert, scene = cell.expert, cell.sim.scene
     lifted = {}
     try:
         for seed, name in enumerate(names, start=100):
             layout = scene_layout(CONFIG, seed, include=(name,))
-            cell.scene.relayout(layout.objects, layout.appearance)
+            scene.relayout(layout.objects, layout.appearance)
             events.clear()
             planned_s = expert.demonstrate(name)
             deadline = time.monotonic() + planned_s + 2.0
@@ -150,7 +149,6 @@ def test_the_expert_picks_each_object_in_seeded_layouts() -> None:
             time.sleep(0.2)
             lifted[name] = [e.message for e in events if e.kind == "success"]
     finally:
-        expert.stop()
         cell.stop()
     assert all(messages and messages[0].startswith(f"lifted {name} ") for name, messages in lifted.items()), lifted
 
@@ -167,10 +165,9 @@ def test_a_negative_seed_is_refused_before_anything_starts(tmp_path) -> None:
 def test_the_expert_places_what_it_picked_where_it_is_asked() -> None:
     events: list[Event] = []
     layout = scene_layout(CONFIG, 11)
-    cell = SimCell(MODELS, layout.objects, on_event=events.append, q0=np.array(layout.start_q_rad))
-    cell.start(listen_only=True)
-    expert = SimExpert(cell.channel, cell.scene, cell.firmware.true_state)
-    expert.start()
+    cell = sim_cell(CONFIG, seed=11, layout=layout, on_event=events.append, leader=UNHEARD)
+    cell.start()
+    expert = cell.expert
     spot = (0.3, -0.25)  # off the layout area, still in reach
     try:
         planned_s = expert.demonstrate("red cup", place_at=spot)
@@ -178,9 +175,8 @@ def test_the_expert_places_what_it_picked_where_it_is_asked() -> None:
         while expert.busy() and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(0.3)
-        state = cell.scene.update()
+        state = cell.sim.scene.update()
     finally:
-        expert.stop()
         cell.stop()
     assert [e.kind for e in events] == ["grasp", "success", "drop"], events
     assert state.held is None

@@ -10,14 +10,17 @@ import numpy as np
 import pytest
 from sim_poses import ArmStub, grasp_q
 
-from calibration.camera_model import CameraModel, load_camera_models
+from calibration.camera_model import CameraModel
 from drivers.base import Camera
 from drivers.piper.kinematics import flange_pose
-from drivers.sim_scene import FINGER_CENTER_Z_M, LIGHT_DIR, SHADOW_RGB, SceneObject, SimCamera, SimScene, load_scene
+from drivers.sim_scene import FINGER_CENTER_Z_M, LIGHT_DIR, SHADOW_RGB, SceneObject, SimCamera, SimScene
+from gta_app.config import SIM_SETUP, ConfigError, load_config
 from gta_app.messages import Event
+from gta_app.runtime.cell import scene_objects
+from gta_app.runtime.devices import camera_models, table_height_m
 
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
-MODELS = load_camera_models(SIM_SETUP)
+CONFIG = load_config()
+MODELS = camera_models(CONFIG)
 MAGENTA = (255, 0, 255)
 
 
@@ -200,7 +203,7 @@ def test_no_grasp_without_the_cup_between_closing_fingers(approach: str, reason:
 
 
 def test_sim_setup_objects_are_reachable_and_ambiguous() -> None:
-    objects, table = load_scene(SIM_SETUP)
+    objects, table = scene_objects(CONFIG), table_height_m(CONFIG)
     by_name = {o.name: o for o in objects}
     assert {"red cup", "blue cup", "green block", "second red cup"} <= set(by_name)
     assert by_name["red cup"].color_rgb == by_name["second red cup"].color_rgb
@@ -212,7 +215,7 @@ def test_sim_setup_objects_are_reachable_and_ambiguous() -> None:
 
 
 def test_sim_setup_views_show_every_object() -> None:
-    objects, table = load_scene(SIM_SETUP)
+    objects, table = scene_objects(CONFIG), table_height_m(CONFIG)
     primary = MODELS["primary"]
     for obj in objects:
         u, v = primary.project(np.array([[*obj.position_m, table + obj.height_m / 2]]))[0]
@@ -223,35 +226,43 @@ def test_sim_setup_views_show_every_object() -> None:
     assert 0 < u < 640 and 0 < v < 480
 
 
+def setup_with_objects(tmp_path: Path, *entries: str) -> Path:
+    """The shipped setup with these [[scene.objects]] instead of its own."""
+    text = SIM_SETUP.read_text()
+    text = text[: text.index("[[scene.objects]]")]  # the objects are the file's last tables
+    path = tmp_path / "scene.toml"
+    path.write_text(text + "".join(f"[[scene.objects]]\n{entry}\n" for entry in entries))
+    return path
+
+
 @pytest.mark.parametrize(
     ("entry", "message"),
     [
-        ('name = "x"\nshape = "sphere"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "shape must be"),
-        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 300]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "0..255"),
-        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.0]', "both > 0"),
-        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nsize_m = [0.05, 0.05]', "entry 0 is missing 'position_m'"),
+        ('name = "x"\nshape = "sphere"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "scene.objects[0].shape: Input should be 'cup' or 'block'"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 300]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "scene.objects[0].color_rgb[2]: Input should be less than or equal to 255"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]', "scene.objects[0].color_rgb[2]: Field required"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.0]', "scene.objects[0].size_m[1]: Input should be greater than 0"),
+        ('name = "x"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nsize_m = [0.05, 0.05]', "scene.objects[0].position_m: Field required"),
     ],
 )
 def test_bad_scene_entries_are_reported(tmp_path: Path, entry: str, message: str) -> None:
-    path = tmp_path / "scene.toml"
-    path.write_text(f"[scene]\ntable_height_m = 0.0\n[[scene.objects]]\n{entry}\n")
-    with pytest.raises(ValueError, match=message):
-        load_scene(path)
+    path = setup_with_objects(tmp_path, entry)
+    with pytest.raises(ConfigError) as err:
+        load_config(path)
+    assert f"{path}: {message}" in str(err.value)
 
 
 def test_duplicate_object_names_are_rejected(tmp_path: Path) -> None:
-    entry = '[[scene.objects]]\nname = "cup"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]\n'
-    path = tmp_path / "scene.toml"
-    path.write_text("[scene]\n" + entry + entry)
-    with pytest.raises(ValueError, match="two scene objects are named 'cup'"):
-        load_scene(path)
+    entry = 'name = "cup"\nshape = "cup"\ncolor_rgb = [1, 2, 3]\nposition_m = [0.3, 0.0]\nsize_m = [0.05, 0.05]'
+    with pytest.raises(ConfigError, match="scene: two scene objects are named 'cup'; names must be unique"):
+        load_config(setup_with_objects(tmp_path, entry, entry))
 
 
 # --- cameras -------------------------------------------------------------------------------
 
 
 def start_camera(arm: ArmStub, model: CameraModel, name: str = "primary") -> SimCamera:
-    camera = SimCamera(name, SimScene(load_scene(SIM_SETUP)[0], 0.0, arm_state=arm), model, fps=30)
+    camera = SimCamera(name, SimScene(scene_objects(CONFIG), 0.0, arm_state=arm), model, fps=30)
     camera.start()
     return camera
 

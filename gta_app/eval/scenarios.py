@@ -19,7 +19,8 @@ from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimScene
 from gta_app.config import AppConfig, ConfigError
 from gta_app.guidance import GuidanceError, guidance_from_flags
 from gta_app.messages import Box, Guidance
-from gta_app.runtime.cell import camera_models, scene_layout
+from gta_app.runtime.cell import scene_layout
+from gta_app.runtime.devices import camera_models
 
 SCENARIOS = ("default", "pick-each", "two-red-cups")
 GUIDANCE_MODES = ("none", "box", "point", "trace", "typed-box")

@@ -1,26 +1,41 @@
-"""The cell an episode runs on: an arm and two cameras, real, simulated or replayed.
+"""The cell a command runs on: an arm, its cameras and, for demonstrations, a leader arm;
+real, simulated or replayed.
 
-The session sees only the Arm and Camera Protocols; this module is where the setup file's
-choice of hardware becomes objects, and where `--sim-fault` injections are aimed.
+`run`, `record` and `calibrate` all build theirs here, through the device factories
+(`gta_app/runtime/devices.py`), and start and stop it in the one order `Cell.start` writes.
+The session sees only the Arm and Camera Protocols; `--sim-fault` injections are aimed here.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from calibration.camera_model import CameraModel, camera_model_from_table
+from calibration.camera_model import CameraModel
 from drivers.base import Arm, Camera, FrameTap
 from drivers.sim_layout import Layout, LayoutSpec, ObjectChoice, fixed_layout, sample_layout
 from drivers.sim_scene import SceneObject
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import Event
+from gta_app.messages import Event, JointCommand
+from gta_app.runtime.devices import (
+    ReplaySource,
+    build_arm,
+    build_cameras,
+    build_expert,
+    build_leader,
+    build_replay_arm,
+    build_sim,
+    bus_name,
+    camera_models,
+)
 
 if TYPE_CHECKING:
+    from drivers.piper.leader import PiperLeader
     from drivers.sim_cell import SimCell
+    from drivers.sim_expert import SimExpert
 
 CELL_FAULTS = ("can-silence", "camera-freeze")
 WORKER_FAULTS = ("reasoner-crash", "actor-crash")
@@ -57,10 +72,6 @@ def parse_sim_fault(text: str) -> SimFault:
     return SimFault(kind, at_s, camera or "primary")
 
 
-def camera_models(config: AppConfig) -> dict[str, CameraModel]:
-    return {name: camera_model_from_table(name, cam.model_dump()) for name, cam in config.cameras.items()}
-
-
 def scene_objects(config: AppConfig) -> list[SceneObject]:
     if config.scene is None or not config.scene.objects:
         raise ConfigError("the simulated cell needs a [scene] section with [[scene.objects]]")
@@ -94,19 +105,6 @@ def scene_layout(config: AppConfig, seed: int, *, include: tuple[str, ...] = ())
         raise ConfigError(f"[scene.random]: {exc}") from None
 
 
-def realsense_cameras(config: AppConfig, on_event: Callable[[Event], None]) -> dict[str, Camera]:
-    """The setup's cameras as RealSense devices, each selected by its serial."""
-    from drivers.realsense import realsense_camera
-
-    cameras: dict[str, Camera] = {}
-    for name, cam in config.cameras.items():
-        if cam.driver != "realsense" or not cam.serial:
-            raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to run on hardware")
-        cameras[name] = realsense_camera(name, cam.serial, width=cam.width, height=cam.height, fps=cam.fps,
-                                         stale_after_s=config.watchdog.frame_s, on_event=on_event)
-    return cameras
-
-
 def staged(steps: Iterable[tuple[Callable[[], None], Callable[[], None]]]) -> tuple[Callable[[], None], Callable[[], None]]:
     """start/stop from (start, stop) pairs: started in order, stopped in reverse, and a failed
     start stops whatever already started before the error propagates."""
@@ -129,120 +127,126 @@ def staged(steps: Iterable[tuple[Callable[[], None], Callable[[], None]]]) -> tu
     return start, stop
 
 
+@dataclass(frozen=True)
+class LeaderSinks:
+    """Where a leader arm's traffic goes: every frame heard, and each whole command decoded."""
+
+    frames: FrameTap
+    commands: Callable[[JointCommand], None]
+
+
 @dataclass
 class Cell:
-    """Arm, cameras and their models, with the lifecycle of whatever drives them."""
+    """Arm, cameras and their models, an optional leader arm, and the lifecycle of whatever
+    drives them."""
 
     arm: Arm
     cameras: dict[str, Camera]
     models: dict[str, CameraModel]
-    kind: str
-    serials: dict[str, str] = field(default_factory=dict)
-    sim: SimCell | None = None  # the simulated cell behind the drivers, for its scene's truth
-    _start: Callable[[], None] | None = None
-    _stop: Callable[[], None] | None = None
-    _inject: Callable[[SimFault], None] | None = None
+    kind: str  # "sim", "replay" or "hardware"
+    bus: str = ""  # where the arm is, interface:channel
+    leader: PiperLeader | None = None  # listened to while recording demonstrations
+    sim: SimCell | None = None  # the simulated hardware behind the drivers, for its scene's truth
+    expert: SimExpert | None = None  # the simulated cell's leader arm: the scripted expert
+    listen_only: bool = False  # the arm is only listened to: a leader arm or a person moves it
+    connect_timeout_s: float = 5.0
     _ended: Callable[[], tuple[str, bool] | None] | None = None
+    _stop: Callable[[], None] | None = field(default=None, init=False, repr=False)
 
     def ended(self) -> tuple[str, bool] | None:
         """(why, whether it failed) once the cell has nothing more to serve, as a replay at the
         end of its recording; None while it serves."""
         return None if self._ended is None else self._ended()
 
+    def _stages(self) -> Iterator[tuple[Callable[[], None], Callable[[], None]]]:
+        """What starts, in order: the simulated firmware and its scripted leader arm, the arm
+        (connected, or only listened to), the leader listener, the cameras."""
+        timeout = self.connect_timeout_s
+        if self.sim is not None:
+            yield self.sim.start, self.sim.stop
+        if self.expert is not None:
+            yield self.expert.start, self.expert.stop
+        bring_up = self.arm.listen if self.listen_only else self.arm.connect  # type: ignore[attr-defined]
+        yield (lambda: bring_up(timeout=timeout)), self.arm.close
+        leader = self.leader
+        if leader is not None:
+            yield (lambda: leader.start(timeout=timeout)), leader.close
+        for camera in self.cameras.values():
+            yield camera.start, camera.stop
+
     def start(self) -> None:
-        """Connect the arm and start the cameras; raises if the hardware cannot be reached."""
-        assert self._start is not None
-        self._start()
+        """Start everything in order; raises if the hardware cannot be reached, after stopping
+        whatever already started."""
+        start, self._stop = staged(self._stages())
+        start()
 
     def stop(self) -> None:
-        """Stop the cameras and release the arm (it keeps holding its last target)."""
+        """Stop in reverse order: the cameras first, the arm released (it keeps holding its
+        last target) before the simulated firmware goes."""
         if self._stop is not None:
             self._stop()
 
     def inject(self, fault: SimFault) -> None:
-        """Inject `fault` now (the session schedules it)."""
-        if self._inject is None:
+        """Inject `fault` now (the session schedules it): the bus goes quiet, as on bus-off or
+        a pulled cable, or a camera's frames stop, as a stalled USB camera's."""
+        if self.sim is None:
             raise ConfigError(f"--sim-fault {fault.kind} needs the simulated cell (--sim)")
-        self._inject(fault)
+        if fault.kind == "can-silence":
+            self.sim.firmware.inject("silence")
+        else:
+            self.cameras[fault.camera].freeze()  # type: ignore[attr-defined]
 
 
-def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None], seed: int,
-             layout: Layout | None = None) -> Cell:
-    """The simulated cell set out as `layout` (default: the layout of `seed`)."""
-    import numpy as np
-
-    from drivers.sim_cell import SimCell
-
+def sim_cell(config: AppConfig, *, seed: int, layout: Layout | None = None, tap: FrameTap | None = None,
+             on_event: Callable[[Event], None] | None = None, leader: LeaderSinks | None = None,
+             cameras: Iterable[str] = CAMERA_NAMES, fps: float | None = None, speed_percent: int | None = None) -> Cell:
+    """The simulated cell set out as `layout` (default: the layout of `seed`). With `leader`,
+    the scripted expert plays the leader arm and the arm is only listened to."""
     layout = layout or scene_layout(config, seed)
+    sim = build_sim(config, layout, seed=seed, on_event=on_event)
     models = camera_models(config)
-    sim = SimCell(
-        models,
-        layout.objects,
-        table_height_m=config.scene.table_height_m,
-        appearance=layout.appearance,
-        q0=np.array(layout.start_q_rad),
-        tap=tap,
-        on_event=on_event,
-        seed=seed,
-        fps={name: float(cam.fps) for name, cam in config.cameras.items()},
-        speed_percent=config.arm.speed_percent,
-        gripper_effort_nm=config.arm.gripper_effort_nm,
-        fk_variant=config.arm.fk_variant,
-        feedback_timeout_s=config.watchdog.feedback_s,
-    )
     return Cell(
-        sim.arm, dict(sim.cameras), models, "sim", sim=sim,
-        _start=lambda: sim.start(connect_timeout=config.arm.connect_timeout_s),
-        _stop=sim.stop,
-        _inject=lambda fault: sim.inject(fault.kind, None, camera=fault.camera),
+        build_arm(config, sim=sim, tap=tap, speed_percent=speed_percent),
+        build_cameras(config, models, cameras, sim=sim, fps=fps), models, "sim", bus=bus_name(config, sim),
+        leader=None if leader is None else build_leader(config, sim=sim, tap=leader.frames, on_command=leader.commands),
+        sim=sim, expert=None if leader is None else build_expert(config, sim), listen_only=leader is not None,
+        connect_timeout_s=config.arm.connect_timeout_s,
     )
 
 
 def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Cell:
     """Cameras and an arm served from a recording; the arm follows the commands it is sent."""
-    from drivers.replay import ReplayArm, ReplayCamera, ReplayClock
+    from drivers.replay import ReplayClock
 
-    clock = ReplayClock(speed=speed)
-    cameras = {name: ReplayCamera(recording, name, speed=speed, clock=clock) for name in CAMERA_NAMES}
-    arm = ReplayArm(recording, follow_commands=True, speed=speed, clock=clock)
-
-    def start() -> None:
-        arm.connect(timeout=config.arm.connect_timeout_s)
-        for camera in cameras.values():
-            camera.start()
-
-    def stop() -> None:
-        for camera in cameras.values():
-            camera.stop()
-        arm.close()
+    replay = ReplaySource(recording, ReplayClock(speed=speed), speed)
+    models = camera_models(config)
+    cameras = build_cameras(config, models, CAMERA_NAMES, replay=replay)
 
     def ended() -> tuple[str, bool] | None:
-        failed = [f"camera {name}: {camera.error}" for name, camera in cameras.items() if camera.error is not None]
+        failed = [f"camera {name}: {camera.error}" for name, camera in cameras.items() if camera.error is not None]  # type: ignore[attr-defined]
         if failed:
             return f"replaying {recording} failed ({'; '.join(failed)})", True
-        if all(camera.finished.is_set() for camera in cameras.values()):
+        if all(camera.finished.is_set() for camera in cameras.values()):  # type: ignore[attr-defined]
             return f"the replayed recording {recording} ended", False
         return None
 
-    return Cell(arm, dict(cameras), camera_models(config), "replay", _start=start, _stop=stop, _ended=ended)
+    return Cell(build_replay_arm(replay), cameras, models, "replay", connect_timeout_s=config.arm.connect_timeout_s,
+                _ended=ended)
 
 
-def hardware_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], None]) -> Cell:
-    """The Piper on SocketCAN and RealSense cameras, as the setup file names them."""
-    from drivers.piper.arm import PiperArm
-
+def hardware_cell(config: AppConfig, *, tap: FrameTap | None = None, on_event: Callable[[Event], None] | None = None,
+                  leader: LeaderSinks | None = None, cameras: Iterable[str] = CAMERA_NAMES,
+                  speed_percent: int | None = None, listen_only: bool = False,
+                  without: str = "--sim or --replay", purpose: str = "run") -> Cell:
+    """The Piper on SocketCAN and RealSense cameras, as the setup file names them. With
+    `leader`, the leader arm on the same bus is listened to and the follower only listened to.
+    `without` and `purpose` word the refusal of a setup that is not a hardware one."""
     if config.arm.driver != "piper":
-        raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without --sim or --replay the setup must use driver = \"piper\"")
-    arm = PiperArm(
-        interface=config.arm.interface,
-        channel=config.arm.channel,
-        speed_percent=config.arm.speed_percent,
-        gripper_effort_nm=config.arm.gripper_effort_nm,
-        tap=tap,
-        feedback_timeout_s=config.watchdog.feedback_s,
-    )
-    cameras = realsense_cameras(config, on_event)
-    start, stop = staged([(lambda: arm.connect(timeout=config.arm.connect_timeout_s), arm.close),
-                          *((camera.start, camera.stop) for camera in cameras.values())])
-    serials = {name: cam.serial for name, cam in config.cameras.items()} | {"arm": f"{config.arm.interface}:{config.arm.channel}"}
-    return Cell(arm, cameras, camera_models(config), "hardware", serials, _start=start, _stop=stop)
+        raise ConfigError(f"[arm] driver is {config.arm.driver!r}: without {without} the setup must use driver = \"piper\"")
+    models = camera_models(config)
+    arm = build_arm(config, tap=tap, speed_percent=speed_percent)
+    listener = None if leader is None else build_leader(config, tap=leader.frames, on_command=leader.commands)
+    devices = build_cameras(config, models, cameras, on_event=on_event, purpose=purpose)
+    return Cell(arm, devices, {name: models[name] for name in devices}, "hardware", bus=bus_name(config),
+                leader=listener, listen_only=listen_only or leader is not None,
+                connect_timeout_s=config.arm.connect_timeout_s)

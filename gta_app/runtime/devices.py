@@ -1,0 +1,138 @@
+"""Devices built from their setup sections: the one place the follower arm, the leader arm,
+the simulated hardware and the cameras are constructed, for `run`, `record` and `calibrate`.
+
+The drivers know nothing of the setup file: this module reads the validated sections and
+hands them plain values, so every command gets the same arm settings (speed, gripper effort,
+the feedback timeout the `watchdog.feedback_s` limit implies) and the same camera settings.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from calibration.camera_model import CameraModel, camera_model_from_table
+from drivers.base import Camera, FrameTap
+from gta_app.config import AppConfig, ConfigError
+from gta_app.messages import Event, JointCommand
+
+if TYPE_CHECKING:
+    from drivers.piper.arm import PiperArm
+    from drivers.piper.leader import PiperLeader
+    from drivers.replay import ReplayArm, ReplayClock
+    from drivers.sim_cell import SimCell
+    from drivers.sim_expert import SimExpert
+    from drivers.sim_layout import Layout
+
+
+def camera_models(config: AppConfig) -> dict[str, CameraModel]:
+    """Every camera's model (intrinsics and pose) from the setup; validated with the setup."""
+    return {name: camera_model_from_table(name, cam.model_dump()) for name, cam in config.cameras.items()}
+
+
+def table_height_m(config: AppConfig) -> float:
+    """The table top's height in the base frame (0 without a [scene])."""
+    return config.scene.table_height_m if config.scene is not None else 0.0
+
+
+def build_sim(config: AppConfig, layout: Layout, *, seed: int, on_event: Callable[[Event], None] | None = None) -> SimCell:
+    """The simulated hardware (firmware and scene) set out as `layout`."""
+    from drivers.sim_cell import SimCell
+
+    return SimCell(
+        layout.objects, table_height_m=table_height_m(config), on_event=on_event, seed=seed,
+        q0=np.array(layout.start_q_rad), fk_variant=config.arm.fk_variant, appearance=layout.appearance,
+    )
+
+
+def _bus(config: AppConfig, sim: SimCell | None) -> tuple[str, str]:
+    return ("virtual", sim.channel) if sim is not None else (config.arm.interface, config.arm.channel)
+
+
+def bus_name(config: AppConfig, sim: SimCell | None = None) -> str:
+    """Where the arm is, as interface:channel."""
+    return ":".join(_bus(config, sim))
+
+
+def build_arm(config: AppConfig, *, sim: SimCell | None = None, tap: FrameTap | None = None,
+              speed_percent: int | None = None) -> PiperArm:
+    """The follower Piper on the setup's bus (or the simulated firmware's virtual channel):
+    the setup's speed (unless a command limits it further), gripper effort and feedback timeout."""
+    from drivers.piper.arm import PiperArm
+
+    interface, channel = _bus(config, sim)
+    return PiperArm(
+        interface=interface,
+        channel=channel,
+        speed_percent=config.arm.speed_percent if speed_percent is None else speed_percent,
+        gripper_effort_nm=config.arm.gripper_effort_nm,
+        tap=tap,
+        feedback_timeout_s=config.watchdog.feedback_s,
+    )
+
+
+def build_leader(config: AppConfig, *, sim: SimCell | None = None, tap: FrameTap | None = None,
+                 on_command: Callable[[JointCommand], None] | None = None) -> PiperLeader:
+    """The listener of the leader arm on the follower's bus."""
+    from drivers.piper.leader import PiperLeader
+
+    interface, channel = _bus(config, sim)
+    return PiperLeader(interface, channel, tap=tap, on_command=on_command)
+
+
+def build_expert(config: AppConfig, sim: SimCell) -> SimExpert:
+    """The simulated cell's leader arm: the scripted expert, commanding with the setup's speed and effort."""
+    from drivers.sim_expert import SimExpert
+
+    return SimExpert(sim.channel, sim.scene, sim.firmware.true_state, speed_percent=config.arm.speed_percent,
+                     gripper_effort_nm=config.arm.gripper_effort_nm, fk_variant=config.arm.fk_variant)
+
+
+@dataclass(frozen=True)
+class ReplaySource:
+    """A recording served on one replay clock."""
+
+    recording: Path
+    clock: ReplayClock
+    speed: float = 1.0
+
+
+def build_replay_arm(replay: ReplaySource) -> ReplayArm:
+    """The recorded arm, following the commands it is sent."""
+    from drivers.replay import ReplayArm
+
+    return ReplayArm(replay.recording, follow_commands=True, speed=replay.speed, clock=replay.clock)
+
+
+def build_camera(config: AppConfig, name: str, model: CameraModel, *, sim: SimCell | None = None,
+                 replay: ReplaySource | None = None, fps: float | None = None,
+                 on_event: Callable[[Event], None] | None = None, purpose: str = "run") -> Camera:
+    """Camera `name`: rendered from the simulated scene (`sim`, at `fps` or the setup's), served
+    from a recording (`replay`), else the RealSense device the setup names by its serial."""
+    settings = config.cameras[name]
+    if sim is not None:
+        from drivers.sim_scene import SimCamera
+
+        return SimCamera(name, sim.scene, model, float(settings.fps) if fps is None else fps)
+    if replay is not None:
+        from drivers.replay import ReplayCamera
+
+        return ReplayCamera(replay.recording, name, speed=replay.speed, clock=replay.clock)
+    if settings.driver != "realsense" or not settings.serial:
+        raise ConfigError(f"[cameras.{name}] needs driver = \"realsense\" and its serial to {purpose} on hardware")
+    from drivers.realsense import realsense_camera
+
+    return realsense_camera(name, settings.serial, width=settings.width, height=settings.height, fps=settings.fps,
+                            stale_after_s=config.watchdog.frame_s, on_event=on_event)
+
+
+def build_cameras(config: AppConfig, models: dict[str, CameraModel], names: Iterable[str], *,
+                  sim: SimCell | None = None, replay: ReplaySource | None = None, fps: float | None = None,
+                  on_event: Callable[[Event], None] | None = None, purpose: str = "run") -> dict[str, Camera]:
+    """The cameras `names`, each built by `build_camera` from the same source."""
+    return {name: build_camera(config, name, models[name], sim=sim, replay=replay, fps=fps, on_event=on_event,
+                               purpose=purpose) for name in names}
