@@ -33,6 +33,7 @@ def main(
     """gta-app: guide, think, act."""
 
 
+TRAIN_LOG_EVERY = 10  # steps between the plain progress lines `train` writes when stdout is no terminal
 CONFIG_OPTION = typer.Option(None, "--config", "-c", help="Setup TOML (default: the simulated cell, calibration/setups/sim.toml).")
 
 
@@ -381,7 +382,8 @@ def train(
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("loss {task.fields[loss]} (cot {task.fields[cot]}, action {task.fields[action]})"),
                    TextColumn("{task.fields[rate]} steps/s"), TimeRemainingColumn())
-        with Progress(*columns) as progress:
+        interactive = sys.stdout.isatty()  # a log file gets a plain line every LOG_EVERY steps instead
+        with Progress(*columns, disable=not interactive) as progress:
             bar = progress.add_task("train", total=steps, loss="-", cot="-", action="-", rate="-")
 
             def on_step(p) -> None:
@@ -391,6 +393,9 @@ def train(
                 rate = f"{task.speed:.2f}" if task.speed else "-"
                 progress.update(bar, completed=p.step, loss=f"{p.losses['loss']:.3f}", cot=f"{p.losses['cot_loss']:.3f}",
                                 action=f"{p.losses['action_loss']:.3f}", rate=rate)
+                if not interactive and (p.step % TRAIN_LOG_EVERY == 0 or p.step == steps):
+                    typer.echo(f"step {p.step}/{steps}: loss {p.losses['loss']:.3f} (cot {p.losses['cot_loss']:.3f}, "
+                               f"action {p.losses['action_loss']:.3f}), {rate} steps/s")
 
             last = train_run(dataset, output, settings, resize_short_side=side, device=device, on_step=on_step)
     except (DataError, TrainError, CheckpointError, OSError) as exc:

@@ -100,7 +100,7 @@ def test_the_command_trains_and_refuses_bad_data(sim_export: Path, tmp_path: Pat
     ok = runner.invoke(app, ["train", str(sim_export.parent), "-o", str(out), "--steps", "2", "--batch-size", "1",
                              "--resize-short-side", str(SIDE), "--threads", "1"])
     assert ok.exit_code == 0, ok.output
-    assert "2/2" in ok.output and f"wrote {out / 'ckpt-2'}" in ok.output
+    assert "step 2/2: loss " in ok.output and f"wrote {out / 'ckpt-2'}" in ok.output
 
     other = tmp_path / "other"
     other.mkdir()
