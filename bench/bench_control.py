@@ -28,12 +28,12 @@ import torch
 
 from drivers.piper.arm import PiperArm
 from drivers.piper.sim import SimPiper
-from gta_app.clock import wall_ns
-from gta_app.messages import ActionChunk, ArmState, Frame, frozen_array
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
-from gta_app.runtime.slots import DirectiveHolder, LatestSlot, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+from gta_core.clock import wall_ns
+from gta_core.messages import ActionChunk, ArmState, Frame, frozen_array
+from gta_core.slots import DirectiveHolder, LatestSlot, ReasoningCache
 
 SPIN_S = 0.0005  # the loop's default; --spin-ms overrides
 HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.3, 0.0])

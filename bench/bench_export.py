@@ -26,10 +26,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from recording_samples import arm_state, textured_image  # noqa: E402
 
 from gta_app.export import COMPRESSIONS, export_gta_hdf5  # noqa: E402
-from gta_app.messages import Frame  # noqa: E402
 from gta_app.recording import topics  # noqa: E402
 from gta_app.recording.reader import open_recording  # noqa: E402
 from gta_app.recording.writer import Recorder  # noqa: E402
+from gta_core import names  # noqa: E402
+from gta_core.messages import Frame  # noqa: E402
 
 
 def write_episode(path: Path, seconds: float) -> None:
@@ -38,7 +39,7 @@ def write_episode(path: Path, seconds: float) -> None:
         for k in range(int(seconds * 200) + 1):
             q = np.array([0.1, 1.2, -0.8, 0.0, 0.5, 0.0]) + 0.05 * np.sin(k / 50.0)
             recorder.record_state(arm_state(t0 + k * 5_000_000, q, 0.03))
-        for camera in topics.CAMERAS:
+        for camera in names.CAMERA_ROLES:
             for seq in range(1, int(seconds * 30) + 1):
                 rgb = textured_image(480, 640, phase=seq * 0.05 + (camera == "wrist"))
                 recorder.record_frame(Frame(camera, t0 + seq * 33_333_333, seq, rgb))
@@ -47,8 +48,8 @@ def write_episode(path: Path, seconds: float) -> None:
 def decode_all(path: Path) -> int:
     count = 0
     with open_recording(path) as recording:
-        for camera in topics.CAMERAS:
-            for message in recording.messages(topics.image_topic(camera)):
+        for camera in names.CAMERA_ROLES:
+            for message in recording.messages(names.image_topic(camera)):
                 cv2.imdecode(np.frombuffer(message.data.data, np.uint8), cv2.IMREAD_COLOR)
                 count += 1
     return count

@@ -27,11 +27,11 @@ from gpu_policy import IMAGE_SIZE, TASK, real_depth_checkpoint, timed
 from PIL import Image
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from gta_app.messages import Guidance
 from gta_app.policy.flow import GraphedLoop, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import Reasoner
 from gta_app.policy.vision import VisionEncoder
+from gta_core.messages import Guidance
 
 CPU = torch.device("cpu")
 VIEW_SIZE = (256, 256)  # a view as a resize_short_side 256 checkpoint feeds it: 64 tokens, as the prompt below

@@ -15,10 +15,10 @@ import time
 import numpy as np
 import torch
 
-from gta_app.messages import ArmState, Frame, Guidance, Box
 from gta_app.policy.policy import Policy
 from gta_app.policy.prompt import build_prompt
 from gta_app.policy.reasoner import Reasoner
+from gta_core.messages import ArmState, Frame, Guidance, Box
 
 
 def percentiles(samples_ms: list[float]) -> tuple[float, float]:

@@ -25,10 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from recording_samples import arm_state, textured_image  # noqa: E402
 
-from gta_app.clock import wall_ns  # noqa: E402
-from gta_app.messages import CanFrame, Frame, JointCommand, ReasoningState  # noqa: E402
-from gta_app.policy.cot import CoT  # noqa: E402
 from gta_app.recording.writer import Recorder  # noqa: E402
+from gta_core.clock import wall_ns  # noqa: E402
+from gta_core.messages import CanFrame, CoT, Frame, JointCommand, ReasoningState  # noqa: E402
 
 FPS = 30
 ARM_HZ = 200

@@ -361,12 +361,12 @@ def spawn_child(name: str, seconds: float, resume: bool, workdir: Path, timeout:
 
 
 def recording_figures(path: Path, feedback_s: float) -> dict:
-    from gta_app.recording import topics
     from gta_app.recording.reader import open_recording
+    from gta_core import names
 
     with open_recording(path) as rec:
-        rx = [m.log_time_ns for m in rec.messages(topics.CAN_RX, decode=False)]
-        events = [(m.log_time_ns, m.data) for m in rec.messages(topics.EVENTS)]
+        rx = [m.log_time_ns for m in rec.messages(names.CAN_RX, decode=False)]
+        events = [(m.log_time_ns, m.data) for m in rec.messages(names.EVENTS)]
     start = next((t for t, e in events if e.get("kind") == "episode_start"), rx[0] if rx else 0)
     trips = [f"{(t - start) / 1e9:6.2f} s after episode_start [{e['kind']}] {e['message']}"
              for t, e in events if e.get("kind") in TRIP_KINDS]

@@ -26,11 +26,11 @@ import torch
 from calibration.camera_model import load_camera_models
 from drivers.sim_scene import SimScene, load_scene
 from gta_app.config import SIM_SETUP
-from gta_app.messages import Box, Frame, Guidance
-from gta_app.policy.cot import CoT, format_cot
+from gta_app.policy.cot import format_cot
 from gta_app.policy.policy import Policy
 from gta_app.policy.reasoner import Decoding, Step
 from gta_app.policy.speculative import CPU_MAX_SPAN, GPU_MAX_SPAN, decode_with_draft
+from gta_core.messages import Box, CoT, Frame, Guidance
 
 TASK = "pick up the red cube and put it in the blue bowl"
 GUIDANCE = Guidance(pick=Box(250, 200, 330, 270, phrase="red cube"))

@@ -27,10 +27,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from recording_samples import arm_state, textured_image  # noqa: E402
 
-from gta_app.clock import wall_ns  # noqa: E402
-from gta_app.messages import ActionChunk, Frame, JointCommand, ReasoningState, frozen_array  # noqa: E402
-from gta_app.policy.cot import CoT, format_cot  # noqa: E402
+from gta_app.policy.cot import format_cot  # noqa: E402
 from gta_app.viewer import Viewer  # noqa: E402
+from gta_core.clock import wall_ns  # noqa: E402
+from gta_core.messages import ActionChunk, CoT, Frame, JointCommand, ReasoningState, frozen_array  # noqa: E402
 
 FPS = 30
 ARM_HZ = 200

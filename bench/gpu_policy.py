@@ -60,7 +60,6 @@ from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration  # noqa:
 from transformers.initialization import no_init_weights  # noqa: E402
 
 from gta_app.config import ControlConfig, PolicyConfig  # noqa: E402
-from gta_app.messages import ArmState, Frame, Guidance, ReasoningState  # noqa: E402
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer  # noqa: E402
 from gta_app.policy.action_space import build_action_space  # noqa: E402
 from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint, load_tokenizer, read_base_config  # noqa: E402
@@ -69,6 +68,7 @@ from gta_app.policy.prompt import build_instruction, build_prompt  # noqa: E402
 from gta_app.policy.reasoner import Reasoner  # noqa: E402
 from gta_app.policy.tiny import tiny_gtavla_config, write_tiny_checkpoint  # noqa: E402
 from gta_app.policy.vision import ImagePreprocessor  # noqa: E402
+from gta_core.messages import ArmState, Frame, Guidance, ReasoningState  # noqa: E402
 
 GIB = 1024**3
 QWEN3_VL_VOCAB_ROWS = 151669 + 12  # the real tokenizer plus the CoT tokens: the embedding a checkpoint holds
@@ -296,8 +296,8 @@ def bench_together(policy: Policy, seconds: float, device: torch.device) -> dict
 
     from gta_app.runtime.control import ControlLoop
     from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
-    from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
     from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+    from gta_core.slots import DirectiveHolder, ReasoningCache
 
     control, steps = ControlConfig(), PolicyConfig().flow_steps
     arm, events = RecordingArm(), []

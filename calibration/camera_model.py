@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import tomlkit
 
-from gta_app.messages import Intrinsics, frozen_array
+from gta_core.messages import Intrinsics, frozen_array
 
 Parent = Literal["base", "flange"]
 PARENTS: tuple[str, ...] = ("base", "flange")

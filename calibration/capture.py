@@ -23,7 +23,7 @@ from calibration.handeye import (
 )
 from drivers.base import Arm, Camera
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, flange_pose
-from gta_app.messages import ArmState, Frame
+from gta_core.messages import ArmState, Frame
 
 # Feedback gaps shorter than this pause a move instead of ending it; other faults end it at once.
 FEEDBACK_GRACE_S = 0.5

@@ -20,7 +20,7 @@ import numpy as np
 
 from calibration.camera_model import CameraModel, Parent
 from calibration.charuco import BoardSpec
-from gta_app.messages import Intrinsics, frozen_array
+from gta_core.messages import Intrinsics, frozen_array
 
 if TYPE_CHECKING:
     from drivers.sim_scene import SceneState

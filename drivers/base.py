@@ -7,7 +7,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from gta_app.messages import ArmState, CanFrame, Frame
+from gta_core.messages import ArmState, CanFrame, Frame
 
 FrameTap = Callable[[CanFrame], None]
 

@@ -18,9 +18,9 @@ from typing import Protocol
 
 import numpy as np
 
-from gta_app.clock import monotonic, wall_ns
-from gta_app.messages import Event, Frame, Intrinsics, frozen_array
-from gta_app.runtime.slots import LatestSlot
+from gta_core.clock import monotonic, wall_ns
+from gta_core.messages import Event, Frame, Intrinsics, frozen_array
+from gta_core.slots import LatestSlot
 
 try:  # libusb missing makes the import itself fail; say what to install instead of a traceback
     import pyrealsense2 as rs

@@ -18,11 +18,12 @@ from pathlib import Path
 import numpy as np
 
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
-from gta_app.clock import monotonic_ns, wall_ns
-from gta_app.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
 from gta_app.recording import topics
 from gta_app.recording.reader import RecordedMessage, Recording, RecordingError, open_recording
-from gta_app.runtime.slots import LatestSlot
+from gta_core import names
+from gta_core.clock import monotonic_ns, wall_ns
+from gta_core.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
+from gta_core.slots import LatestSlot
 
 
 class ReplayClock:
@@ -73,10 +74,10 @@ def check_replayable(path: str | Path, cameras: Iterable[str]) -> None:
     and readable arm states (the arm loads them all when it connects): checked before
     anything starts, so a bad file leaves nothing behind."""
     with open_recording(path) as recording:
-        for topic in (*(topics.image_topic(camera) for camera in cameras), topics.ROBOT_STATE):
+        for topic in (*(names.image_topic(camera) for camera in cameras), names.ROBOT_STATE):
             if next(recording.messages(topic, decode=False), None) is None:
                 raise RecordingError(f"{path} has no messages on {topic}: nothing to replay")
-        for _ in recording.messages(topics.ROBOT_STATE, decode=False):
+        for _ in recording.messages(names.ROBOT_STATE, decode=False):
             pass
 
 
@@ -104,7 +105,7 @@ class ReplayCamera:
         self.path = Path(path)
         self.loop = loop
         self.clock = _clock(clock, speed)
-        self._topic = topics.image_topic(camera)
+        self._topic = names.image_topic(camera)
         self._slot: LatestSlot[Frame] = LatestSlot()
         self._recorded_stamps: collections.OrderedDict[int, int] = collections.OrderedDict()
         self._stop = threading.Event()
@@ -226,7 +227,7 @@ class ReplayArm:
             states = list(recording.states())
             start_ns = recording.start_ns
         if not states:
-            raise ValueError(f"{self.path} has no arm states on {topics.ROBOT_STATE}")
+            raise ValueError(f"{self.path} has no arm states on {names.ROBOT_STATE}")
         self._stamps = [s.stamp_ns for s in states]
         self._values = np.array([np.append(s.q, s.gripper_m) for s in states])
         self._velocities = [s.joint_velocity for s in states]

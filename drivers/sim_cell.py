@@ -22,9 +22,8 @@ from drivers.base import Camera, FrameTap
 from drivers.piper.arm import PiperArm
 from drivers.piper.sim import SimPiper
 from drivers.sim_scene import Appearance, EventSink, SceneObject, SimCamera, SimScene, load_scene
+from gta_core.names import CAMERA_ROLES, CAN_SILENCE, CELL_FAULTS, PRIMARY, WRIST
 
-SIM_FAULTS: tuple[str, ...] = ("can-silence", "camera-freeze")
-CAMERA_NAMES: tuple[str, ...] = ("primary", "wrist")
 _channels = itertools.count()
 
 
@@ -54,10 +53,10 @@ class SimCell:
         feedback_timeout_s: float = 0.05,
         appearance: Appearance = Appearance(),
     ) -> None:
-        missing = [name for name in CAMERA_NAMES if name not in camera_models]
+        missing = [name for name in CAMERA_ROLES if name not in camera_models]
         if missing:
             raise ValueError(f"a simulated cell needs camera models for primary and wrist; missing: {', '.join(missing)}")
-        if camera_models["wrist"].parent != "flange":
+        if camera_models[WRIST].parent != "flange":
             raise ValueError("the wrist camera model must have parent 'flange' (eye-in-hand)")
         self.channel = channel or unique_channel()
         self.firmware = SimPiper(self.channel, interface="virtual", q0=q0, seed=seed)
@@ -76,7 +75,7 @@ class SimCell:
         self.firmware.gripper_stall_m = self.scene.held_width_m  # fingers stop on what they hold
         rates = fps or {}
         self.sim_cameras = {
-            name: SimCamera(name, self.scene, camera_models[name], rates.get(name, 30.0)) for name in CAMERA_NAMES
+            name: SimCamera(name, self.scene, camera_models[name], rates.get(name, 30.0)) for name in CAMERA_ROLES
         }
         self.cameras: dict[str, Camera] = dict(self.sim_cameras)
         self._timers: list[threading.Timer] = []
@@ -130,15 +129,15 @@ class SimCell:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def inject(self, kind: str, at_s: float | None = None, *, camera: str = "primary") -> None:
+    def inject(self, kind: str, at_s: float | None = None, *, camera: str = PRIMARY) -> None:
         """A `--sim-fault`: "can-silence" (the bus goes quiet, as on bus-off or a pulled
         cable) or "camera-freeze" of `camera` (its frames stop, as a stalled USB camera's).
         `at_s` is seconds since start (None: now)."""
-        if kind not in SIM_FAULTS:
-            raise ValueError(f"unknown simulated fault {kind!r}; known: {', '.join(SIM_FAULTS)}")
+        if kind not in CELL_FAULTS:
+            raise ValueError(f"unknown simulated fault {kind!r}; known: {', '.join(CELL_FAULTS)}")
         if not self._started:
             raise RuntimeError("start the cell before injecting faults (at_s counts from start)")
-        if kind == "can-silence":
+        if kind == CAN_SILENCE:
             self.firmware.inject("silence", at_s)
             return
         if camera not in self.sim_cameras:

@@ -30,9 +30,9 @@ import numpy as np
 
 from calibration.camera_model import CameraModel
 from drivers.piper.kinematics import link_frames
-from gta_app.clock import monotonic, wall_ns
-from gta_app.messages import Event, Frame
-from gta_app.runtime.slots import LatestSlot
+from gta_core.clock import monotonic, wall_ns
+from gta_core.messages import Event, Frame
+from gta_core.slots import LatestSlot
 
 log = logging.getLogger(__name__)
 

@@ -9,7 +9,8 @@ from pathlib import Path
 import typer
 
 from gta_app import __version__
-from gta_app.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_RECORDING, EXIT_USAGE
+from gta_core.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EXIT_RECORDING, EXIT_USAGE
+from gta_core.names import CELL_FAULTS, PRIMARY
 
 app = typer.Typer(
     name="gta-app",
@@ -149,9 +150,9 @@ def run(
     values |= {key: value for key, value in policy_flags.items() if value is not None}  # a flag not given keeps --set's
     setup = load_setup(config, values)
     source = "replay" if replay is not None else "sim" if sim or setup.arm.driver == "sim" else "hardware"
-    if faults and any(f.kind in ("can-silence", "camera-freeze") for f in faults) and source != "sim":
+    if faults and any(f.kind in CELL_FAULTS for f in faults) and source != "sim":
         _usage("--sim-fault can-silence/camera-freeze need the simulated cell (--sim)")
-    primary = setup.cameras["primary"]
+    primary = setup.cameras[PRIMARY]
     flags = {"point": point, "box": box, "place_box": place_box, "trace": trace,
              "object_phrase": object_phrase, "place_phrase": place_phrase}
     try:
@@ -428,8 +429,8 @@ def eval_command(
     from gta_app.config import ConfigError, parse_override
     from gta_app.eval.evaluation import evaluate
     from gta_app.eval.report import results_json, results_table, write_json
-    from gta_app.eval.sheet import contact_sheet
     from gta_app.eval.scenarios import GUIDANCE_MODES, SCENARIOS
+    from gta_app.eval.sheet import contact_sheet
 
     if scenario not in SCENARIOS:
         _usage(f"--scenario {scenario!r}: scenarios are {', '.join(SCENARIOS)}")

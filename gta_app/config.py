@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
+from gta_core.names import CAMERA_ROLES
 
 SETUPS_DIR = Path(__file__).resolve().parent.parent / "calibration" / "setups"
 SIM_SETUP = SETUPS_DIR / "sim.toml"
@@ -228,7 +229,7 @@ class AppConfig(Section):
 
     @model_validator(mode="after")
     def _cameras_present(self) -> AppConfig:
-        missing = [name for name in ("primary", "wrist") if name not in self.cameras]
+        missing = [name for name in CAMERA_ROLES if name not in self.cameras]
         if missing:
             raise ValueError(f"the setup needs [cameras.primary] and [cameras.wrist]; missing: {', '.join(missing)}")
         wrist = self.cameras["wrist"].calibration.parent

@@ -37,14 +37,14 @@ from calibration.camera_model import CameraModel
 from drivers.base import Camera
 from drivers.piper.arm import PiperArm
 from drivers.piper.leader import PiperLeader
-from gta_app.clock import wall_ns
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import ArmState, CanFrame, Event, JointCommand
-from gta_app.recording import topics
 from gta_app.recording.writer import Recorder, default_recording_path
 from gta_app.runtime.cell import camera_models, realsense_cameras, scene_layout, scene_objects, staged
 from gta_app.runtime.pumps import FramePump, state_on_status_frame
 from gta_app.runtime.stop_signals import SIGNAL_WHAT, StopSignal, signal_of
+from gta_core import names
+from gta_core.clock import wall_ns
+from gta_core.messages import ArmState, CanFrame, Event, JointCommand
 
 DEMONSTRATION_KIND = "demonstration"
 DECISIONS = ("keep", "discard", "redo", "quit")
@@ -99,7 +99,7 @@ class EpisodeSink:
             return
         self.states += recorder.record_state(state)
         if state.flange_pose is not None:
-            recorder.record_transform(topics.BASE_FRAME, topics.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
+            recorder.record_transform(names.BASE_FRAME, names.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
 
     def can(self, frame: CanFrame) -> None:
         recorder = self.recorder

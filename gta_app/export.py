@@ -65,11 +65,13 @@ from gta_app.recording import topics
 from gta_app.recording.reader import Recording, RecordingError, open_recording
 from gta_app.recording.state_cycles import check_state_cycles
 from gta_app.sim_cot import episode_annotation, pick_target, scene_truth
+from gta_core import names
+from gta_core.names import PRIMARY, WRIST
 
 FORMATS = ("gta-hdf5",)
 DATASET_NAME = "piper_joint"
 JOINT_STATES = "joint_states"
-CAMERA_KEYS = {"primary": "observation/agentview_rgb", "wrist": "observation/eye_in_hand_rgb"}
+CAMERA_KEYS = {PRIMARY: "observation/agentview_rgb", WRIST: "observation/eye_in_hand_rgb"}
 INSTRUCTION_ATTR = "instruction"
 TIMESTAMPS = "timestamps"
 GRIPPER_2D = "gripper_position"  # [T, 2] primary-image pixels of the flange (the CoT handlers' gripper track)
@@ -80,7 +82,7 @@ META_FILE = f"{DATASET_NAME}_meta.json"
 STATS_FILE = f"{DATASET_NAME}_meta_norm_stats.json"  # ensure_norm_stats' cache name for META_FILE
 DEG_PER_RAD = 180.0 / math.pi
 RAD_PER_DEG = math.pi / 180.0  # what the handler multiplies by
-REQUIRED_TOPICS = (topics.ROBOT_STATE, *(topics.image_topic(camera) for camera in CAMERA_KEYS))
+REQUIRED_TOPICS = (names.ROBOT_STATE, *(names.image_topic(camera) for camera in CAMERA_KEYS))
 COMPRESSIONS: dict[str, dict] = {
     "gzip": {"compression": "gzip", "compression_opts": 1},  # any HDF5 reader; ~6x on rendered images
     "lzf": {"compression": "lzf"},  # faster both ways, h5py only (what the training code uses)
@@ -208,7 +210,7 @@ def check_recording(path: Path, *, include_rollouts: bool = False) -> None:
         if problem is not None:
             raise ExportError(f"{path}: {problem}")
         for camera in CAMERA_KEYS:
-            topic = topics.image_topic(camera)
+            topic = names.image_topic(camera)
             message = next(recording.messages(topic))
             shape = _decode_jpeg(message.data.data, f"{path} {topic}").shape
             if shape != IMAGE_SHAPE:
@@ -232,9 +234,9 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
         truth = scene_truth(recording.metadata)
         state_ns, values = [], []
         images: dict[str, tuple[list[int], list[bytes]]] = {camera: ([], []) for camera in CAMERA_KEYS}
-        image_topics = {topics.image_topic(camera): camera for camera in CAMERA_KEYS}
+        image_topics = {names.image_topic(camera): camera for camera in CAMERA_KEYS}
         for message in recording.messages(REQUIRED_TOPICS):
-            if message.topic == topics.ROBOT_STATE:
+            if message.topic == names.ROBOT_STATE:
                 state = topics.arm_state_from_message(message.data)
                 state_ns.append(message.log_time_ns)
                 values.append([*state.q, state.gripper_m])
@@ -283,7 +285,7 @@ def _write_episode(source: Path, output: Path, compression: str) -> tuple[Export
             f.attrs["start_ns"] = int(ticks[0])
             f.attrs["joint_units"] = "deg"
             f.attrs["gripper_units"] = "m"
-            f.attrs["joint_states_source"] = topics.ROBOT_STATE
+            f.attrs["joint_states_source"] = names.ROBOT_STATE
         os.replace(partial, output)
     finally:
         partial.unlink(missing_ok=True)

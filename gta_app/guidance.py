@@ -16,8 +16,8 @@ import re
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-from gta_app.messages import Box, Guidance, Point, Trace
 from gta_app.policy.prompt import place_phrase_written, reserved_token_in
+from gta_core.messages import Box, Guidance, Point, Trace
 
 _GRAMMAR: tuple[tuple[str, str], ...] = (
     ("p X Y [phrase]", "affordance point"),

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from gta_app.messages import Box, Guidance, Point, Trace
-from gta_app.policy.cot import CoT, model_box_to_pixels, model_to_pixels
+from gta_app.policy.cot import model_box_to_pixels, model_to_pixels
+from gta_core.messages import Box, CoT, Guidance, Point, Trace
 
 RGBA = tuple[float, float, float, float]
 MODEL_RGBA: RGBA = (0.0, 0.78, 1.0, 1.0)

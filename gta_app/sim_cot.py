@@ -34,11 +34,11 @@ from calibration.camera_model import CameraModel
 from drivers.piper.kinematics import flange_pose
 from drivers.sim_expert import grasp_point
 from drivers.sim_scene import NEAR_M, SceneObject, SimScene, object_mesh, transform
-from gta_app.policy.cot import CoT
 from gta_app.policy.prompt import PATH_POINTS, resample_path, to_model_point
+from gta_core.messages import CoT
+from gta_core.names import PRIMARY
 
 DETECTOR = "seed_vl"  # the first of the reference's detector_priority
-PRIMARY = "primary"
 PixelBox = tuple[float, float, float, float]
 
 

@@ -39,11 +39,16 @@ import rerun.blueprint as rrb
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
-from gta_app.messages import (
+from gta_app.overlays import GUIDANCE_RGBA, MODEL_RGBA, OBJECT_RGBA, cot_in_pixels
+from gta_app.recording import topics
+from gta_app.recording.reader import Recording, Truncation
+from gta_core import names
+from gta_core.messages import (
     STATE_NAMES,
     ActionChunk,
     ArmState,
     Box,
+    CoT,
     Event,
     Frame,
     Guidance,
@@ -53,15 +58,11 @@ from gta_app.messages import (
     ReasoningState,
     Trace,
 )
-from gta_app.overlays import GUIDANCE_RGBA, MODEL_RGBA, OBJECT_RGBA, cot_in_pixels
-from gta_app.policy.cot import CoT
-from gta_app.recording import topics
-from gta_app.recording.reader import Recording, Truncation
+from gta_core.names import PRIMARY
 
 log = logging.getLogger(__name__)
 
 TIMELINE = "time"
-PRIMARY = "primary"
 WRIST = "wrist"
 SINKS = "none, spawn, web, or a file path ending in .rrd"
 
@@ -556,9 +557,9 @@ def play(
     """
     if speed < 0 or not math.isfinite(speed):
         raise ValueError(f"speed must be a finite number >= 0 (0 = as fast as possible), got {speed}")
-    cameras = {topics.image_topic(name): name for name in topics.CAMERAS}
-    wanted = [*cameras, topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.REASONING, topics.CHUNK,
-              topics.GUIDANCE, topics.EVENTS]  # fmt: skip
+    cameras = {names.image_topic(name): name for name in names.CAMERA_ROLES}
+    wanted = [*cameras, names.ROBOT_STATE, names.ROBOT_COMMAND, names.REASONING, names.CHUNK,
+              names.GUIDANCE, names.EVENTS]  # fmt: skip
     per_topic: dict[str, int] = {}
     stopped = None
     started = clock()
@@ -584,15 +585,15 @@ def play(
                 viewer.log_jpeg(cameras[topic], stamp, image.data)
             else:
                 viewer.log_frame(topics.decode_frame(image, cameras[topic], message.sequence, stamp_ns=stamp))
-        elif topic == topics.ROBOT_STATE:
+        elif topic == names.ROBOT_STATE:
             viewer.log_state(topics.arm_state_from_message(JointStates.FromString(data)))
-        elif topic == topics.ROBOT_COMMAND:
+        elif topic == names.ROBOT_COMMAND:
             viewer.log_command(topics.command_from_message(JointStates.FromString(data)))
-        elif topic == topics.REASONING:
+        elif topic == names.REASONING:
             viewer.log_reasoning(reasoning_from_json(data))
-        elif topic == topics.CHUNK:
+        elif topic == names.CHUNK:
             viewer.log_chunk(topics.chunk_from_json(data))
-        elif topic == topics.GUIDANCE:
+        elif topic == names.GUIDANCE:
             viewer.log_guidance_event(topics.guidance_from_json(data, stamp))
         else:
             viewer.log_event(topics.event_from_json(data, stamp))

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gta_app.messages import ArmState, Intrinsics
+from gta_core.messages import ArmState, Intrinsics
 
 
 def textured_image(height: int, width: int, phase: float = 0.0) -> np.ndarray:
@@ -47,8 +47,8 @@ def write_replay_source(path, seconds: float, *, fps: float = 15.0, state_hz: fl
     and arm states, through the real recorder (at most 4 s at 15 fps: the frame queue holds 120)."""
     import math
 
-    from gta_app.messages import Frame
     from gta_app.recording.writer import Recorder
+    from gta_core.messages import Frame
 
     t0 = 1_765_000_000_000_000_000
     q = np.array([0.0, 1.2, -1.0, 0.0, 0.4, 0.0])

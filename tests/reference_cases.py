@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from gta_app.messages import ArmState, Box, Frame, Guidance, Point, Trace
 from gta_app.policy.policy import Policy
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.tiny import write_tiny_checkpoint
+from gta_core.messages import ArmState, Box, Frame, Guidance, Point, Trace
 
 GOLDEN_PATH = Path(__file__).parent / "golden" / "reference.json"
 TASK = "pick up the red cube and put it in the bowl"

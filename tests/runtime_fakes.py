@@ -6,9 +6,9 @@ import threading
 
 import numpy as np
 
-from gta_app.clock import wall_ns
-from gta_app.messages import ArmState, Frame, frozen_array
-from gta_app.runtime.slots import LatestSlot
+from gta_core.clock import wall_ns
+from gta_core.messages import ArmState, Frame, frozen_array
+from gta_core.slots import LatestSlot
 
 
 class FakeArm:

@@ -22,7 +22,7 @@ from calibration.camera_model import (
 )
 from drivers.piper.kinematics import flange_pose
 from gta_app.config import load_config
-from gta_app.messages import Intrinsics
+from gta_core.messages import Intrinsics
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 

@@ -15,7 +15,7 @@ from calibration.capture import CaptureSession, MotionError, move_to, still_fram
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError
 from calibration.procedure import firmware_speed_percent
-from gta_app.messages import ArmState, Frame
+from gta_core.messages import ArmState, Frame
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 START = np.array([0.0, 1.4, -1.1, 0.0, 1.0, 0.0])

@@ -6,13 +6,13 @@ import time
 import pytest
 
 from gta_app.guidance import MAX_LINE_CHARS, GuidanceError, parse_line
-from gta_app.messages import Box, Event, Guidance, Point, ReasoningState, Trace
 from gta_app.policy.cot import parse_cot
 from gta_app.policy.prompt import build_instruction
 from gta_app.runtime.console import Console, Status, collect_status, describe_guidance
 from gta_app.runtime.control import ChunkInfo, ControlStats
-from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import WorkerStats
+from gta_core.messages import Box, Event, Guidance, Point, ReasoningState, Trace
+from gta_core.slots import DirectiveHolder, ReasoningCache
 
 SIZE = (640, 480)
 TASK = "put the red cube in the bowl"

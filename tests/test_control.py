@@ -7,11 +7,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from runtime_fakes import FakeArm, FakeCamera
 
-from gta_app.clock import wall_ns
-from gta_app.messages import ActionChunk, ReasoningState, frozen_array
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig, piper_limits
-from gta_app.runtime.slots import ReasoningCache
+from gta_core.clock import wall_ns
+from gta_core.messages import ActionChunk, ReasoningState, frozen_array
+from gta_core.slots import ReasoningCache
 
 TICK_NS = 5_000_000
 DT = 1 / 30

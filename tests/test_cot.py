@@ -8,7 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from gta_app.policy.cot import COT_TOKENS, CoT, format_cot, model_box_to_pixels, model_to_pixels, parse_cot
+from gta_app.policy.cot import COT_TOKENS, format_cot, model_box_to_pixels, model_to_pixels, parse_cot
+from gta_core.messages import CoT
 
 FULL = (
     "<|cot_start|><TASK>put the red cup in the bowl</TASK>\n"

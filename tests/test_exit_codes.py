@@ -11,9 +11,9 @@ import sys
 import time
 from collections.abc import Callable
 
-from gta_app.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.recording.reader import open_recording, recover
+from gta_core.exit_codes import EXIT_FAILED, EXIT_OK, EXIT_RECORDING, EXIT_USAGE
 from recording_samples import chunk_offsets, corrupt_chunk, write_replay_source
 
 APP = [sys.executable, "-m", "gta_app"]

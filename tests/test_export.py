@@ -16,11 +16,11 @@ from typer.testing import CliRunner
 from drivers.piper import codec
 from gta_app.cli import app
 from gta_app.export import ExportError, export_gta_hdf5, nearest, tick_stamps
-from gta_app.messages import CanFrame, Frame
 from gta_app.policy.action_space import JointSpace
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
+from gta_core.messages import CanFrame, Frame
 
 T0_NS = 1_700_000_000_000_000_000
 STATE_PERIOD_NS = 5_000_000  # 200 Hz

@@ -28,8 +28,8 @@ from gta_app.guidance import (
     guidance_from_flags,
     parse_line,
 )
-from gta_app.messages import Box, Guidance, Point, Trace
 from gta_app.policy.prompt import build_instruction
+from gta_core.messages import Box, Guidance, Point, Trace
 
 SIZE = (640, 480)
 KNOWN = "p, b, place, t, clear, task, stop, go, quit, help"

@@ -17,7 +17,7 @@ from drivers.piper import codec
 from drivers.piper.arm import PiperArm, PiperConnectionError
 from drivers.piper.leader import LeaderDecoder, LeaderSilentError, PiperLeader
 from drivers.piper.sim import SimPiper
-from gta_app.messages import CanFrame, JointCommand
+from gta_core.messages import CanFrame, JointCommand
 
 # One leader control cycle as it appears on the wire: J1 1 deg, J2 -1 deg (the vendor's
 # vector), J3 100 deg, J4 -100 deg, J5 0, J6 30 deg; gripper 50 mm, 1 N*m, enabled.

@@ -16,7 +16,7 @@ from drivers.piper import codec
 from drivers.piper.arm import PiperArm, PiperConnectionError
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD
 from drivers.piper.sim import SimPiper
-from gta_app.messages import ArmState, CanFrame
+from gta_core.messages import ArmState, CanFrame
 
 Q_START = np.array([0.0, 0.6, -0.6, 0.0, 0.2, 0.0])
 

@@ -9,13 +9,12 @@ import pytest
 import torch
 from torch._dynamo.testing import CompileCounter
 
-from gta_app.messages import ArmState, Box, Frame, Guidance, Point, ReasoningState
 from gta_app.policy.checkpoint import load_checkpoint
-from gta_app.policy.cot import CoT
 from gta_app.policy.flow import GraphedLoop
 from gta_app.policy.policy import Capture, Policy
 from gta_app.policy.tiny import TINY_NORM_STATS, write_tiny_checkpoint
 from gta_app.policy.vision import Patches, VisionEncoder
+from gta_core.messages import ArmState, Box, CoT, Frame, Guidance, Point, ReasoningState
 
 torch.set_num_threads(1)
 

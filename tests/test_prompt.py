@@ -6,7 +6,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gta_app.messages import Box, Guidance, Point, Trace
 from gta_app.policy.cot import model_to_pixels
 from gta_app.policy.prompt import (
     build_instruction,
@@ -17,6 +16,7 @@ from gta_app.policy.prompt import (
     to_model_box,
     to_model_point,
 )
+from gta_core.messages import Box, Guidance, Point, Trace
 
 CAMERA = (640, 480)
 BOX_TAG = "<|box_start|>(312,312),(468,520)<|box_end|>"

@@ -21,16 +21,16 @@ import pytest
 import tomlkit
 from typer.testing import CliRunner
 
-import drivers.sim_cell
 from drivers.piper.sim import SimPiper
+import drivers.sim_cell
 from drivers.sim_expert import SimExpert
 from gta_app.cli import app
 from gta_app.config import load_config
 from gta_app.demonstrations import place_anchor, target_object
-from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.state_cycles import check_state_cycles
 from gta_app.runtime.cell import scene_layout
+from gta_core import names
 
 DURATION_S = "4.5"  # the expert's pick lifts the cup about 3.5 s in
 
@@ -112,26 +112,26 @@ def test_the_kept_demonstration_has_every_stream_and_its_metadata(session) -> No
         counts: dict[str, int] = {}
         for message in recording.messages(decode=False):
             counts[message.topic] = counts.get(message.topic, 0) + 1
-        can_ids = [m.data["id"] for m in recording.messages(topics.CAN_RX)]
+        can_ids = [m.data["id"] for m in recording.messages(names.CAN_RX)]
         status_frames, joint_command_frames = can_ids.count(0x2A1), can_ids.count(0x155)
         span_s = (recording.end_ns - recording.start_ns) / 1e9
-        events = [m.data for m in recording.messages(topics.EVENTS)]
+        events = [m.data for m in recording.messages(names.EVENTS)]
         commands = list(recording.commands())
         states = list(recording.states())
     assert float(DURATION_S) - 0.3 < span_s < float(DURATION_S) + 0.8, span_s
     # Rates well below nominal (30 fps, 200 Hz) still pass: a loaded machine slows the simulation.
     for camera in ("primary", "wrist"):
-        assert counts[topics.image_topic(camera)] > 10 * span_s, counts
-        assert counts[topics.calibration_topic(camera)] == 1
+        assert counts[names.image_topic(camera)] > 10 * span_s, counts
+        assert counts[names.calibration_topic(camera)] == 1
     # One follower state per feedback cycle (each 0x2A1 heard), whatever the machine's load.
-    assert abs(counts[topics.ROBOT_STATE] - status_frames) <= 3 and status_frames > 100 * span_s, (counts, status_frames)
-    assert counts[topics.TF] >= counts[topics.ROBOT_STATE]
+    assert abs(counts[names.ROBOT_STATE] - status_frames) <= 3 and status_frames > 100 * span_s, (counts, status_frames)
+    assert counts[names.TF] >= counts[names.ROBOT_STATE]
     assert all(a.stamp_ns < b.stamp_ns for a, b in zip(states, states[1:]))
-    assert counts[topics.ROBOT_COMMAND] > 100 * span_s, counts
+    assert counts[names.ROBOT_COMMAND] > 100 * span_s, counts
     # Raw CAN: the follower's whole feedback (14 frames a cycle or more) and every leader command.
-    assert counts[topics.CAN_RX] > 14 * status_frames, counts
-    assert abs(joint_command_frames - counts[topics.ROBOT_COMMAND]) <= 3, (joint_command_frames, counts)
-    assert topics.CAN_TX not in counts
+    assert counts[names.CAN_RX] > 14 * status_frames, counts
+    assert abs(joint_command_frames - counts[names.ROBOT_COMMAND]) <= 3, (joint_command_frames, counts)
+    assert names.CAN_TX not in counts
     kinds = [e["kind"] for e in events]
     assert kinds[0] == "episode_start" and kinds[-1] == "episode_end"
     assert "grasp" in kinds and "success" in kinds
@@ -159,9 +159,9 @@ def test_the_kept_demonstration_exports_in_degrees_at_30_hz_with_matching_statis
     result = CliRunner().invoke(app, ["export", str(path), "--format", "gta-hdf5", "-o", str(dataset)])
     assert result.exit_code == 0, result.output
     with open_recording(path) as recording:
-        stamps = np.array([m.log_time_ns for m in recording.messages(topics.ROBOT_STATE, decode=False)])
+        stamps = np.array([m.log_time_ns for m in recording.messages(names.ROBOT_STATE, decode=False)])
         recorded = np.array([[*s.q, s.gripper_m] for s in recording.states()])
-        primary = [(m.log_time_ns, m.data.data) for m in recording.messages(topics.image_topic("primary"))]
+        primary = [(m.log_time_ns, m.data.data) for m in recording.messages(names.image_topic("primary"))]
     with h5py.File(dataset / f"{path.stem}.hdf5", "r") as f:
         js = f["joint_states"][()]
         t_s = f["timestamps"][()]
@@ -252,7 +252,7 @@ def test_a_leader_that_falls_silent_mid_episode_is_recorded_as_a_fault(tmp_path:
     faults = [e for e in episode.events if e.kind == "fault" and e.message.startswith("leader")]
     assert [e.message for e in faults] == ["leader arm silent for over 0.25 s"]
     with open_recording(episode.path) as recording:
-        recorded = [m.data for m in recording.messages(topics.EVENTS)]
+        recorded = [m.data for m in recording.messages(names.EVENTS)]
         last_command_ns = list(recording.commands())[-1].stamp_ns
     assert {"kind": "fault", "message": "leader arm silent for over 0.25 s"} in recorded
     assert faults[0].stamp_ns - last_command_ns > 0.25e9
@@ -324,8 +324,8 @@ def test_a_placing_demonstration_puts_the_object_down_beside_the_other(tmp_path:
     with open_recording(path) as recording:
         place = json.loads(recording.metadata["place"])
         layout = json.loads(recording.metadata["layout"])
-        kinds = [m.data["kind"] for m in recording.messages(topics.EVENTS)]
-        drops = [m.data["message"] for m in recording.messages(topics.EVENTS) if m.data["kind"] == "drop"]
+        kinds = [m.data["kind"] for m in recording.messages(names.EVENTS)]
+        drops = [m.data["message"] for m in recording.messages(names.EVENTS) if m.data["kind"] == "drop"]
     assert kinds.index("grasp") < kinds.index("success") < kinds.index("drop")
     assert drops == ["released red cup; it dropped to the table"]
     blue = next(o for o in layout["objects"] if o["name"] == "blue cup")["pose"]
@@ -355,5 +355,5 @@ def test_a_stop_signal_ends_the_take_closed_and_kept_and_stops_recording(tmp_pat
     assert f"stopped by {what}" in stderr and "Traceback" not in stderr
     [path] = out.glob("*.mcap")  # the one take, kept; no second one began
     with open_recording(path) as recording:  # reopens: footer written
-        ends = [m.data["message"] for m in recording.messages(topics.EVENTS) if m.data["kind"] == "episode_end"]
+        ends = [m.data["message"] for m in recording.messages(names.EVENTS) if m.data["kind"] == "episode_end"]
     assert len(ends) == 1 and ends[0].startswith(f"ended early ({what})")

@@ -15,11 +15,12 @@ from mcap.writer import IndexType, Writer
 from typer.testing import CliRunner
 
 from gta_app.cli import app
-from gta_app.messages import CanFrame, Event, Frame
 from gta_app.recording import topics
 from gta_app.recording.inspect import inspect_recording
 from gta_app.recording.reader import RecordingError, open_recording, recover
 from gta_app.recording.writer import Recorder
+from gta_core import names
+from gta_core.messages import CanFrame, Event, Frame
 from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 
 HERE = Path(__file__).parent
@@ -29,8 +30,8 @@ CHILD = """
 import sys, time
 import numpy as np
 sys.path.insert(0, {here!r})
-from gta_app.clock import wall_ns
-from gta_app.messages import CanFrame, Event, Frame
+from gta_core.clock import wall_ns
+from gta_core.messages import CanFrame, Event, Frame
 from gta_app.recording.writer import Recorder
 from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 
@@ -78,17 +79,17 @@ def test_recovery_keeps_everything_older_than_a_second_before_the_kill(killed, t
     path, printed, kill_ns = killed
     with open_recording(path) as truncated:
         assert truncated.truncated and truncated.truncation.offset <= path.stat().st_size
-        readable = [m.log_time_ns for m in truncated.messages(topics.ROBOT_STATE)]
+        readable = [m.log_time_ns for m in truncated.messages(names.ROBOT_STATE)]
 
     report = recover(path, tmp_path / "fixed.mcap")
     assert report.truncation is not None and report.metadata == 1
     with open_recording(tmp_path / "fixed.mcap") as fixed:
         assert not fixed.truncated
         assert fixed.metadata["task"] == "killed mid-episode"
-        kept = [m.log_time_ns for m in fixed.messages(topics.ROBOT_STATE)]
-        events = [m.data["kind"] for m in fixed.messages(topics.EVENTS)]
+        kept = [m.log_time_ns for m in fixed.messages(names.ROBOT_STATE)]
+        events = [m.data["kind"] for m in fixed.messages(names.EVENTS)]
     assert kept == readable == sorted(kept)
-    assert report.per_topic[topics.ROBOT_STATE] == len(kept)
+    assert report.per_topic[names.ROBOT_STATE] == len(kept)
     assert set(kept) <= set(printed)
     # Flushed once a second: what was recorded over ~1 s before the kill is on disk (0.25 s of slack
     # for scheduling on a busy machine).
@@ -104,8 +105,8 @@ def test_inspect_says_truncated_and_still_reports_what_is_readable(killed, tmp_p
     report = inspect_recording(path)
     assert report.truncation is not None
     counts = {t.topic: t.count for t in report.topics}
-    assert counts[topics.ROBOT_STATE] > 50 and abs(counts[topics.CAN_RX] - counts[topics.ROBOT_STATE]) <= 1  # a flush may split a tick
-    rate = next(t.rate_hz for t in report.topics if t.topic == topics.ROBOT_STATE)
+    assert counts[names.ROBOT_STATE] > 50 and abs(counts[names.CAN_RX] - counts[names.ROBOT_STATE]) <= 1  # a flush may split a tick
+    rate = next(t.rate_hz for t in report.topics if t.topic == names.ROBOT_STATE)
     assert 20 < rate < 210
 
     result = CliRunner().invoke(app, ["inspect", str(path)])
@@ -147,12 +148,12 @@ def test_inspect_reports_rates_and_stream_gaps_but_not_quiet_topics(tmp_path):
         recorder.record_event(Event(T0, "episode_start", "go"))
         recorder.record_event(Event(T0 + 2_500_000_000, "episode_end", "done"))
     report = inspect_recording(path, gap_threshold_s=0.2)
-    (state,) = [t for t in report.topics if t.topic == topics.ROBOT_STATE]
+    (state,) = [t for t in report.topics if t.topic == names.ROBOT_STATE]
     assert state.count == 200 and state.largest_gap_ns == 800_000_000
     assert state.rate_hz == pytest.approx(199 / 2.78)
-    assert [(g.topic, g.start_ns, g.length_ns) for g in report.gaps] == [(topics.ROBOT_STATE, T0 + 990_000_000, 800_000_000)]
+    assert [(g.topic, g.start_ns, g.length_ns) for g in report.gaps] == [(names.ROBOT_STATE, T0 + 990_000_000, 800_000_000)]
     assert report.duration_s == pytest.approx(2.78) and report.truncation is None
-    assert topics.CAN_RX in report.empty_topics
+    assert names.CAN_RX in report.empty_topics
 
 
 def _finished_recording(path: Path) -> None:
@@ -170,7 +171,7 @@ def test_any_cut_reads_a_clean_prefix_of_chunks_and_recovers(tmp_path, keep):
     whole = tmp_path / "whole.mcap"
     _finished_recording(whole)
     with open_recording(whole) as recording:
-        all_states = [m.log_time_ns for m in recording.messages(topics.ROBOT_STATE)]
+        all_states = [m.log_time_ns for m in recording.messages(names.ROBOT_STATE)]
         total = sum(1 for _ in recording.messages())
     cut = tmp_path / "cut.mcap"
     shutil.copy(whole, cut)
@@ -178,15 +179,15 @@ def test_any_cut_reads_a_clean_prefix_of_chunks_and_recovers(tmp_path, keep):
 
     with open_recording(cut) as recording:
         assert recording.truncated
-        states = [m.log_time_ns for m in recording.messages(topics.ROBOT_STATE)]
+        states = [m.log_time_ns for m in recording.messages(names.ROBOT_STATE)]
         readable = sum(1 for _ in recording.messages())
     assert states == all_states[: len(states)]  # a prefix: nothing invented, nothing reordered
     assert 0 < len(states) and readable < total
     report = recover(cut, tmp_path / "fixed.mcap")
-    assert report.per_topic[topics.ROBOT_STATE] == len(states)
+    assert report.per_topic[names.ROBOT_STATE] == len(states)
     assert report.truncation.offset <= cut.stat().st_size
     with open_recording(tmp_path / "fixed.mcap") as fixed:
-        assert [m.log_time_ns for m in fixed.messages(topics.ROBOT_STATE)] == states
+        assert [m.log_time_ns for m in fixed.messages(names.ROBOT_STATE)] == states
 
 
 def test_a_cut_in_the_summary_is_truncated_but_loses_no_message(tmp_path):
@@ -234,13 +235,13 @@ def test_files_without_message_indexes_are_read_in_full(tmp_path):
         writer = Writer(f, index_types=IndexType.CHUNK | IndexType.METADATA)
         writer.start()
         writer.add_metadata(topics.EPISODE_METADATA, {"schema_version": "1"})
-        channel = writer.register_channel(topics.EVENTS, "json", writer.register_schema("gta_app.Event", "jsonschema", b"{}"))
+        channel = writer.register_channel(names.EVENTS, "json", writer.register_schema("gta_app.Event", "jsonschema", b"{}"))
         writer.add_message(channel, T0 + 2, b'{"kind":"hold","message":"b"}', T0 + 2)
         writer.add_message(channel, T0 + 1, b'{"kind":"resume","message":"a"}', T0 + 1)
         writer.finish()
     with open_recording(path) as recording:
         assert not recording.truncated
-        assert [(m.log_time_ns, m.data["kind"]) for m in recording.messages(topics.EVENTS)] == [
+        assert [(m.log_time_ns, m.data["kind"]) for m in recording.messages(names.EVENTS)] == [
             (T0 + 1, "resume"), (T0 + 2, "hold")]
 
 

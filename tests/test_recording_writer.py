@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from gta_app.messages import ActionChunk, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
-from gta_app.policy.cot import CoT
 from gta_app.recording import topics
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder, default_recording_path
+from gta_core import names
+from gta_core.messages import ActionChunk, Box, CanFrame, CoT, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 from recording_samples import INTRINSICS, SampleCamera, arm_state, textured_image
 
 T0 = 1_765_000_000_123_456_789
@@ -46,13 +46,13 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
                              applied=True, error=None, instruction="pick the cup")
     wrist_pose = rotation_z(0.3)
     wrist_pose[:3, 3] = (0.01, -0.02, 0.05)
-    camera = SampleCamera("wrist", INTRINSICS, topics.FLANGE_FRAME, wrist_pose)
+    camera = SampleCamera("wrist", INTRINSICS, names.FLANGE_FRAME, wrist_pose)
     q = np.array([0.1, 1.2, -0.8, 0.05, -0.4, 1.5])
 
     with Recorder(path, {"task": "put the cup on the plate", "seed": 7, "config": {"rate_hz": 200}}) as recorder:
         recorder.record_frame(Frame("primary", T0, 42, image, INTRINSICS))
         recorder.record_calibration(camera, T0 + 1)
-        recorder.record_transform(topics.BASE_FRAME, topics.FLANGE_FRAME, rotation_z(-1.0), T0 + 2)
+        recorder.record_transform(names.BASE_FRAME, names.FLANGE_FRAME, rotation_z(-1.0), T0 + 2)
         recorder.record_state(arm_state(T0 + 3, q, 0.035))
         recorder.record_command(JointCommand(T0 + 4, q + 0.01, 0.04))
         recorder.record_can(CanFrame(T0 + 8, 0x2A5, bytes.fromhex("0011223344556677"), "rx"))
@@ -74,7 +74,7 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
         by_topic = {m.topic: m for m in recording.messages()}
         assert len(by_topic) == 12
 
-        image_msg = by_topic[topics.image_topic("primary")]
+        image_msg = by_topic[names.image_topic("primary")]
         assert (image_msg.log_time_ns, image_msg.sequence) == (T0, 42)
         assert topics.timestamp_ns(image_msg.data.timestamp) == T0 and image_msg.data.format == "jpeg"
         (frame,) = recording.frames("primary")
@@ -82,17 +82,17 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
         # RGB survives the BGR encoder: a channel swap would cost ~60 grey levels on average.
         assert np.abs(frame.rgb.astype(int) - image.astype(int)).mean() < 4.0
 
-        calibration = by_topic[topics.calibration_topic("wrist")].data
+        calibration = by_topic[names.calibration_topic("wrist")].data
         assert topics.intrinsics_from_calibration(calibration) == INTRINSICS
         assert calibration.frame_id == "wrist_camera"
 
-        transforms = [m for m in recording.messages(topics.TF)]
+        transforms = [m for m in recording.messages(names.TF)]
         assert [(m.data.parent_frame_id, m.data.child_frame_id) for m in transforms] == [
             ("flange", "wrist_camera"), ("base", "flange")]
         np.testing.assert_allclose(topics.pose_from_transform(transforms[0].data), wrist_pose, atol=1e-12)
         np.testing.assert_allclose(topics.pose_from_transform(transforms[1].data), rotation_z(-1.0), atol=1e-12)
 
-        state_msg = by_topic[topics.ROBOT_STATE]
+        state_msg = by_topic[names.ROBOT_STATE]
         assert [j.name for j in state_msg.data.joints] == list(("joint1", "joint2", "joint3", "joint4", "joint5",
                                                                  "joint6", "gripper"))
         (state,) = recording.states()
@@ -100,19 +100,19 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
         (command,) = recording.commands()
         assert command.stamp_ns == T0 + 4 and np.array_equal(command.q, q + 0.01) and command.gripper_m == 0.04
 
-        rx, tx = by_topic[topics.CAN_RX], by_topic[topics.CAN_TX]
+        rx, tx = by_topic[names.CAN_RX], by_topic[names.CAN_TX]
         assert rx.log_time_ns == T0 + 8 and rx.data == {"id": 0x2A5, "data": "0011223344556677", "dlc": 8}
         assert topics.can_from_json(json.dumps(tx.data).encode(), tx.log_time_ns, "tx") == CanFrame(
             T0 + 9, 0x155, b"\xff\x00", "tx")
 
-        r = by_topic[topics.REASONING]
+        r = by_topic[names.REASONING]
         assert r.log_time_ns == T0 + 10
         assert set(r.data) == {"version", "epoch", "source_stamp_ns", "instruction", "cot_text", "cot", "timings"}
         assert r.data["instruction"] == "put the cup on the plate" and r.data["source_stamp_ns"] == T0 + 5
         assert r.data["cot"]["objects"] == [["cup", [100, 200, 300, 400]]]
         assert r.data["cot"]["affordance"] == [210, 305] and r.data["timings"] == {"generate": 812.5}
 
-        annotations = by_topic[topics.ANNOTATIONS].data
+        annotations = by_topic[names.ANNOTATIONS].data
         box, point, path_shape = annotations.points
         assert [(p.x, p.y) for p in box.points] == [(1.5, 2.5), (30.0, 2.5), (30.0, 40.0), (1.5, 40.0)]
         assert box.type == box.LINE_LOOP and point.type == point.POINTS and path_shape.type == path_shape.LINE_STRIP
@@ -120,14 +120,14 @@ def test_every_topic_round_trips_with_exact_stamps_and_values(tmp_path):
         assert [t.text for t in annotations.texts] == ["cup", "grasp"]
         assert (box.outline_color.r, box.outline_color.g) == pytest.approx(topics.COLORS["cot"][:2])
 
-        c = by_topic[topics.CHUNK]
+        c = by_topic[names.CHUNK]
         decoded = topics.chunk_from_json(json.dumps(c.data).encode())
         assert np.array_equal(decoded.actions, chunk_actions) and decoded.dt == 1 / 30 and decoded.epoch == 2
 
-        g = by_topic[topics.GUIDANCE]
+        g = by_topic[names.GUIDANCE]
         assert g.log_time_ns == T0 + 7 and g.data == {"line": "pick 10 20 30 40", "parsed": {"pick": [10, 20, 30, 40]},
                                                      "applied": True, "error": None, "instruction": "pick the cup"}
-        e = by_topic[topics.EVENTS]
+        e = by_topic[names.EVENTS]
         assert (e.log_time_ns, e.data) == (T0 + 12, {"kind": "episode_end", "message": "operator stop"})
         assert json.loads(recording.summary_metadata["dropped"]) == {}
 
@@ -138,10 +138,10 @@ def test_json_channels_carry_their_json_schema(tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     by_topic = {c.topic: (c, summary.schemas[c.schema_id]) for c in summary.channels.values()}
-    channel, schema = by_topic[topics.CAN_RX]
+    channel, schema = by_topic[names.CAN_RX]
     assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
     assert json.loads(schema.data)["required"] == ["id", "data", "dlc"]
-    channel, schema = by_topic[topics.image_topic("wrist")]
+    channel, schema = by_topic[names.image_topic("wrist")]
     assert channel.message_encoding == "protobuf" and schema.name == "foxglove.CompressedImage"
 
 
@@ -162,15 +162,15 @@ def test_full_queue_drops_and_counts_without_blocking_and_logs_the_drops(tmp_pat
     elapsed = time.monotonic() - start
     assert elapsed < 2.0  # 5000 calls against a writer that makes no progress at all
     assert accepted in (20, 21)  # the bounded queue, plus the one the writer holds
-    assert recorder.stats().dropped[topics.CAN_RX] == sent - accepted
+    assert recorder.stats().dropped[names.CAN_RX] == sent - accepted
     gate.set()
     time.sleep(0.3)  # one flush interval or more: the writer reports the drops
     recorder.close()
-    assert recorder.stats().written[topics.CAN_RX] == accepted
+    assert recorder.stats().written[names.CAN_RX] == accepted
 
     with open_recording(path) as recording:
-        assert sum(1 for _ in recording.messages(topics.CAN_RX)) == accepted
-        drops = [m.data for m in recording.messages(topics.EVENTS) if m.data["kind"] == "drop"]
+        assert sum(1 for _ in recording.messages(names.CAN_RX)) == accepted
+        drops = [m.data for m in recording.messages(names.EVENTS) if m.data["kind"] == "drop"]
     assert len(drops) == 1  # rate-limited: one report per flush interval, not one per drop
     assert drops[0]["message"].endswith(f"dropped {sent - accepted} messages: /can/rx {sent - accepted}")
 
@@ -191,10 +191,10 @@ def test_slow_writer_keeps_up_with_what_fits_and_counts_the_rest(tmp_path, monke
         time.sleep(0.0005)
     recorder.close()
     stats = recorder.stats()
-    assert stats.written[topics.CAN_RX] == sum(results) and stats.dropped[topics.CAN_RX] == results.count(False) > 0
+    assert stats.written[names.CAN_RX] == sum(results) and stats.dropped[names.CAN_RX] == results.count(False) > 0
     with open_recording(path) as recording:
-        kept = [m.log_time_ns - T0 for m in recording.messages(topics.CAN_RX)]
-        reported = sum(int(m.data["message"].rsplit(" ", 1)[1]) for m in recording.messages(topics.EVENTS)
+        kept = [m.log_time_ns - T0 for m in recording.messages(names.CAN_RX)]
+        reported = sum(int(m.data["message"].rsplit(" ", 1)[1]) for m in recording.messages(names.EVENTS)
                        if m.data["kind"] == "drop")
     assert kept == [i for i, ok in enumerate(results) if ok]  # exactly the accepted ones, in order
     assert reported == results.count(False)
@@ -205,7 +205,7 @@ def test_a_camera_not_named_at_start_gets_its_channels_on_first_frame(tmp_path):
     with Recorder(path, {"task": "t"}, cameras=("primary",)) as recorder:
         recorder.record_frame(Frame("side", T0, 5, textured_image(48, 64)))
     with open_recording(path) as recording:
-        assert topics.image_topic("side") in recording.topics and topics.image_topic("wrist") not in recording.topics
+        assert names.image_topic("side") in recording.topics and names.image_topic("wrist") not in recording.topics
         (frame,) = recording.frames("side")
         assert (frame.camera, frame.stamp_ns, frame.seq) == ("side", T0, 5)
 
@@ -233,7 +233,7 @@ def test_close_is_idempotent_and_late_records_are_counted_as_dropped(tmp_path):
     recorder.close()
     recorder.close()
     assert recorder.record_event(Event(T0, "hold", "late")) is False
-    assert recorder.stats().dropped == {topics.EVENTS: 1}
+    assert recorder.stats().dropped == {names.EVENTS: 1}
 
 
 def test_write_failure_is_surfaced_through_error_and_close(tmp_path):
@@ -241,7 +241,7 @@ def test_write_failure_is_surfaced_through_error_and_close(tmp_path):
     script = textwrap.dedent(
         f"""
         import resource, signal, sys, time
-        from gta_app.messages import Frame
+        from gta_core.messages import Frame
         from gta_app.recording.writer import Recorder, RecorderError
         sys.path.insert(0, {str(__import__("pathlib").Path(__file__).parent)!r})
         from recording_samples import textured_image

@@ -11,8 +11,7 @@ from typer.testing import CliRunner
 
 from gta_app.cli import app
 from gta_app.guidance import describe, parse_line
-from gta_app.messages import ActionChunk, Event, Frame, GuidanceEvent, JointCommand, ReasoningState, frozen_array
-from gta_app.policy.cot import CoT, format_cot, model_box_to_pixels
+from gta_app.policy.cot import format_cot, model_box_to_pixels
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
 from gta_app.viewer import (
@@ -24,6 +23,7 @@ from gta_app.viewer import (
     joint_path,
     play,
 )
+from gta_core.messages import ActionChunk, CoT, Event, Frame, GuidanceEvent, JointCommand, ReasoningState, frozen_array
 from recording_samples import INTRINSICS, arm_state, textured_image
 from rrd_contents import read_rrd, rgba, timed
 

@@ -9,8 +9,8 @@ import pytest
 
 from drivers.base import Arm, Camera
 from drivers.replay import ReplayArm, ReplayCamera, ReplayClock
-from gta_app.messages import Frame
 from gta_app.recording.writer import Recorder
+from gta_core.messages import Frame
 from recording_samples import INTRINSICS, SampleCamera, arm_state, textured_image
 
 T0 = 1_765_000_000_000_000_000

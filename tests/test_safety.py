@@ -5,9 +5,9 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
-from gta_app.messages import ArmState, frozen_array
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig, piper_limits
-from gta_app.runtime.slots import ReasoningPace
+from gta_core.messages import ArmState, frozen_array
+from gta_core.slots import ReasoningPace
 
 LIMITS = piper_limits([1.5] * 6, 0.1)
 LOWER, UPPER = LIMITS.lower, LIMITS.upper

@@ -13,10 +13,10 @@ from sim_poses import grasp_q
 from calibration.camera_model import load_camera_models
 from drivers.base import Arm, Camera
 from drivers.piper.arm import PiperConnectionError
-from drivers.sim_cell import SimCell
 from drivers.piper.kinematics import flange_pose
+from drivers.sim_cell import SimCell
 from drivers.sim_scene import FINGER_CENTER_Z_M, FINGER_SIZE_M, GRIPPER_RGB, load_scene
-from gta_app.messages import CanFrame, Event
+from gta_core.messages import CanFrame, Event
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 

@@ -15,7 +15,7 @@ from drivers.piper.leader import LeaderDecoder
 from drivers.sim_cell import SimCell
 from drivers.sim_expert import SimExpert
 from drivers.sim_scene import SceneObject, SimScene
-from gta_app.messages import Event
+from gta_core.messages import Event
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 

@@ -14,7 +14,7 @@ from calibration.camera_model import CameraModel, load_camera_models
 from drivers.base import Camera
 from drivers.piper.kinematics import flange_pose
 from drivers.sim_scene import FINGER_CENTER_Z_M, LIGHT_DIR, SHADOW_RGB, SceneObject, SimCamera, SimScene, load_scene
-from gta_app.messages import Event
+from gta_core.messages import Event
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 MODELS = load_camera_models(SIM_SETUP)

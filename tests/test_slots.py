@@ -4,8 +4,8 @@ import time
 import numpy as np
 import pytest
 
-from gta_app.messages import Guidance, Point, ReasoningState
-from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+from gta_core.messages import Guidance, Point, ReasoningState
+from gta_core.slots import DirectiveHolder, ReasoningCache
 
 
 def state(version: int, epoch: int = 0, stamp_ns: int = 1) -> ReasoningState:

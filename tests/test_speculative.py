@@ -8,7 +8,6 @@ import torch
 from torch._dynamo.testing import CompileCounter
 
 from gta_app.config import SIM_SETUP, load_config
-from gta_app.messages import Box, Frame, Guidance, Point
 from gta_app.policy.checkpoint import load_checkpoint
 from gta_app.policy.policy import Policy
 from gta_app.policy.prompt import build_prompt
@@ -16,6 +15,7 @@ from gta_app.policy.reasoner import Reasoner, Thought
 from gta_app.policy.speculative import DraftAligner, DraftStore
 from gta_app.policy.tiny import write_tiny_checkpoint
 from gta_app.runtime.session import load_policy
+from gta_core.messages import Box, Frame, Guidance, Point
 
 torch.set_num_threads(1)
 

@@ -16,7 +16,6 @@ from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 from gta_app.cli import app
-from gta_app.messages import Frame, Guidance
 from gta_app.policy.checkpoint import load_checkpoint
 from gta_app.policy.cot import box_tag
 from gta_app.policy.policy import Policy
@@ -26,6 +25,7 @@ from gta_app.training.augment import AUG_RATIO, MODES, augment, guidance_for
 from gta_app.training.data import TrainingData
 from gta_app.training.loop import NUM_ACTIONS, TrainSettings, train
 from gta_app.training.objective import Objective, encode
+from gta_core.messages import Frame, Guidance
 
 SIDE = 128  # small views keep the steps fast
 SETTINGS = TrainSettings(steps=4, batch_size=2, save_every=2, seed=3)

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from runtime_fakes import FakeArm, FakeCamera
 
-from gta_app.messages import ActionChunk, ReasoningState, frozen_array
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.safety import SafetyFilter, Transition, WatchdogConfig, piper_limits
-from gta_app.runtime.slots import ReasoningCache
+from gta_core.messages import ActionChunk, ReasoningState, frozen_array
+from gta_core.slots import ReasoningCache
 
 TICK_NS = 5_000_000
 DT = 1 / 30

@@ -19,22 +19,7 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from gta_app.guidance import describe, parse_line
-from gta_app.messages import (
-    STATE_NAMES,
-    ActionChunk,
-    ArmState,
-    Box,
-    Event,
-    Frame,
-    Guidance,
-    GuidanceEvent,
-    JointCommand,
-    Point,
-    ReasoningState,
-    Trace,
-    frozen_array,
-)
-from gta_app.policy.cot import CoT, format_cot, model_box_to_pixels, model_to_pixels
+from gta_app.policy.cot import format_cot, model_box_to_pixels, model_to_pixels
 from gta_app.viewer import (
     GUIDANCE_COLOR,
     MODEL_COLOR,
@@ -44,6 +29,22 @@ from gta_app.viewer import (
     guidance_overlay_path,
     image_path,
     joint_path,
+)
+from gta_core.messages import (
+    STATE_NAMES,
+    ActionChunk,
+    ArmState,
+    Box,
+    CoT,
+    Event,
+    Frame,
+    Guidance,
+    GuidanceEvent,
+    JointCommand,
+    Point,
+    ReasoningState,
+    Trace,
+    frozen_array,
 )
 from rrd_contents import read_rrd, rgba, timed
 

@@ -10,15 +10,15 @@ import torch
 from runtime_fakes import FakeArm, FakeCamera
 
 from drivers.piper.kinematics import flange_pose, inverse_kinematics
-from gta_app.clock import wall_ns
 from gta_app.config import load_config
-from gta_app.messages import ActionChunk, Guidance, Point, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.runtime.control import ControlLoop
 from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
 from gta_app.runtime.session import RunOptions, Session
-from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker, ee6d_chunk_to_joints
+from gta_core.clock import wall_ns
+from gta_core.messages import ActionChunk, Guidance, Point, ReasoningState, frozen_array
+from gta_core.slots import DirectiveHolder, ReasoningCache
 
 
 class FakePolicy:

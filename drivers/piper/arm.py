@@ -40,7 +40,7 @@ import numpy as np
 from drivers.piper import codec
 from drivers.piper.feedback_cycle import CycleAssembler
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, pose_from_xyz_rpy
-from gta_app.messages import ArmState, CanFrame, frozen_array
+from gta_core.messages import ArmState, CanFrame, frozen_array
 
 ARM_STATUS_NAMES = {
     1: "emergency_stop", 2: "no_solution", 3: "singularity", 4: "target_over_limit",

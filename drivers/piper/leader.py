@@ -21,7 +21,7 @@ import can
 
 from drivers.base import FrameTap
 from drivers.piper import codec
-from gta_app.messages import CanFrame, JointCommand, frozen_array
+from gta_core.messages import CanFrame, JointCommand, frozen_array
 
 COMMAND_IDS = frozenset((codec.MOTION_CTRL_2, *codec.JOINT_TARGET_IDS, codec.GRIPPER_COMMAND))
 _CYCLE_IDS = frozenset((*codec.JOINT_TARGET_IDS, codec.GRIPPER_COMMAND))

@@ -11,9 +11,9 @@ from gta_app.eval.expert import ExpertPolicy
 from gta_app.eval.report import Row
 from gta_app.eval.runner import EpisodeResult, PolicyFactory, run_episode
 from gta_app.eval.scenarios import episode_spec
-from gta_app.exit_codes import EXIT_INTERRUPTED, EXIT_USAGE
 from gta_app.policy.checkpoint import CheckpointError
 from gta_app.runtime.session import load_policy
+from gta_core.exit_codes import EXIT_INTERRUPTED, EXIT_USAGE
 
 POLICIES = ("checkpoint", "tiny", "expert")
 

@@ -17,11 +17,10 @@ import numpy as np
 
 from drivers.sim_expert import PickPlan, plan_pick
 from drivers.sim_scene import SimScene
-from gta_app.clock import wall_ns
-from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
-from gta_app.policy.cot import CoT
 from gta_app.policy.prompt import build_instruction
 from gta_app.policy.vision import ImageGeometry
+from gta_core.clock import wall_ns
+from gta_core.messages import ActionChunk, ArmState, CoT, Frame, Guidance, ReasoningState, frozen_array
 
 NUM_ACTIONS = 100
 DT_S = 1.0 / 30.0

@@ -22,12 +22,12 @@ import numpy as np
 
 from drivers.sim_scene import SimScene
 
-from gta_app.clock import monotonic
+from gta_core.clock import monotonic
 from gta_app.config import AppConfig
 from gta_app.eval.judge import SuccessJudge, Verdict
 from gta_app.eval.scenarios import EpisodeSpec
 from gta_app.eval.sheet import thumbnail
-from gta_app.messages import Event, Frame, Guidance, ReasoningState
+from gta_core.messages import Event, Frame, Guidance, ReasoningState
 from gta_app.runtime.session import RunOptions, Session
 
 PolicyFactory = Callable[[Callable[[], "SimScene | None"]], Any]

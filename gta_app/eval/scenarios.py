@@ -18,8 +18,8 @@ from drivers.sim_layout import Layout
 from drivers.sim_scene import FINGER_CENTER_Z_M, SceneObject, SimScene
 from gta_app.config import AppConfig, ConfigError
 from gta_app.guidance import GuidanceError, guidance_from_flags
-from gta_app.messages import Box, Guidance
 from gta_app.runtime.cell import camera_models, scene_layout
+from gta_core.messages import Box, Guidance
 
 SCENARIOS = ("default", "pick-each", "two-red-cups")
 GUIDANCE_MODES = ("none", "box", "point", "trace", "typed-box")

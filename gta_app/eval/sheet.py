@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from gta_app.messages import Frame, Guidance, ReasoningState
 from gta_app.overlays import annotation_layers
+from gta_core.messages import Frame, Guidance, ReasoningState
 
 if TYPE_CHECKING:
     from gta_app.eval.report import Row

@@ -10,7 +10,7 @@ it cannot read becomes a line in `CoT.problems`, and everything it can read is k
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from gta_core.messages import CoT, ModelBox, ModelPoint
 
 COORD_SCALE = 1000
 
@@ -31,27 +31,6 @@ COT_TOKENS: tuple[str, ...] = (
 )
 COT_START, COT_END = COT_TOKENS[0], COT_TOKENS[1]
 BOX_START, BOX_END = "<|box_start|>", "<|box_end|>"  # native Qwen tokens, not added
-
-ModelPoint = tuple[int, int]
-ModelBox = tuple[int, int, int, int]
-
-
-@dataclass(frozen=True, slots=True)
-class CoT:
-    """One parsed chain of thought; coordinates on the 0..1000 model scale.
-
-    `objects` lists (name, box) pairs; an object detected several times appears once per box.
-    """
-
-    task: str | None = None
-    subtasks: tuple[str, ...] = ()
-    current: str | None = None
-    objects: tuple[tuple[str, ModelBox], ...] = ()
-    pick: tuple[str, ModelBox] | None = None
-    place: ModelBox | None = None
-    affordance: ModelPoint | None = None
-    gripper_path: tuple[ModelPoint, ...] = ()
-    problems: tuple[str, ...] = ()
 
 
 # --------------------------------------------------------------------------- writing

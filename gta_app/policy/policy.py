@@ -30,11 +30,9 @@ import numpy as np
 import torch
 
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, flange_pose
-from gta_app.clock import wall_ns
-from gta_app.messages import ActionChunk, ArmState, Frame, Guidance, ReasoningState, frozen_array
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.policy.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
-from gta_app.policy.cot import CoT, parse_cot
+from gta_app.policy.cot import parse_cot
 from gta_app.policy.flow import DEFAULT_STEPS, GraphedLoop, denoise_loop, max_context_length, sample_actions
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.reasoner import STATIC_CACHE_TOKENS, Reasoner
@@ -42,6 +40,8 @@ from gta_app.policy.speculative import DraftStore
 from gta_app.policy.staging import PinnedStaging
 from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import ImageGeometry, VisionEncoder
+from gta_core.clock import wall_ns
+from gta_core.messages import ActionChunk, ArmState, CoT, Frame, Guidance, ReasoningState, frozen_array
 
 
 @dataclass(frozen=True)

@@ -14,8 +14,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from gta_app.messages import Box, Guidance
-from gta_app.policy.cot import COORD_SCALE, COT_END, COT_START, ModelBox, ModelPoint, box_tag, format_point
+from gta_app.policy.cot import COORD_SCALE, COT_END, COT_START, box_tag, format_point
+from gta_core.messages import Box, Guidance, ModelBox, ModelPoint
 
 PATH_POINTS = 5  # `cot_gripper_future_steps` of the released checkpoints
 

@@ -28,8 +28,9 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from gta_app.messages import ArmState, Frame, Intrinsics, JointCommand
 from gta_app.recording import topics
+from gta_core import names
+from gta_core.messages import ArmState, Frame, Intrinsics, JointCommand
 
 # What a record cut off mid-way raises inside the mcap library.
 _CUT = (McapError, ValueError, struct.error, zstandard.ZstdError, EOFError, UnicodeDecodeError)
@@ -280,22 +281,22 @@ class Recording:
 
     def intrinsics(self, camera: str) -> Intrinsics | None:
         """The first recorded calibration of a camera."""
-        for message in self.messages(topics.calibration_topic(camera)):
+        for message in self.messages(names.calibration_topic(camera)):
             return topics.intrinsics_from_calibration(message.data)
         return None
 
     def frames(self, camera: str) -> Iterator[Frame]:
         intrinsics = self.intrinsics(camera)
-        for message in self.messages(topics.image_topic(camera)):
+        for message in self.messages(names.image_topic(camera)):
             yield topics.decode_frame(message.data, camera, message.sequence, stamp_ns=message.log_time_ns,
                                       intrinsics=intrinsics)
 
     def states(self) -> Iterator[ArmState]:
-        for message in self.messages(topics.ROBOT_STATE):
+        for message in self.messages(names.ROBOT_STATE):
             yield topics.arm_state_from_message(message.data)
 
     def commands(self) -> Iterator[JointCommand]:
-        for message in self.messages(topics.ROBOT_COMMAND):
+        for message in self.messages(names.ROBOT_COMMAND):
             yield topics.command_from_message(message.data)
 
     def close(self) -> None:

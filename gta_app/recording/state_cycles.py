@@ -19,6 +19,7 @@ from drivers.piper.arm import CYCLE_SPAN_S
 from drivers.piper.feedback_cycle import CycleAssembler
 from gta_app.recording import topics
 from gta_app.recording.reader import Recording
+from gta_core import names
 
 _JOINT_SHAPED = {**{i: k for k, i in enumerate(codec.JOINT_FEEDBACK_IDS)},
                  **{i: k for k, i in enumerate(codec.JOINT_TARGET_IDS)}}
@@ -38,7 +39,7 @@ class StateCycleReport:
         if not self.wrong:
             return None
         at = (self.first_wrong_ns - start_ns) / 1e9 if self.first_wrong_ns is not None else 0.0
-        return (f"{self.wrong} of {self.states} {topics.ROBOT_STATE} samples hold joints that are not their own "
+        return (f"{self.wrong} of {self.states} {names.ROBOT_STATE} samples hold joints that are not their own "
                 f"feedback cycle's (first at {at:.3f} s: {self.first_reason}); they were recorded by a driver "
                 "that mixed feedback cycles or took a leader arm's commands for feedback, and would put wrong "
                 "joints into the training targets: re-record the episode")
@@ -51,8 +52,8 @@ def check_state_cycles(recording: Recording) -> StateCycleReport | None:
     lone: set[int] = set()
     states, checked, wrong, first_ns, first_reason = 0, 0, 0, None, ""
     pending: list[tuple[int, tuple[float, ...]]] = []
-    for message in recording.messages([topics.CAN_RX, topics.ROBOT_STATE]):
-        if message.topic == topics.CAN_RX:
+    for message in recording.messages([names.CAN_RX, names.ROBOT_STATE]):
+        if message.topic == names.CAN_RX:
             can_id = message.data["id"]
             part = _JOINT_SHAPED.get(can_id)
             if part is None:

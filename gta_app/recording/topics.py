@@ -33,7 +33,8 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from google.protobuf.timestamp_pb2 import Timestamp
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from gta_app.messages import (
+from gta_core import names
+from gta_core.messages import (
     STATE_NAMES,
     ActionChunk,
     ArmState,
@@ -57,22 +58,6 @@ EPISODE_METADATA = "episode"
 ROLLOUT_KIND = "rollout"
 """The episode metadata `kind` of a `gta-app run` recording: the policy moved the arm."""
 SUMMARY_METADATA = "recorder"
-CAMERAS: tuple[str, ...] = ("primary", "wrist")
-
-TF = "/tf"
-ROBOT_STATE = "/robot/state"
-ROBOT_COMMAND = "/robot/command"
-CAN_RX = "/can/rx"
-CAN_TX = "/can/tx"
-REASONING = "/policy/reasoning"
-ANNOTATIONS = "/policy/reasoning/annotations"
-CHUNK = "/policy/chunk"
-GUIDANCE = "/operator/guidance"
-EVENTS = "/events"
-
-
-BASE_FRAME = "base"
-FLANGE_FRAME = "flange"
 
 
 class CameraLike(Protocol):
@@ -80,26 +65,13 @@ class CameraLike(Protocol):
 
     name: str
     intrinsics: Intrinsics
-    parent: str  # BASE_FRAME or FLANGE_FRAME
+    parent: str  # names.BASE_FRAME or names.FLANGE_FRAME
     T_parent_camera: np.ndarray  # 4x4, metres
 
 
-def image_topic(camera: str) -> str:
-    return f"/camera/{camera}/image"
-
-
-def calibration_topic(camera: str) -> str:
-    return f"/camera/{camera}/calibration"
-
-
-def camera_frame_id(camera: str) -> str:
-    """The optical frame of a camera, shared by its images, calibration and extrinsics."""
-    return f"{camera}_camera"
-
-
-def stream_topics(cameras: Iterable[str] = CAMERAS) -> frozenset[str]:
+def stream_topics(cameras: Iterable[str] = names.CAMERA_ROLES) -> frozenset[str]:
     """Topics that flow continuously, where a gap means lost data (not a quiet moment)."""
-    return frozenset({ROBOT_STATE, ROBOT_COMMAND, CAN_RX, CAN_TX, *(image_topic(c) for c in cameras)})
+    return frozenset({names.ROBOT_STATE, names.ROBOT_COMMAND, names.CAN_RX, names.CAN_TX, *(names.image_topic(c) for c in cameras)})
 
 
 # ---------------------------------------------------------------------------------------
@@ -195,25 +167,25 @@ class ChannelSpec:
 
 def camera_channel_specs(camera: str) -> tuple[ChannelSpec, ...]:
     return (
-        ChannelSpec(image_topic(camera), "foxglove.CompressedImage"),
-        ChannelSpec(calibration_topic(camera), "foxglove.CameraCalibration"),
+        ChannelSpec(names.image_topic(camera), "foxglove.CompressedImage"),
+        ChannelSpec(names.calibration_topic(camera), "foxglove.CameraCalibration"),
     )
 
 
-def channel_specs(cameras: Iterable[str] = CAMERAS) -> tuple[ChannelSpec, ...]:
+def channel_specs(cameras: Iterable[str] = names.CAMERA_ROLES) -> tuple[ChannelSpec, ...]:
     """Every channel of a recording, in registration order."""
     specs = [spec for camera in cameras for spec in camera_channel_specs(camera)]
     specs += [
-        ChannelSpec(TF, "foxglove.FrameTransform"),
-        ChannelSpec(ROBOT_STATE, "foxglove.JointStates"),
-        ChannelSpec(ROBOT_COMMAND, "foxglove.JointStates"),
-        ChannelSpec(CAN_RX, "gta_app.CanFrame"),
-        ChannelSpec(CAN_TX, "gta_app.CanFrame"),
-        ChannelSpec(REASONING, "gta_app.Reasoning"),
-        ChannelSpec(ANNOTATIONS, "foxglove.ImageAnnotations"),
-        ChannelSpec(CHUNK, "gta_app.ActionChunk"),
-        ChannelSpec(GUIDANCE, "gta_app.Guidance"),
-        ChannelSpec(EVENTS, "gta_app.Event"),
+        ChannelSpec(names.TF, "foxglove.FrameTransform"),
+        ChannelSpec(names.ROBOT_STATE, "foxglove.JointStates"),
+        ChannelSpec(names.ROBOT_COMMAND, "foxglove.JointStates"),
+        ChannelSpec(names.CAN_RX, "gta_app.CanFrame"),
+        ChannelSpec(names.CAN_TX, "gta_app.CanFrame"),
+        ChannelSpec(names.REASONING, "gta_app.Reasoning"),
+        ChannelSpec(names.ANNOTATIONS, "foxglove.ImageAnnotations"),
+        ChannelSpec(names.CHUNK, "gta_app.ActionChunk"),
+        ChannelSpec(names.GUIDANCE, "gta_app.Guidance"),
+        ChannelSpec(names.EVENTS, "gta_app.Event"),
     ]
     return tuple(specs)
 
@@ -273,7 +245,7 @@ def encode_frame(frame: Frame, jpeg_quality: int = 90) -> CompressedImage:
         raise ValueError(f"JPEG encoding failed for {frame.camera} frame {frame.seq} of shape {frame.rgb.shape}")
     return CompressedImage(
         timestamp=timestamp(frame.stamp_ns),
-        frame_id=camera_frame_id(frame.camera),
+        frame_id=names.camera_frame_id(frame.camera),
         data=jpeg.tobytes(),
         format="jpeg",
     )
@@ -298,7 +270,7 @@ def calibration_message(camera: str, intrinsics: Intrinsics, stamp_ns: int) -> C
     p = (intrinsics.fx, 0.0, intrinsics.cx, 0.0, 0.0, intrinsics.fy, intrinsics.cy, 0.0, 0.0, 0.0, 1.0, 0.0)
     return CameraCalibration(
         timestamp=timestamp(stamp_ns),
-        frame_id=camera_frame_id(camera),
+        frame_id=names.camera_frame_id(camera),
         width=intrinsics.width,
         height=intrinsics.height,
         distortion_model=intrinsics.distortion_model,

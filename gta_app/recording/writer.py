@@ -27,9 +27,10 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 from gta_app import __version__
-from gta_app.clock import monotonic, wall_ns
-from gta_app.messages import ActionChunk, ArmState, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 from gta_app.recording import topics
+from gta_core import names
+from gta_core.clock import monotonic, wall_ns
+from gta_core.messages import ActionChunk, ArmState, Box, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 
 FSYNC_EVENT_KINDS = frozenset({"episode_start", "episode_end", "fault", "success"})
 """Events after which the file is forced to disk: the marks an episode must never lose."""
@@ -108,7 +109,7 @@ class Recorder:
         frame_queue_size: int = 120,
         flush_interval_s: float = 1.0,
         jpeg_quality: int = 90,
-        cameras: Sequence[str] = topics.CAMERAS,
+        cameras: Sequence[str] = names.CAMERA_ROLES,
         chunk_size: int = 4 * 1024 * 1024,
     ) -> None:
         if queue_size < 1 or frame_queue_size < 1:
@@ -194,25 +195,25 @@ class Recorder:
     def record_frame(self, frame: Frame) -> bool:
         """Queue one camera frame; it is JPEG-encoded on the writer thread."""
         quality = self.jpeg_quality
-        item = (topics.image_topic(frame.camera), frame.stamp_ns, frame.seq,
+        item = (names.image_topic(frame.camera), frame.stamp_ns, frame.seq,
                 lambda: topics.encode_frame(frame, quality).SerializeToString())
         return self._put(self._frames, self._frame_queue_size, item)
 
     def record_state(self, state: ArmState) -> bool:
-        return self._message(topics.ROBOT_STATE, state.stamp_ns, lambda: topics.state_message(state).SerializeToString())
+        return self._message(names.ROBOT_STATE, state.stamp_ns, lambda: topics.state_message(state).SerializeToString())
 
     def record_command(self, command: JointCommand) -> bool:
         return self._message(
-            topics.ROBOT_COMMAND, command.stamp_ns, lambda: topics.command_message(command).SerializeToString()
+            names.ROBOT_COMMAND, command.stamp_ns, lambda: topics.command_message(command).SerializeToString()
         )
 
     def record_can(self, frame: CanFrame) -> bool:
-        topic = topics.CAN_RX if frame.direction == "rx" else topics.CAN_TX
+        topic = names.CAN_RX if frame.direction == "rx" else names.CAN_TX
         return self._message(topic, frame.stamp_ns, lambda: topics.can_json(frame))
 
     def record_reasoning(self, state: ReasoningState, stamp_ns: int | None = None) -> bool:
         """Log time is when the reasoning finished (now, unless given); the JSON keeps the source stamp."""
-        return self._message(topics.REASONING, wall_ns() if stamp_ns is None else stamp_ns,
+        return self._message(names.REASONING, wall_ns() if stamp_ns is None else stamp_ns,
                              lambda: topics.reasoning_json(state))
 
     def record_annotations(
@@ -225,35 +226,35 @@ class Recorder:
     ) -> bool:
         """Overlays for the primary image at `stamp_ns` (the frame they describe)."""
         return self._message(
-            topics.ANNOTATIONS, stamp_ns,
+            names.ANNOTATIONS, stamp_ns,
             lambda: topics.annotations_message(stamp_ns, boxes=boxes, points=points, paths=paths).SerializeToString(),
         )
 
     def record_chunk(self, chunk: ActionChunk, stamp_ns: int | None = None) -> bool:
-        return self._message(topics.CHUNK, wall_ns() if stamp_ns is None else stamp_ns, lambda: topics.chunk_json(chunk))
+        return self._message(names.CHUNK, wall_ns() if stamp_ns is None else stamp_ns, lambda: topics.chunk_json(chunk))
 
     def record_guidance(self, event: GuidanceEvent) -> bool:
-        return self._message(topics.GUIDANCE, event.stamp_ns, lambda: topics.guidance_json(event))
+        return self._message(names.GUIDANCE, event.stamp_ns, lambda: topics.guidance_json(event))
 
     def record_event(self, event: Event) -> bool:
-        return self._message(topics.EVENTS, event.stamp_ns, lambda: topics.event_json(event))
+        return self._message(names.EVENTS, event.stamp_ns, lambda: topics.event_json(event))
 
     def record_calibration(self, camera: topics.CameraLike, stamp_ns: int | None = None) -> bool:
         """A camera's intrinsics (calibration topic) and extrinsics (/tf, parent -> camera
         optical frame); at start and whenever either changes."""
         stamp = wall_ns() if stamp_ns is None else stamp_ns
         intrinsics_queued = self._message(
-            topics.calibration_topic(camera.name), stamp,
+            names.calibration_topic(camera.name), stamp,
             lambda: topics.calibration_message(camera.name, camera.intrinsics, stamp).SerializeToString(),
         )
-        pose_queued = self.record_transform(camera.parent, topics.camera_frame_id(camera.name), camera.T_parent_camera, stamp)
+        pose_queued = self.record_transform(camera.parent, names.camera_frame_id(camera.name), camera.T_parent_camera, stamp)
         return intrinsics_queued and pose_queued
 
     def record_transform(self, parent: str, child: str, pose: Any, stamp_ns: int) -> bool:
         """Pose of `child` in `parent` (4x4, metres): camera extrinsics, the flange pose
-        (`topics.BASE_FRAME` -> `topics.FLANGE_FRAME`)."""
+        (`names.BASE_FRAME` -> `names.FLANGE_FRAME`)."""
         return self._message(
-            topics.TF, stamp_ns, lambda: topics.transform_message(parent, child, pose, stamp_ns).SerializeToString()
+            names.TF, stamp_ns, lambda: topics.transform_message(parent, child, pose, stamp_ns).SerializeToString()
         )
 
     # -- health -----------------------------------------------------------------------------
@@ -290,11 +291,11 @@ class Recorder:
             sequence = self._sequences[topic]
         self._writer.add_message(self._channel(topic), stamp_ns, data, stamp_ns, sequence)
         self._written[topic] += 1
-        if topic == topics.EVENTS and json.loads(data)["kind"] in FSYNC_EVENT_KINDS:
+        if topic == names.EVENTS and json.loads(data)["kind"] in FSYNC_EVENT_KINDS:
             self._sync()
 
     def _emit_event(self, kind: str, message: str) -> None:
-        self._write((topics.EVENTS, wall_ns(), 0, lambda: topics.event_json(Event(wall_ns(), kind, message))))
+        self._write((names.EVENTS, wall_ns(), 0, lambda: topics.event_json(Event(wall_ns(), kind, message))))
 
     def _sync(self) -> None:
         self._writer.flush()

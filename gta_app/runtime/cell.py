@@ -17,15 +17,11 @@ from drivers.base import Arm, Camera, FrameTap
 from drivers.sim_layout import Layout, LayoutSpec, ObjectChoice, fixed_layout, sample_layout
 from drivers.sim_scene import SceneObject
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import Event
+from gta_core.messages import Event
+from gta_core.names import CAMERA_FREEZE, CAMERA_ROLES, CELL_FAULTS, PRIMARY, WORKER_FAULTS
 
 if TYPE_CHECKING:
     from drivers.sim_cell import SimCell
-
-CELL_FAULTS = ("can-silence", "camera-freeze")
-WORKER_FAULTS = ("reasoner-crash", "actor-crash")
-CAMERA_NAMES = ("primary", "wrist")
-
 
 @dataclass(frozen=True)
 class SimFault:
@@ -33,7 +29,7 @@ class SimFault:
 
     kind: str
     at_s: float
-    camera: str = "primary"
+    camera: str = PRIMARY
 
 
 def parse_sim_fault(text: str) -> SimFault:
@@ -50,11 +46,11 @@ def parse_sim_fault(text: str) -> SimFault:
         raise ConfigError(f"--sim-fault {text!r}: {at!r} is not a number of seconds") from None
     if not at_s >= 0:
         raise ConfigError(f"--sim-fault {text!r}: the time must be >= 0 s")
-    if camera and kind != "camera-freeze":
+    if camera and kind != CAMERA_FREEZE:
         raise ConfigError(f"--sim-fault {text!r}: only camera-freeze takes a camera")
-    if camera and camera not in CAMERA_NAMES:
+    if camera and camera not in CAMERA_ROLES:
         raise ConfigError(f"--sim-fault {text!r}: camera must be primary or wrist, not {camera!r}")
-    return SimFault(kind, at_s, camera or "primary")
+    return SimFault(kind, at_s, camera or PRIMARY)
 
 
 def camera_models(config: AppConfig) -> dict[str, CameraModel]:
@@ -203,7 +199,7 @@ def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Ce
     from drivers.replay import ReplayArm, ReplayCamera, ReplayClock
 
     clock = ReplayClock(speed=speed)
-    cameras = {name: ReplayCamera(recording, name, speed=speed, clock=clock) for name in CAMERA_NAMES}
+    cameras = {name: ReplayCamera(recording, name, speed=speed, clock=clock) for name in CAMERA_ROLES}
     arm = ReplayArm(recording, follow_commands=True, speed=speed, clock=clock)
 
     def start() -> None:

@@ -28,7 +28,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import IO
 
-from gta_app.clock import wall_ns
 from gta_app.guidance import (
     HELP_TEXT,
     MAX_LINE_CHARS,
@@ -48,11 +47,12 @@ from gta_app.guidance import (
     describe,
     parse_line,
 )
-from gta_app.messages import Event, Guidance, GuidanceEvent, ReasoningState
 from gta_app.policy.prompt import build_instruction
 from gta_app.runtime.control import ControlStats, TransitionInfo
-from gta_app.runtime.slots import Directive, DirectiveHolder, ReasoningCache
 from gta_app.runtime.workers import WorkerStats
+from gta_core.clock import wall_ns
+from gta_core.messages import Event, Guidance, GuidanceEvent, ReasoningState
+from gta_core.slots import Directive, DirectiveHolder, ReasoningCache
 
 STATUS_HELP = "status                     rates, subtask, guidance, holds and faults"
 POLL_S = 0.2

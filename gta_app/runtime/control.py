@@ -32,11 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.base import Arm, Camera
-from gta_app.clock import monotonic_ns, wall_ns
-from gta_app.messages import ActionChunk, ArmState, Event, JointCommand
 from gta_app.runtime.safety import NO_CAUSES, Cause, SafetyFilter, Transition
-from gta_app.runtime.slots import ReasoningCache, ReasoningPace
 from gta_app.runtime.trajectory import Blend, ChunkTrajectory, HoldTrajectory, Trajectory
+from gta_core.clock import monotonic_ns, wall_ns
+from gta_core.messages import ActionChunk, ArmState, Event, JointCommand
+from gta_core.slots import ReasoningCache, ReasoningPace
 
 HISTOGRAM_BIN_US = 10
 HISTOGRAM_BINS = 2000  # 0..20 ms in 10 us bins, then one overflow bin

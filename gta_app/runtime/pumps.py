@@ -14,7 +14,7 @@ from typing import Any
 
 from drivers.base import Arm, Camera
 from drivers.piper.codec import ARM_STATUS
-from gta_app.messages import CanFrame
+from gta_core.messages import CanFrame
 
 
 class Fanout:

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
-from gta_app.messages import STATE_NAMES, ArmState
-from gta_app.runtime.slots import ReasoningPace
+from gta_core.messages import STATE_NAMES, ArmState
+from gta_core.slots import ReasoningPace
 
 JOINT_FEEDBACK_IDS: tuple[int, ...] = (0x2A5, 0x2A6, 0x2A7)
 

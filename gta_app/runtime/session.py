@@ -25,26 +25,26 @@ from typing import IO, Any
 import numpy as np
 
 from drivers.sim_layout import Layout
-from gta_app.clock import monotonic, wall_ns
 from gta_app.config import AppConfig, ConfigError
-from gta_app.exit_codes import (
+from gta_app.recording.topics import ROLLOUT_KIND
+from gta_app.runtime.cell import Cell, SimFault, hardware_cell, replay_cell, scene_layout, sim_cell
+from gta_app.runtime.console import Console, collect_status
+from gta_app.runtime.control import ControlLoop
+from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
+from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
+from gta_app.runtime.stop_signals import STOP_SIGNALS, SIGNAL_EXIT, SIGNAL_WHAT, raise_stop, set_signals, signal_of
+from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+from gta_core.clock import monotonic, wall_ns
+from gta_core.exit_codes import (
     EXIT_FAILED,
     EXIT_HARDWARE,
     EXIT_OK,
     EXIT_RECORDING,
     EXIT_USAGE,
 )
-from gta_app.messages import ArmState, Event, Guidance, GuidanceEvent, ReasoningState
-from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
-from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, scene_layout,
-                                  sim_cell)
-from gta_app.runtime.console import Console, collect_status
-from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
-from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
-from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
-from gta_app.runtime.stop_signals import STOP_SIGNALS, SIGNAL_EXIT, SIGNAL_WHAT, raise_stop, set_signals, signal_of
-from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+from gta_core.messages import ArmState, Event, Guidance, GuidanceEvent, ReasoningState
+from gta_core.names import BASE_FRAME, CAMERA_FREEZE, CAMERA_ROLES, FLANGE_FRAME, WORKER_FAULTS
+from gta_core.slots import DirectiveHolder, ReasoningCache
 
 FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
@@ -293,7 +293,7 @@ class Session:
         from gta_app.recording.reader import RecordingError
 
         try:
-            check_replayable(path, CAMERA_NAMES)
+            check_replayable(path, CAMERA_ROLES)
         except (OSError, RecordingError) as exc:
             raise ConfigError(f"--replay: {exc}") from exc
 
@@ -315,7 +315,7 @@ class Session:
     def _inject(self, fault: SimFault) -> None:
         assert self.cell is not None
         self.cell.inject(fault)
-        where = f" ({fault.camera})" if fault.kind == "camera-freeze" else ""
+        where = f" ({fault.camera})" if fault.kind == CAMERA_FREEZE else ""
         self.event("sim_fault", f"injected {fault.kind}{where} at {fault.at_s:g} s")
 
     def _open_recording(self) -> None:

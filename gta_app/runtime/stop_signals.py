@@ -13,7 +13,7 @@ import threading
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from gta_app.exit_codes import EXIT_HANGUP, EXIT_INTERRUPTED, EXIT_TERMINATED
+from gta_core.exit_codes import EXIT_HANGUP, EXIT_INTERRUPTED, EXIT_TERMINATED
 
 STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 SIGNAL_EXIT = {signal.SIGINT: EXIT_INTERRUPTED, signal.SIGTERM: EXIT_TERMINATED, signal.SIGHUP: EXIT_HANGUP}

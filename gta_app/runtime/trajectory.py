@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gta_app.messages import ActionChunk
+from gta_core.messages import ActionChunk
 
 NEVER_NS = 2**63 - 1
 

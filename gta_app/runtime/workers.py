@@ -17,11 +17,11 @@ from typing import Any, Protocol
 import numpy as np
 
 from drivers.base import Arm, Camera
-from gta_app.clock import wall_ns
-from gta_app.messages import ActionChunk, ArmState, Event, Frame, Guidance, ReasoningState, frozen_array
 from gta_app.policy.action_space import ee6d_to_poses
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
+from gta_core.clock import wall_ns
+from gta_core.messages import ActionChunk, ArmState, Event, Frame, Guidance, ReasoningState, frozen_array
+from gta_core.slots import DirectiveHolder, ReasoningCache
 
 WAIT_S = 0.1  # how long a worker waits for input before re-checking its stop event
 RATE_SMOOTHING = 0.2  # weight of the newest cycle in the moving averages

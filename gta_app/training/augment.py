@@ -16,9 +16,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from gta_app.messages import Box, Guidance, Point, Trace
 from gta_app.policy.prompt import build_instruction
 from gta_app.sim_cot import DETECTOR
+from gta_core.messages import Box, Guidance, Point, Trace
 
 AUG_RATIO = 0.5
 MODES: dict[str, float] = {

@@ -23,6 +23,7 @@ from gta_app.export import (CAMERA_KEYS, DATASET_NAME, GRIPPER_2D, INSTRUCTION_A
 from gta_app.policy.action_space import ACTION_DIMS, JointSpace
 from gta_app.policy.cot import format_cot
 from gta_app.sim_cot import frame_cot
+from gta_core.names import CAMERA_ROLES
 
 STATIC_EPS = 1e-5  # the handler's "skip static segments" threshold
 
@@ -153,7 +154,7 @@ class TrainingData:
         e, frame = self.index[i]
         episode = self.episodes[e]
         with h5py.File(episode.path, "r") as f:
-            primary, wrist = (f[CAMERA_KEYS[c]][frame] for c in ("primary", "wrist"))
+            primary, wrist = (f[CAMERA_KEYS[c]][frame] for c in CAMERA_ROLES)
         cot = frame_cot(episode.annotation, frame, episode.gripper_2d, gripper_2d_valid=episode.gripper_2d is not None)
         trajectory = self.trajectory(episode, frame)
         return Sample(e, frame, episode.instruction, format_cot(cot), primary, wrist, trajectory[0], trajectory[1:])

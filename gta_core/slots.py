@@ -10,8 +10,8 @@ import threading
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from gta_app.clock import wall_ns
-from gta_app.messages import Guidance, ReasoningState
+from gta_core.clock import wall_ns
+from gta_core.messages import Guidance, ReasoningState
 
 T = TypeVar("T")
 

@@ -9,12 +9,9 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from gta_app.policy.cot import CoT
 
 JOINT_NAMES: tuple[str, ...] = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 STATE_NAMES: tuple[str, ...] = JOINT_NAMES + ("gripper",)
@@ -141,6 +138,28 @@ class Guidance:
     @property
     def empty(self) -> bool:
         return self.point is None and self.pick is None and self.place is None and self.trace is None
+
+
+ModelPoint = tuple[int, int]
+ModelBox = tuple[int, int, int, int]
+
+
+@dataclass(frozen=True, slots=True)
+class CoT:
+    """One parsed chain of thought; coordinates on the 0..1000 model scale.
+
+    `objects` lists (name, box) pairs; an object detected several times appears once per box.
+    """
+
+    task: str | None = None
+    subtasks: tuple[str, ...] = ()
+    current: str | None = None
+    objects: tuple[tuple[str, ModelBox], ...] = ()
+    pick: tuple[str, ModelBox] | None = None
+    place: ModelBox | None = None
+    affordance: ModelPoint | None = None
+    gripper_path: tuple[ModelPoint, ...] = ()
+    problems: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
