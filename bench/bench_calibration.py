@@ -19,11 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.camera_model import load_camera_models
 from calibration.charuco import BoardSpec, observe_board
 from calibration.handeye import HandEyeView, park_closed_form, rotation_angle_deg, setup_for, solve_hand_eye
 from calibration.poses import CellGeometry, find_start, plan_views, start_candidates, viewing_distances
 from calibration.synthetic import render_board, sim_board_mount
+from drivers.camera_model import load_camera_models
 from drivers.piper.kinematics import flange_pose
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"

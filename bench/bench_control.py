@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from drivers.camera import ThreadedCamera
 from drivers.piper.arm import PiperArm
 from drivers.piper.sim import SimPiper
 from gta_app.runtime.control import ControlLoop
@@ -33,7 +34,7 @@ from gta_app.runtime.safety import SafetyFilter, WatchdogConfig, piper_limits
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
 from gta_core.clock import wall_ns
 from gta_core.messages import ActionChunk, ArmState, Frame, frozen_array
-from gta_core.slots import DirectiveHolder, LatestSlot, ReasoningCache
+from gta_core.slots import DirectiveHolder, ReasoningCache
 
 SPIN_S = 0.0005  # the loop's default; --spin-ms overrides
 HOME = np.array([0.0, 1.0, -1.0, 0.0, 0.3, 0.0])
@@ -62,35 +63,19 @@ class RecordingArm:
         pass
 
 
-class StillCamera:
+class StillCamera(ThreadedCamera):
     """A camera publishing the same image at 30 Hz with fresh stamps."""
 
+    join_timeout_s = None
+
     def __init__(self, name: str) -> None:
-        self.name = name
-        self._slot: LatestSlot[Frame] = LatestSlot()
+        super().__init__(name)
         self._image = np.random.default_rng(0).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
 
-    def _run(self) -> None:
-        seq = 0
-        while not self._stop.wait(1 / 30):
-            seq += 1
-            self._slot.publish(Frame(self.name, wall_ns(), seq, self._image))
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def latest(self) -> Frame | None:
-        return self._slot.latest()
-
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        got = self._slot.wait_newer(seq, timeout)
-        return None if got is None else got[1]
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join()
+    def _read(self) -> Frame | None:
+        if self._stop.wait(1 / 30):
+            return None
+        return Frame(self.name, wall_ns(), self._next_seq(), self._image)
 
 
 def sine_chunk(start_ns: int, n: int = 100, dt: float = 1 / 30) -> ActionChunk:

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from calibration.camera_model import load_camera_models
+from drivers.camera_model import load_camera_models
 from drivers.piper.kinematics import inverse_kinematics
 from drivers.sim_scene import FINGER_CENTER_Z_M, SimScene, load_scene
 from gta_app.config import SIM_SETUP

@@ -23,7 +23,7 @@ import time
 import numpy as np
 import torch
 
-from calibration.camera_model import load_camera_models
+from drivers.camera_model import load_camera_models
 from drivers.sim_scene import SimScene, load_scene
 from gta_app.config import SIM_SETUP
 from gta_app.policy.cot import format_cot

@@ -59,6 +59,7 @@ import torch  # noqa: E402
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration  # noqa: E402
 from transformers.initialization import no_init_weights  # noqa: E402
 
+from drivers.piper.kinematics import PiperModel  # noqa: E402
 from gta_app.config import ControlConfig, PolicyConfig  # noqa: E402
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer  # noqa: E402
 from gta_app.policy.action_space import build_action_space  # noqa: E402
@@ -391,7 +392,7 @@ def main() -> None:
             loaded = real_depth_checkpoint(Path(work), device, torch.bfloat16)
             reasoner_capture = actor_capture = cuda_capture(shipped.cuda_graphs, device)
     policy = Policy(loaded, speculative=shipped.speculative, reasoner_capture=reasoner_capture,
-                    actor_capture=actor_capture)
+                    actor_capture=actor_capture, arm=PiperModel())
     policy.reasoner.cot_max_length = args.tokens + 1  # random weights never stop on their own
     print(f"shipped settings: speculative {shipped.speculative}, cuda_graphs {shipped.cuda_graphs}, "
           f"max span {policy.reasoner.max_span}, flow steps {shipped.flow_steps}; execution {policy.execution}")

@@ -11,7 +11,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calibration.camera_model import CameraModel
 from calibration.charuco import BoardNotFoundError, BoardSpec, observe_board
 from calibration.handeye import (
     MIN_VIEWS,
@@ -22,6 +21,7 @@ from calibration.handeye import (
     solve_hand_eye,
 )
 from drivers.base import Arm, Camera
+from drivers.camera_model import CameraModel
 from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, flange_pose
 from gta_core.messages import ArmState, Frame
 

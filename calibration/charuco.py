@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from calibration.camera_model import CameraModel
+from drivers.camera_model import CameraModel
 
 DICTIONARIES: dict[str, int] = {name: getattr(cv2.aruco, name) for name in dir(cv2.aruco) if name.startswith("DICT_")}
 MIN_CORNERS = 6  # solvePnP needs 4; more keeps a single view's pose well conditioned

@@ -35,8 +35,8 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
-from calibration.camera_model import CameraModel
 from calibration.charuco import BoardObservation, BoardSpec
+from drivers.camera_model import CameraModel
 
 Setup = Literal["eye_to_hand", "eye_in_hand"]
 MIN_VIEWS = 5

@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from calibration.camera_model import CameraModel, look_at
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError, Setup
+from drivers.camera_model import CameraModel, look_at
 from drivers.piper.kinematics import (
     JOINT_LOWER_RAD,
     JOINT_UPPER_RAD,

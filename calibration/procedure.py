@@ -14,12 +14,6 @@ from typing import TYPE_CHECKING, Literal, Protocol
 
 import numpy as np
 
-from calibration.camera_model import (
-    CameraModel,
-    load_camera_model,
-    load_camera_models,
-    save_camera_model,
-)
 from calibration.capture import (
     FEEDBACK_GRACE_S,
     CaptureSession,
@@ -43,6 +37,12 @@ from calibration.poses import (
 )
 from calibration.synthetic import sim_board_mount
 from drivers.base import Arm, Camera
+from drivers.camera_model import (
+    CameraModel,
+    load_camera_model,
+    load_camera_models,
+    save_camera_model,
+)
 from drivers.piper.kinematics import MAX_JOINT_SPEED_RAD_S
 
 if TYPE_CHECKING:

@@ -18,8 +18,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from calibration.camera_model import CameraModel, Parent
 from calibration.charuco import BoardSpec
+from drivers.camera_model import CameraModel, Parent
 from gta_core.messages import Intrinsics, frozen_array
 
 if TYPE_CHECKING:

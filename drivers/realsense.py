@@ -11,16 +11,15 @@ from __future__ import annotations
 
 import errno
 import itertools
-import threading
 import time
 from collections.abc import Callable, Sequence
 from typing import Protocol
 
 import numpy as np
 
+from drivers.camera import ThreadedCamera
 from gta_core.clock import monotonic, wall_ns
 from gta_core.messages import Event, Frame, Intrinsics, frozen_array
-from gta_core.slots import LatestSlot
 
 try:  # libusb missing makes the import itself fail; say what to install instead of a traceback
     import pyrealsense2 as rs
@@ -139,7 +138,7 @@ class PipelineSource:
         raise CameraError(f"RealSense {self.serial} did not re-enumerate within {timeout_s:.0f} s of a hardware reset")
 
 
-class RealSenseCamera:
+class RealSenseCamera(ThreadedCamera):
     """A Camera (drivers.base) over a FrameSource, with stamping, drop counting and recovery."""
 
     def __init__(
@@ -152,40 +151,37 @@ class RealSenseCamera:
         reset_timeout_s: float = 10.0,
         on_event: EventSink | None = None,
     ) -> None:
-        self.name = name
+        super().__init__(name)
         self._source = source
         self._stale_after_s = stale_after_s
         self._backoff_s = tuple(backoff_s)
         self._reset_timeout_s = reset_timeout_s
         self._on_event = on_event
-        self._slot: LatestSlot[Frame] = LatestSlot()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._timeout_ms = max(1, int(min(stale_after_s, 0.05) * 1000))  # short, so stop() is prompt
         self._last_frame_number: int | None = None
         self._last_arrival = 0.0
         self.drops = 0
         self.recoveries = 0
         self.stale = False
 
-    # Camera protocol -------------------------------------------------------------------
-    def start(self) -> None:
+    # the device hooks of ThreadedCamera ---------------------------------------------------
+    def _open(self) -> None:
         self._source.open()
         self._last_arrival = monotonic()
-        self._thread = threading.Thread(target=self._run, name=f"camera-{self.name}", daemon=True)
-        self._thread.start()
 
-    def latest(self) -> Frame | None:
-        return self._slot.latest()
+    def _read(self) -> Frame | None:
+        try:
+            raw = self._source.wait(self._timeout_ms)
+        except RuntimeError as exc:  # USB drop surfaces as an exception from librealsense
+            self._emit("fault", f"stream error: {exc}")
+            raw = None
+        if raw is not None:
+            return self._accept(raw)
+        if monotonic() - self._last_arrival >= self._stale_after_s:
+            self._recover()
+        return None
 
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        got = self._slot.wait_newer(seq, timeout)
-        return None if got is None else got[1]
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-            self._thread = None
+    def _close(self) -> None:
         self._source.close()
 
     # reader thread ---------------------------------------------------------------------
@@ -193,31 +189,18 @@ class RealSenseCamera:
         if self._on_event is not None:
             self._on_event(Event(wall_ns(), kind, f"camera {self.name}: {message}"))
 
-    def _run(self) -> None:
-        timeout_ms = max(1, int(min(self._stale_after_s, 0.05) * 1000))  # short, so stop() is prompt
-        while not self._stop.is_set():
-            try:
-                raw = self._source.wait(timeout_ms)
-            except RuntimeError as exc:  # USB drop surfaces as an exception from librealsense
-                self._emit("fault", f"stream error: {exc}")
-                raw = None
-            if raw is not None:
-                self._accept(raw)
-            elif monotonic() - self._last_arrival >= self._stale_after_s:
-                self._recover()
-
-    def _accept(self, raw: rs.video_frame) -> None:
+    def _accept(self, raw: rs.video_frame) -> Frame | None:
         number = raw.get_frame_number()
         if self._last_frame_number is not None:
             if number == self._last_frame_number:
-                return  # the same frame handed out again after a USB hiccup: not new
+                return None  # the same frame handed out again after a USB hiccup: not new
             if number > self._last_frame_number + 1:
                 self.drops += number - self._last_frame_number - 1
         self._last_frame_number = number
         self._last_arrival = monotonic()
-        self.publish(raw)
+        return self._frame(raw)
 
-    def publish(self, raw: rs.video_frame) -> None:
+    def _frame(self, raw: rs.video_frame) -> Frame:
         """Copy the pixels out (librealsense reuses its buffers) and stamp the frame."""
         video = raw.as_video_frame()
         rgb = frozen_array(np.asanyarray(video.get_data()), np.uint8)
@@ -229,8 +212,7 @@ class RealSenseCamera:
         if self.stale:
             self.stale = False
             self._emit("resume", "frames flowing again")
-        seq = self._slot.latest_with_seq()[0] + 1
-        self._slot.publish(Frame(self.name, stamp_ns, seq, rgb, intrinsics))
+        return Frame(self.name, stamp_ns, self._next_seq(), rgb, intrinsics)
 
     def _recover(self) -> None:
         """Stop, reset, wait for re-enumeration, restart; retry with backoff until it works."""

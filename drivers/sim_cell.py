@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.camera_model import CameraModel, load_camera_models
 from drivers.base import Camera, FrameTap
+from drivers.camera_model import CameraModel, load_camera_models
 from drivers.piper.arm import PiperArm
 from drivers.piper.sim import SimPiper
 from drivers.sim_scene import Appearance, EventSink, SceneObject, SimCamera, SimScene, load_scene

@@ -28,11 +28,11 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from calibration.camera_model import CameraModel
+from drivers.camera import ThreadedCamera
+from drivers.camera_model import CameraModel
 from drivers.piper.kinematics import link_frames
 from gta_core.clock import monotonic, wall_ns
 from gta_core.messages import Event, Frame
-from gta_core.slots import LatestSlot
 
 log = logging.getLogger(__name__)
 
@@ -624,45 +624,26 @@ class SimScene:
 # --- cameras -----------------------------------------------------------------------------
 
 
-class SimCamera:
+class SimCamera(ThreadedCamera):
     """A camera of the simulated cell: renders `scene` from `model` at `fps` on its own thread.
 
     `freeze()` makes it behave like a stalled USB camera: the thread keeps running but no
     new frame appears, so `latest()` keeps returning the last one and `wait_newer` times out.
     """
 
+    thread_name = "sim-camera-{name}"
+    join_timeout_s = 2.0
+
     def __init__(self, name: str, scene: SimScene, model: CameraModel, fps: float = 30.0) -> None:
         if fps <= 0:
             raise ValueError(f"camera {name!r}: fps must be positive, got {fps}")
-        self.name = name
+        super().__init__(name)
         self.scene = scene
         self.model = model
         self.fps = float(fps)
         self.render_errors = 0
-        self._slot: LatestSlot[Frame] = LatestSlot()
-        self._running = threading.Event()
         self._frozen = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> None:
-        if self._thread is not None:
-            raise RuntimeError(f"camera {self.name!r} already started")
-        self._running.set()
-        self._thread = threading.Thread(target=self._run, name=f"sim-camera-{self.name}", daemon=True)
-        self._thread.start()
-
-    def latest(self) -> Frame | None:
-        return self._slot.latest()
-
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        result = self._slot.wait_newer(seq, timeout)
-        return None if result is None else result[1]
-
-    def stop(self) -> None:
-        self._running.clear()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
+        self._next_due = 0.0
 
     def freeze(self) -> None:
         """Stop delivering new frames (a stalled camera) until `unfreeze()`."""
@@ -675,26 +656,24 @@ class SimCamera:
     def frozen(self) -> bool:
         return self._frozen.is_set()
 
-    def _run(self) -> None:
-        period = 1.0 / self.fps
-        next_due = monotonic()
-        seq = 0
-        while self._running.is_set():
-            delay = next_due - monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            # A late frame moves the schedule on instead of bursting to catch up.
-            next_due = max(next_due + period, monotonic())
-            if self._frozen.is_set():
-                continue
-            stamp_ns = wall_ns()
-            try:
-                rgb = self.scene.render(self.model)
-            except Exception:
-                self.render_errors += 1
-                if self.render_errors == 1:
-                    log.exception("camera %r: rendering failed; frames stop until it recovers", self.name)
-                continue
-            rgb.flags.writeable = False
-            seq += 1
-            self._slot.publish(Frame(self.name, stamp_ns, seq, rgb, self.model.intrinsics))
+    def _open(self) -> None:
+        self._next_due = monotonic()
+
+    def _read(self) -> Frame | None:
+        delay = self._next_due - monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        # A late frame moves the schedule on instead of bursting to catch up.
+        self._next_due = max(self._next_due + 1.0 / self.fps, monotonic())
+        if self._frozen.is_set():
+            return None
+        stamp_ns = wall_ns()
+        try:
+            rgb = self.scene.render(self.model)
+        except Exception:
+            self.render_errors += 1
+            if self.render_errors == 1:
+                log.exception("camera %r: rendering failed; frames stop until it recovers", self.name)
+            return None
+        rgb.flags.writeable = False
+        return Frame(self.name, stamp_ns, self._next_seq(), rgb, self.model.intrinsics)

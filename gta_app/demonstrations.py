@@ -33,14 +33,14 @@ from typing import Any
 
 import numpy as np
 
-from calibration.camera_model import CameraModel
 from drivers.base import Camera
-from drivers.piper.arm import PiperArm
+from drivers.camera_model import CameraModel
+from drivers.piper.arm import PiperArm, state_on_status_frame
 from drivers.piper.leader import PiperLeader
 from gta_app.config import AppConfig, ConfigError
 from gta_app.recording.writer import Recorder, default_recording_path
 from gta_app.runtime.cell import camera_models, realsense_cameras, scene_layout, scene_objects, staged
-from gta_app.runtime.pumps import FramePump, state_on_status_frame
+from gta_app.runtime.pumps import FramePump
 from gta_app.runtime.stop_signals import SIGNAL_WHAT, StopSignal, signal_of
 from gta_core import names
 from gta_core.clock import wall_ns

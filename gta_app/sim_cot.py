@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.camera_model import CameraModel
+from drivers.camera_model import CameraModel
 from drivers.piper.kinematics import flange_pose
 from drivers.sim_expert import grasp_point
 from drivers.sim_scene import NEAR_M, SceneObject, SimScene, object_mesh, transform

@@ -6,9 +6,9 @@ import threading
 
 import numpy as np
 
+from drivers.camera import SlotCamera
 from gta_core.clock import wall_ns
 from gta_core.messages import ArmState, Frame, frozen_array
-from gta_core.slots import LatestSlot
 
 
 class FakeArm:
@@ -55,30 +55,21 @@ class FakeArm:
             return np.array([np.append(q, g) for q, g in self.commands])
 
 
-class FakeCamera:
+class FakeCamera(SlotCamera):
     """Publishes frames on demand, stamped now or at a given time."""
 
     def __init__(self, name: str, size: tuple[int, int] = (64, 48)) -> None:
-        self.name = name
+        super().__init__(name)
         self._size = size
-        self._slot: LatestSlot[Frame] = LatestSlot()
 
     def push(self, stamp_ns: int | None = None) -> Frame:
-        seq, _ = self._slot.latest_with_seq()
         w, h = self._size
-        frame = Frame(self.name, wall_ns() if stamp_ns is None else stamp_ns, seq + 1, np.zeros((h, w, 3), np.uint8))
+        frame = Frame(self.name, wall_ns() if stamp_ns is None else stamp_ns, self._next_seq(), np.zeros((h, w, 3), np.uint8))
         self._slot.publish(frame)
         return frame
 
     def start(self) -> None:
         pass
-
-    def latest(self) -> Frame | None:
-        return self._slot.latest()
-
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        got = self._slot.wait_newer(seq, timeout)
-        return None if got is None else got[1]
 
     def stop(self) -> None:
         pass

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from calibration.camera_model import load_camera_model
 from calibration.handeye import rotation_angle_deg
+from drivers.camera_model import load_camera_model
 from gta_app.cli import app
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"

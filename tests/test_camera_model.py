@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tomllib
 
-from calibration.camera_model import (
+from drivers.camera_model import (
     CameraModel,
     calibration_table,
     load_camera_model,

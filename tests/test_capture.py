@@ -3,18 +3,18 @@ what a session reports when views go wrong."""
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from calibration.camera_model import load_camera_model
 from calibration.capture import CaptureSession, MotionError, move_to, still_frame
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError
 from calibration.procedure import firmware_speed_percent
+from drivers.camera import ThreadedCamera
+from drivers.camera_model import load_camera_model
 from gta_core.messages import ArmState, Frame
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
@@ -46,39 +46,21 @@ class ScriptedArm:
         self.holds += 1
 
 
-class ScriptedCamera:
-    """Publishes `image` at 50 Hz on its own thread, like a real camera."""
+class ScriptedCamera(ThreadedCamera):
+    """Publishes `image` at 50 Hz on its own thread, like a real camera, from construction on."""
 
-    name = "wrist"
+    join_timeout_s = None
 
     def __init__(self, image: np.ndarray, intrinsics=None) -> None:
+        super().__init__("wrist")
         self.image, self.intrinsics = image, intrinsics
-        self._frame: Frame | None = None
-        self._cond = threading.Condition()
-        self._running = True
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self.start()
 
-    def _run(self) -> None:
-        seq = 0
-        while self._running:
-            seq += 1
-            with self._cond:
-                self._frame = Frame(self.name, time.time_ns(), seq, self.image, self.intrinsics)
-                self._cond.notify_all()
-            time.sleep(0.02)
-
-    def latest(self) -> Frame | None:
-        return self._frame
-
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        with self._cond:
-            self._cond.wait_for(lambda: self._frame is not None and self._frame.seq > seq, timeout)
-            return self._frame if self._frame is not None and self._frame.seq > seq else None
-
-    def stop(self) -> None:
-        self._running = False
-        self._thread.join()
+    def _read(self) -> Frame | None:
+        seq = self._next_seq()
+        if seq > 1 and self._stop.wait(0.02):
+            return None
+        return Frame(self.name, time.time_ns(), seq, self.image, self.intrinsics)
 
 
 @pytest.fixture()

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.camera_model import load_camera_models, look_at
 from calibration.charuco import (
     BoardNotFoundError,
     BoardSpec,
@@ -19,6 +18,7 @@ from calibration.charuco import (
 )
 from calibration.handeye import rotation_angle_deg
 from calibration.synthetic import draw_board, flange_board, render_board, table_board
+from drivers.camera_model import load_camera_models, look_at
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 SPEC = BoardSpec()

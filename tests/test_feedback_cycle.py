@@ -16,9 +16,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from drivers.piper import codec
-from drivers.piper.arm import PiperArm
+from drivers.piper.arm import PiperArm, state_on_status_frame
 from drivers.piper.feedback_cycle import CycleAssembler
-from gta_app.runtime.pumps import state_on_status_frame
 
 PERIOD_NS = 5_000_000
 FRAME_NS = 130_000  # one 8-byte frame at 1 Mbit/s

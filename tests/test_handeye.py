@@ -10,12 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.camera_model import (
-    load_camera_model,
-    load_camera_models,
-    look_at,
-    save_camera_model,
-)
 from calibration.charuco import BoardSpec, observe_board
 from calibration.handeye import (
     ROTATE_HINT,
@@ -37,6 +31,12 @@ from calibration.poses import (
     viewing_distances,
 )
 from calibration.synthetic import MountedBoard, render_board, sim_board_mount
+from drivers.camera_model import (
+    load_camera_model,
+    load_camera_models,
+    look_at,
+    save_camera_model,
+)
 from drivers.piper.kinematics import flange_pose
 from gta_app.config import load_config
 

@@ -9,6 +9,7 @@ import pytest
 import torch
 from torch._dynamo.testing import CompileCounter
 
+from drivers.piper.kinematics import PiperModel
 from gta_app.policy.checkpoint import load_checkpoint
 from gta_app.policy.flow import GraphedLoop
 from gta_app.policy.policy import Capture, Policy
@@ -107,7 +108,7 @@ def test_prompt_tokens_in_the_task_are_refused(policy):
 
 
 def test_ee6d_checkpoint_gives_pose_chunks(tmp_path):
-    policy = Policy.load(*write_tiny_checkpoint(tmp_path, action_mode="ee6d"))
+    policy = Policy.load(*write_tiny_checkpoint(tmp_path, action_mode="ee6d"), arm=PiperModel())
     assert policy.action_mode == "ee6d"
     state = policy.reason(frame("primary", 1), "open the drawer", Guidance(), version=1, epoch=0)
     chunk = policy.act(frame("wrist", 2), arm_state(), state)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from drivers.base import Arm, Camera
-from drivers.replay import ReplayArm, ReplayCamera, ReplayClock
+from gta_app.recording.replay import ReplayArm, ReplayCamera, ReplayClock
 from gta_app.recording.writer import Recorder
 from gta_core.messages import Frame
 from recording_samples import INTRINSICS, SampleCamera, arm_state, textured_image

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from sim_poses import grasp_q
 
-from calibration.camera_model import load_camera_models
 from drivers.base import Arm, Camera
+from drivers.camera_model import load_camera_models
 from drivers.piper.arm import PiperConnectionError
 from drivers.piper.kinematics import flange_pose
 from drivers.sim_cell import SimCell

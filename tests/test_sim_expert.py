@@ -9,7 +9,7 @@ import can
 import numpy as np
 import pytest
 
-from calibration.camera_model import load_camera_models
+from drivers.camera_model import load_camera_models
 from drivers.piper import codec
 from drivers.piper.leader import LeaderDecoder
 from drivers.sim_cell import SimCell

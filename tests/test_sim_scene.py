@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from sim_poses import ArmStub, grasp_q
 
-from calibration.camera_model import CameraModel, load_camera_models
 from drivers.base import Camera
+from drivers.camera_model import CameraModel, load_camera_models
 from drivers.piper.kinematics import flange_pose
 from drivers.sim_scene import FINGER_CENTER_Z_M, LIGHT_DIR, SHADOW_RGB, SceneObject, SimCamera, SimScene, load_scene
 from gta_core.messages import Event

@@ -33,11 +33,14 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import can
 import numpy as np
 
+from drivers.base import Arm
 from drivers.piper import codec
+from drivers.piper.bus_client import BusClient
 from drivers.piper.feedback_cycle import CycleAssembler
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, pose_from_xyz_rpy
 from gta_core.messages import ArmState, CanFrame, frozen_array
@@ -79,7 +82,7 @@ class PiperConnectionError(ConnectionError):
     """The arm could not be brought up; the message says what to check."""
 
 
-class PiperArm:
+class PiperArm(BusClient):
     """An AgileX Piper on a python-can bus, commanded with absolute joint targets.
 
     `tap` sees every frame sent (from the commanding thread) and received (from the RX
@@ -103,15 +106,11 @@ class PiperArm:
         codec.encode_gripper_command(0.0, gripper_effort_nm)  # validates the effort
         if feedback_timeout_s <= 0:
             raise ValueError(f"feedback_timeout_s must be positive, got {feedback_timeout_s}")
-        self.interface = interface
-        self.channel = channel
+        super().__init__(interface, channel, bitrate)
         self.speed_percent = speed_percent
         self.gripper_effort_nm = gripper_effort_nm
         self.tap = tap
-        self.bitrate = bitrate
         self.feedback_timeout_s = feedback_timeout_s
-        self._bus: can.BusABC | None = None
-        self._notifier: can.Notifier | None = None
         self._lock = threading.Lock()
         self._reset_feedback()
         self.rx_frames = 0
@@ -176,18 +175,15 @@ class PiperArm:
     def _open(self) -> str:
         if self._bus is not None:
             raise RuntimeError("PiperArm already connected")
-        kwargs = {"bitrate": self.bitrate} if self.bitrate is not None else {}
-        where = f"{self.interface}:{self.channel}"
-        try:
-            self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
-        except (can.CanError, OSError, ValueError) as exc:
-            raise PiperConnectionError(
-                f"cannot open CAN bus {where}: {exc}; " + HINTS.format(channel=self.channel)
-            ) from exc
+        self._open_bus()
+        return self.where
+
+    def _on_bus_open(self) -> None:
         with self._lock:
             self._reset_feedback()
-        self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.05)
-        return where
+
+    def _open_error(self, message: str) -> Exception:
+        return PiperConnectionError(f"{message}; " + HINTS.format(channel=self.channel))
 
     def _bring_up(self, timeout: float, where: str) -> None:
         deadline = time.monotonic() + timeout
@@ -225,12 +221,7 @@ class PiperArm:
 
     def close(self) -> None:
         """Stop commanding and release the bus; sends nothing (never disable or reset)."""
-        if self._notifier is not None:
-            self._notifier.stop(timeout=1.0)
-            self._notifier = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
+        self._close_bus()
         self._listen_only = False
 
     def __enter__(self) -> PiperArm:
@@ -446,3 +437,22 @@ class PiperArm:
         if self._gripper.fault_bits:
             faults.append(f"gripper_fault:0x{self._gripper.fault_bits:02X}")
         return tuple(faults)
+
+
+def state_on_status_frame(arm: Callable[[], Arm], sink: Callable[[Any], Any]) -> Callable[[CanFrame], None]:
+    """A CAN tap passing the arm's state on once per feedback cycle, at each arm-status frame
+    (0x2A1, 200 Hz) heard: driven by the frames themselves, so a busy machine loses none.
+    Only a state newer than the last one passed goes on: after a cycle whose joint frames were
+    lost the driver still holds the previous reading, which was already passed.
+    `arm` is a callable because the tap is made before the driver that calls it."""
+    last_ns = 0
+
+    def tap(frame: CanFrame) -> None:
+        nonlocal last_ns
+        if frame.arbitration_id == codec.ARM_STATUS and frame.direction == "rx":
+            state = arm().state()
+            if state is not None and state.stamp_ns > last_ns:
+                last_ns = state.stamp_ns
+                sink(state)
+
+    return tap

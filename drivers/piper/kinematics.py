@@ -8,6 +8,7 @@ offset variants exist in the vendor SDK; the "2 deg offset" one is the default.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -54,6 +55,22 @@ def link_frames(q: np.ndarray, variant: str = "2deg") -> list[np.ndarray]:
 def flange_pose(q: np.ndarray, variant: str = "2deg") -> np.ndarray:
     """Pose of the flange (link 6) in the base frame, 4x4 homogeneous, metres."""
     return link_frames(q, variant)[-1]
+
+
+@dataclass(frozen=True)
+class PiperModel:
+    """The Piper's forward kinematics and joint range as one value, for code that is given
+    an arm rather than knowing one (the policy's `ArmModel`)."""
+
+    variant: str = "2deg"
+
+    def flange_pose(self, q: np.ndarray) -> np.ndarray:
+        return flange_pose(q, self.variant)
+
+    @property
+    def rest_q(self) -> np.ndarray:
+        """The middle of every joint's range."""
+        return (JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2
 
 
 def rotation_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:

@@ -21,6 +21,7 @@ import can
 
 from drivers.base import FrameTap
 from drivers.piper import codec
+from drivers.piper.bus_client import BusClient
 from gta_core.messages import CanFrame, JointCommand, frozen_array
 
 COMMAND_IDS = frozenset((codec.MOTION_CTRL_2, *codec.JOINT_TARGET_IDS, codec.GRIPPER_COMMAND))
@@ -71,7 +72,7 @@ class LeaderSilentError(ConnectionError):
     """No leader commands were heard; the message says what to check."""
 
 
-class PiperLeader:
+class PiperLeader(BusClient):
     """Listens to a leader arm's commands on `interface:channel`; never transmits.
 
     `tap` receives every frame heard on the bus (leader commands and follower feedback
@@ -88,16 +89,12 @@ class PiperLeader:
         on_command: CommandSink | None = None,
         bitrate: int | None = None,
     ) -> None:
-        self.interface = interface
-        self.channel = channel
+        super().__init__(interface, channel, bitrate)
         self.tap = tap
         self.on_command = on_command
-        self.bitrate = bitrate
         self._decoder = LeaderDecoder()
         self._lock = threading.Lock()
         self._latest: JointCommand | None = None
-        self._bus: can.BusABC | None = None
-        self._notifier: can.Notifier | None = None
         self.rx_frames = 0
         self.commands = 0
         self.consumer_errors = 0
@@ -106,13 +103,8 @@ class PiperLeader:
         """Open the bus and return once the leader's first complete command arrived."""
         if self._bus is not None:
             raise RuntimeError("PiperLeader already started")
-        kwargs = {"bitrate": self.bitrate} if self.bitrate is not None else {}
-        where = f"{self.interface}:{self.channel}"
-        try:
-            self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
-        except (can.CanError, OSError, ValueError) as exc:
-            raise LeaderSilentError(f"cannot open CAN bus {where}: {exc}") from exc
-        self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=0.05)
+        self._open_bus()
+        where = self.where
         deadline = time.monotonic() + timeout
         while self.latest() is None:
             if time.monotonic() > deadline:
@@ -126,12 +118,10 @@ class PiperLeader:
 
     def close(self) -> None:
         """Stop listening and release the bus; safe to call twice."""
-        if self._notifier is not None:
-            self._notifier.stop(timeout=1.0)
-            self._notifier = None
-        if self._bus is not None:
-            self._bus.shutdown()
-            self._bus = None
+        self._close_bus()
+
+    def _open_error(self, message: str) -> Exception:
+        return LeaderSilentError(message)
 
     def __enter__(self) -> PiperLeader:
         return self

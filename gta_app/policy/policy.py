@@ -25,11 +25,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
 
-from drivers.piper.kinematics import JOINT_LOWER_RAD, JOINT_UPPER_RAD, flange_pose
 from gta_app.policy.action_space import rot6d_from_matrix
 from gta_app.policy.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
 from gta_app.policy.cot import parse_cot
@@ -42,6 +42,7 @@ from gta_app.policy.tiny import cached_tiny_checkpoint
 from gta_app.policy.vision import ImageGeometry, VisionEncoder
 from gta_core.clock import wall_ns
 from gta_core.messages import ActionChunk, ArmState, CoT, Frame, Guidance, ReasoningState, frozen_array
+from gta_core.names import PRIMARY, WRIST
 
 
 @dataclass(frozen=True)
@@ -62,13 +63,25 @@ def cuda_capture(enabled: bool, device: str | torch.device) -> Capture | None:
     return Capture() if enabled and torch.device(device).type == "cuda" else None
 
 
-def warm_up_inputs(image_size: tuple[int, int]) -> tuple[Frame, Frame, ArmState]:
-    """Blank primary and wrist frames of the cameras' size and an arm state mid-range."""
+class ArmModel(Protocol):
+    """What the policy knows of the arm it drives, given by whoever builds it (the session
+    gives the Piper's, `drivers.piper.kinematics.PiperModel`), so the policy knows no arm."""
+
+    def flange_pose(self, q: np.ndarray) -> np.ndarray:
+        """The flange's 4x4 pose in the base frame (m) at joints `q` (rad)."""
+
+    @property
+    def rest_q(self) -> np.ndarray:
+        """Joints within the limits, for the arm state of a warm-up."""
+
+
+def warm_up_inputs(image_size: tuple[int, int], q: np.ndarray) -> tuple[Frame, Frame, ArmState]:
+    """Blank primary and wrist frames of the cameras' size and an arm state at joints `q`."""
     width, height = image_size
     blank = frozen_array(np.zeros((height, width, 3)), np.uint8)
     now = wall_ns()
-    mid = frozen_array((JOINT_LOWER_RAD + JOINT_UPPER_RAD) / 2)
-    return Frame("primary", now, 0, blank), Frame("wrist", now, 0, blank), ArmState(now, mid, 0.0, (True,) * 7, 1, 0)
+    state = ArmState(now, frozen_array(q), 0.0, (True,) * 7, 1, 0)
+    return Frame(PRIMARY, now, 0, blank), Frame(WRIST, now, 0, blank), state
 
 
 class Policy:
@@ -84,9 +97,12 @@ class Policy:
 
     def __init__(self, loaded: LoadedCheckpoint, *, seed: int = 0, speculative: bool = True,
                  domain_id: int | None = None, reasoner_capture: Capture | None = None,
-                 actor_capture: Capture | None = None) -> None:
+                 actor_capture: Capture | None = None, arm: ArmModel | None = None) -> None:
+        """`arm`: the arm's model; without one an ee6d checkpoint needs states that carry their
+        measured flange pose, and the actor's warm-up state rests at zero joints."""
         config = loaded.head.config
         self.loaded = loaded
+        self.arm = arm
         self.head = loaded.head
         self.action_space = loaded.action_space
         self.domain_id = _domain_tensor(loaded, domain_id)
@@ -131,6 +147,7 @@ class Policy:
         image_size: tuple[int, int] | None = None,
         image_filter: str | None = None,
         cuda_graphs: bool = True,
+        arm: ArmModel | None = None,
     ) -> Policy:
         """Load strictly from local files; raises `CheckpointError` saying what is wrong.
 
@@ -141,18 +158,18 @@ class Policy:
                                  image_filter=image_filter)
         return cls(loaded, seed=seed, speculative=speculative, domain_id=domain_id,
                    reasoner_capture=cuda_capture(cuda_graphs, reasoner_device),
-                   actor_capture=cuda_capture(cuda_graphs, actor_device))
+                   actor_capture=cuda_capture(cuda_graphs, actor_device), arm=arm)
 
     @classmethod
     def tiny(cls, seed: int = 0, *, reasoner_device: str = "cpu", actor_device: str = "cpu",
              dtype: torch.dtype | None = None, cache_root: str | Path | None = None, speculative: bool = True,
              image_size: tuple[int, int] | None = None, image_filter: str | None = None,
-             cuda_graphs: bool = True) -> Policy:
+             cuda_graphs: bool = True, arm: ArmModel | None = None) -> Policy:
         """The tiny random checkpoint (written once to the user cache), for sims and tests."""
         checkpoint_dir, base_dir = cached_tiny_checkpoint(seed, cache_root)
         return cls.load(checkpoint_dir, base_dir, reasoner_device=reasoner_device, actor_device=actor_device,
                         dtype=dtype, seed=seed, speculative=speculative, image_size=image_size,
-                        image_filter=image_filter, cuda_graphs=cuda_graphs)
+                        image_filter=image_filter, cuda_graphs=cuda_graphs, arm=arm)
 
     @property
     def geometry(self) -> ImageGeometry:
@@ -251,7 +268,7 @@ class Policy:
         capture = self._reasoner_capture
         if capture is None:
             return None
-        primary, _, _ = warm_up_inputs(image_size)
+        primary, _, _ = warm_up_inputs(image_size, self._rest_q())
         prompt = build_prompt(build_instruction(task, Guidance(), image_size), self.image_tokens(*image_size))
         start = time.perf_counter()
         try:
@@ -271,7 +288,7 @@ class Policy:
         capture = self._actor_capture
         if capture is None:
             return None
-        primary, wrist, state = warm_up_inputs(image_size)
+        primary, wrist, state = warm_up_inputs(image_size, self._rest_q())
         features = torch.zeros(self.feature_budget(*image_size), self.head.config.feature_dim,
                                device=self.actor_device)
         reasoning = ReasoningState(-1, -1, wrist.stamp_ns, "", "", CoT(), features)
@@ -381,8 +398,15 @@ class Policy:
         """The arm state in the action space's layout (joint: q + gripper; ee6d: flange pose)."""
         if self.action_mode == "joint":
             return np.append(np.asarray(arm_state.q, np.float64), arm_state.gripper_m)
-        pose = arm_state.flange_pose if arm_state.flange_pose is not None else flange_pose(arm_state.q)
+        pose = arm_state.flange_pose
+        if pose is None:
+            if self.arm is None:
+                raise ValueError("an ee6d checkpoint needs the flange pose: the arm state has none and no arm model was given")
+            pose = self.arm.flange_pose(arm_state.q)
         return np.concatenate([pose[:3, 3], rot6d_from_matrix(pose[:3, :3]), [0.0]])
+
+    def _rest_q(self) -> np.ndarray:
+        return np.zeros(6) if self.arm is None else self.arm.rest_q
 
     def _actor_features(self, reasoning: ReasoningState) -> torch.Tensor:
         """The reasoning features on the actor's device, copied once per reasoning state."""

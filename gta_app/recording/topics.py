@@ -61,7 +61,7 @@ SUMMARY_METADATA = "recorder"
 
 
 class CameraLike(Protocol):
-    """What the recorder needs of a camera model (calibration.camera_model.CameraModel)."""
+    """What the recorder needs of a camera model (drivers.camera_model.CameraModel)."""
 
     name: str
     intrinsics: Intrinsics

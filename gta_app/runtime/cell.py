@@ -12,8 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from calibration.camera_model import CameraModel, camera_model_from_table
 from drivers.base import Arm, Camera, FrameTap
+from drivers.camera_model import CameraModel, camera_model_from_table
 from drivers.sim_layout import Layout, LayoutSpec, ObjectChoice, fixed_layout, sample_layout
 from drivers.sim_scene import SceneObject
 from gta_app.config import AppConfig, ConfigError
@@ -196,7 +196,7 @@ def sim_cell(config: AppConfig, *, tap: FrameTap, on_event: Callable[[Event], No
 
 def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Cell:
     """Cameras and an arm served from a recording; the arm follows the commands it is sent."""
-    from drivers.replay import ReplayArm, ReplayCamera, ReplayClock
+    from gta_app.recording.replay import ReplayArm, ReplayCamera, ReplayClock
 
     clock = ReplayClock(speed=speed)
     cameras = {name: ReplayCamera(recording, name, speed=speed, clock=clock) for name in CAMERA_ROLES}

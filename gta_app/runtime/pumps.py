@@ -13,8 +13,6 @@ from collections.abc import Callable, Iterable
 from typing import Any
 
 from drivers.base import Arm, Camera
-from drivers.piper.codec import ARM_STATUS
-from gta_core.messages import CanFrame
 
 
 class Fanout:
@@ -80,21 +78,3 @@ class StatePump(threading.Thread):
         if self.is_alive():
             self.join()
 
-
-def state_on_status_frame(arm: Callable[[], Arm], sink: Callable[[Any], Any]) -> Callable[[CanFrame], None]:
-    """A CAN tap passing the arm's state on once per feedback cycle, at each arm-status frame
-    (0x2A1, 200 Hz) heard: driven by the frames themselves, so a busy machine loses none.
-    Only a state newer than the last one passed goes on: after a cycle whose joint frames were
-    lost the driver still holds the previous reading, which was already passed.
-    `arm` is a callable because the tap is made before the driver that calls it."""
-    last_ns = 0
-
-    def tap(frame: CanFrame) -> None:
-        nonlocal last_ns
-        if frame.arbitration_id == ARM_STATUS and frame.direction == "rx":
-            state = arm().state()
-            if state is not None and state.stamp_ns > last_ns:
-                last_ns = state.stamp_ns
-                sink(state)
-
-    return tap

@@ -24,13 +24,15 @@ from typing import IO, Any
 
 import numpy as np
 
+from drivers.piper.arm import state_on_status_frame
+from drivers.piper.kinematics import PiperModel
 from drivers.sim_layout import Layout
 from gta_app.config import AppConfig, ConfigError
 from gta_app.recording.topics import ROLLOUT_KIND
 from gta_app.runtime.cell import Cell, SimFault, hardware_cell, replay_cell, scene_layout, sim_cell
 from gta_app.runtime.console import Console, collect_status
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
+from gta_app.runtime.pumps import Fanout, FramePump, StatePump
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.stop_signals import STOP_SIGNALS, SIGNAL_EXIT, SIGNAL_WHAT, raise_stop, set_signals, signal_of
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
@@ -101,13 +103,13 @@ def load_policy(config: AppConfig, seed: int, say: Callable[[str], None]):
         say("NOTE: no --checkpoint given: using the built-in tiny random model. Its actions are MEANINGLESS.")
         return Policy.tiny(seed, reasoner_device=p.reasoner_device, actor_device=p.actor_device, dtype=dtype,
                            speculative=p.speculative, image_size=p.image_size, image_filter=p.image_filter,
-                           cuda_graphs=p.cuda_graphs)
+                           cuda_graphs=p.cuda_graphs, arm=PiperModel())
     if p.base_model is None:
         raise ConfigError("--checkpoint needs --base-model: the local Qwen3-VL directory with its tokenizer and preprocessor")
     return Policy.load(p.checkpoint, p.base_model, reasoner_device=p.reasoner_device,
                        actor_device=p.actor_device, dtype=dtype, seed=seed, speculative=p.speculative,
                        domain_id=p.domain_id, image_size=p.image_size, image_filter=p.image_filter,
-                       cuda_graphs=p.cuda_graphs)
+                       cuda_graphs=p.cuda_graphs, arm=PiperModel())
 
 
 def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
@@ -115,7 +117,7 @@ def warm_up(policy, image_size: tuple[int, int], task: str) -> None:
     kernel selection) are paid before the arm and cameras are live."""
     from gta_app.policy.policy import warm_up_inputs
 
-    primary, wrist, state = warm_up_inputs(image_size)
+    primary, wrist, state = warm_up_inputs(image_size, PiperModel().rest_q)
     reasoning = policy.reason(primary, task, Guidance(), version=0, epoch=0)
     policy.act(wrist, state, reasoning, primary_frame=primary)
 
@@ -289,7 +291,7 @@ class Session:
                 self._teardown.append(timer.cancel)
 
     def _check_replay(self, path: Path) -> None:
-        from drivers.replay import check_replayable
+        from gta_app.recording.replay import check_replayable
         from gta_app.recording.reader import RecordingError
 
         try:

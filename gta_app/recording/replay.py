@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.camera import StreamEnded, ThreadedCamera
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
 from gta_app.recording import topics
 from gta_app.recording.reader import RecordedMessage, Recording, RecordingError, open_recording
 from gta_core import names
 from gta_core.clock import monotonic_ns, wall_ns
 from gta_core.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
-from gta_core.slots import LatestSlot
 
 
 class ReplayClock:
@@ -89,8 +89,11 @@ def _clock(clock: ReplayClock | None, speed: float) -> ReplayClock:
     return clock
 
 
-class ReplayCamera:
+class ReplayCamera(ThreadedCamera):
     """Serves one recorded camera's frames at their recorded pace, on its own thread."""
+
+    thread_name = "replay-camera:{name}"
+    join_timeout_s = None
 
     def __init__(
         self,
@@ -101,21 +104,23 @@ class ReplayCamera:
         loop: bool = False,
         clock: ReplayClock | None = None,
     ) -> None:
-        self.name = camera
+        super().__init__(camera)
         self.path = Path(path)
         self.loop = loop
         self.clock = _clock(clock, speed)
         self._topic = names.image_topic(camera)
-        self._slot: LatestSlot[Frame] = LatestSlot()
         self._recorded_stamps: collections.OrderedDict[int, int] = collections.OrderedDict()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._recording: Recording | None = None
+        self._frames: Iterator[Frame] = iter(())
         self.finished = threading.Event()  # set when a non-looping replay has served its last frame
         self.error: BaseException | None = None
 
     def start(self) -> None:
-        if self._thread is not None:
-            return
+        """Open the recording and start serving it; a started camera is left as it is."""
+        if self._thread is None:
+            super().start()
+
+    def _open(self) -> None:
         recording = open_recording(self.path)
         try:
             intrinsics = recording.intrinsics(self.name)
@@ -128,64 +133,58 @@ class ReplayCamera:
         except BaseException:
             recording.close()
             raise
-        self._stop.clear()
-        self._thread = threading.Thread(
-            target=self._run, args=(recording, intrinsics, first, messages), name=f"replay-camera:{self.name}", daemon=True
-        )
-        self._thread.start()
+        self._recording = recording
+        self._frames = self._serve(recording, intrinsics, first, messages)
 
-    def _run(self, recording: Recording, intrinsics: Intrinsics | None, first: RecordedMessage,
-             messages: Iterator[RecordedMessage]) -> None:
+    def _read(self) -> Frame | None:
         try:
-            period = None
-            offset = 0  # recording-time shift of the current loop
-            while not self._stop.is_set():
-                first_ns = last_ns = first.log_time_ns
-                interval = 0
-                for message in itertools.chain((first,), messages):
-                    if self._stop.is_set():
-                        return
-                    interval, last_ns = message.log_time_ns - last_ns, message.log_time_ns
-                    due = message.log_time_ns + offset
-                    if self._stop.wait(max(0.0, self.clock.seconds_until(due))):
-                        return
-                    seq = self._slot.latest_with_seq()[0] + 1
-                    frame = topics.decode_frame(
-                        message.data, self.name, seq, stamp_ns=self.clock.wall_ns_for(due), intrinsics=intrinsics
-                    )
-                    self._recorded_stamps[seq] = message.log_time_ns
-                    if len(self._recorded_stamps) > 1024:
-                        self._recorded_stamps.popitem(last=False)
-                    self._slot.publish(frame)
-                if not self.loop:
-                    return
-                # One loop lasts from the first frame to one frame interval after the last.
-                period = period or (last_ns - first_ns) + max(interval, 1)
-                offset += period
-                messages = recording.messages(self._topic)
-                first = next(messages)
+            return next(self._frames)
+        except StopIteration:
+            raise StreamEnded from None
         except BaseException as exc:  # noqa: BLE001 - surfaced through .error
             self.error = exc
-        finally:
-            recording.close()
-            self.finished.set()
+            raise StreamEnded from None
 
-    def latest(self) -> Frame | None:
-        return self._slot.latest()
+    def _ended(self) -> None:
+        if self._recording is not None:
+            self._recording.close()
+            self._recording = None
+        self.finished.set()
 
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        result = self._slot.wait_newer(seq, timeout)
-        return None if result is None else result[1]
+    def _serve(self, recording: Recording, intrinsics: Intrinsics | None, first: RecordedMessage,
+               messages: Iterator[RecordedMessage]) -> Iterator[Frame]:
+        """The frames, each when it is due; ends with the recording (unless looping) or a stop."""
+        period = None
+        offset = 0  # recording-time shift of the current loop
+        while not self._stop.is_set():
+            first_ns = last_ns = first.log_time_ns
+            interval = 0
+            for message in itertools.chain((first,), messages):
+                if self._stop.is_set():
+                    return
+                interval, last_ns = message.log_time_ns - last_ns, message.log_time_ns
+                due = message.log_time_ns + offset
+                if self._stop.wait(max(0.0, self.clock.seconds_until(due))):
+                    return
+                seq = self._next_seq()
+                frame = topics.decode_frame(
+                    message.data, self.name, seq, stamp_ns=self.clock.wall_ns_for(due), intrinsics=intrinsics
+                )
+                self._recorded_stamps[seq] = message.log_time_ns
+                if len(self._recorded_stamps) > 1024:
+                    self._recorded_stamps.popitem(last=False)
+                yield frame
+            if not self.loop:
+                return
+            # One loop lasts from the first frame to one frame interval after the last.
+            period = period or (last_ns - first_ns) + max(interval, 1)
+            offset += period
+            messages = recording.messages(self._topic)
+            first = next(messages)
 
     def recorded_stamp_ns(self, frame: Frame) -> int | None:
         """The stamp `frame` carried in the recording (recent frames only)."""
         return self._recorded_stamps.get(frame.seq)
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
 
 
 class ReplayArm:

@@ -1,0 +1,58 @@
+"""The host side of a Piper bus: open it, hand every frame to a Notifier callback, release it.
+
+`PiperArm` and `PiperLeader` share this lifecycle and differ only in what they do with the
+frames (and, for the arm, what it sends), the way `BusNode` is the shared lifecycle of the
+simulated devices.
+"""
+
+from __future__ import annotations
+
+import can
+
+NOTIFIER_TIMEOUT_S = 0.05  # how long the Notifier thread waits per receive: bounds how late it stops
+NOTIFIER_STOP_S = 1.0
+
+
+class BusClient:
+    """Subclasses implement `_on_frame` (the Notifier thread's callback, which must not raise)
+    and `_open_error` (the exception that says what to check), and may extend `_on_bus_open`."""
+
+    def __init__(self, interface: str, channel: str, bitrate: int | None) -> None:
+        self.interface = interface
+        self.channel = channel
+        self.bitrate = bitrate
+        self._bus: can.BusABC | None = None
+        self._notifier: can.Notifier | None = None
+
+    @property
+    def where(self) -> str:
+        """`interface:channel`, as the error messages name the bus."""
+        return f"{self.interface}:{self.channel}"
+
+    def _open_bus(self) -> None:
+        """Open the bus, run `_on_bus_open`, then start the Notifier feeding `_on_frame`."""
+        kwargs = {"bitrate": self.bitrate} if self.bitrate is not None else {}
+        try:
+            self._bus = can.Bus(interface=self.interface, channel=self.channel, **kwargs)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise self._open_error(f"cannot open CAN bus {self.where}: {exc}") from exc
+        self._on_bus_open()
+        self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=NOTIFIER_TIMEOUT_S)
+
+    def _close_bus(self) -> None:
+        """Stop the Notifier and release the bus; safe to call twice."""
+        if self._notifier is not None:
+            self._notifier.stop(timeout=NOTIFIER_STOP_S)
+            self._notifier = None
+        if self._bus is not None:
+            self._bus.shutdown()
+            self._bus = None
+
+    def _on_bus_open(self) -> None:
+        """Runs once the bus is open, before the Notifier delivers the first frame."""
+
+    def _open_error(self, message: str) -> Exception:
+        raise NotImplementedError
+
+    def _on_frame(self, msg: can.Message) -> None:
+        raise NotImplementedError
