@@ -1,4 +1,5 @@
-"""The layout of a recording: topic names, schemas, and conversions to and from messages.
+"""The layout of a recording: schemas, and conversions to and from messages (the topic and
+frame names are `gta_core.names`).
 
 This module is the contract between the recorder, the reader, the replay drivers and any
 user tool that opens an episode in Foxglove or rerun. Images, calibration, transforms,
