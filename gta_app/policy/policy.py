@@ -401,7 +401,8 @@ class Policy:
         pose = arm_state.flange_pose
         if pose is None:
             if self.arm is None:
-                raise ValueError("an ee6d checkpoint needs the flange pose: the arm state has none and no arm model was given")
+                raise ValueError("an ee6d checkpoint needs the flange pose: the arm state has none and "
+                                 "no arm model was given")
             pose = self.arm.flange_pose(arm_state.q)
         return np.concatenate([pose[:3, 3], rot6d_from_matrix(pose[:3, :3]), [0.0]])
 

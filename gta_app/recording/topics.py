@@ -72,7 +72,8 @@ class CameraLike(Protocol):
 
 def stream_topics(cameras: Iterable[str] = names.CAMERA_ROLES) -> frozenset[str]:
     """Topics that flow continuously, where a gap means lost data (not a quiet moment)."""
-    return frozenset({names.ROBOT_STATE, names.ROBOT_COMMAND, names.CAN_RX, names.CAN_TX, *(names.image_topic(c) for c in cameras)})
+    streams = (names.ROBOT_STATE, names.ROBOT_COMMAND, names.CAN_RX, names.CAN_TX)
+    return frozenset({*streams, *(names.image_topic(c) for c in cameras)})
 
 
 # ---------------------------------------------------------------------------------------
