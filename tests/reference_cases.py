@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers.piper.kinematics import PiperModel
 from gta_app.policy.policy import Policy
 from gta_app.policy.prompt import build_instruction, build_prompt
 from gta_app.policy.tiny import write_tiny_checkpoint
@@ -121,7 +122,8 @@ class AppAnswer:
 
 def app_answer(checkpoint_dir: Path, base_dir: Path, name: str) -> AppAnswer:
     """reason on the primary frame, then act on the wrist frame (and the current primary view)."""
-    policy = Policy.load(checkpoint_dir, base_dir, seed=NOISE_SEED, domain_id=domain_id(name), speculative=False)
+    policy = Policy.load(checkpoint_dir, base_dir, seed=NOISE_SEED, domain_id=domain_id(name), speculative=False,
+                         arm=PiperModel())
     primary = frame("primary")
     state = policy.reason(primary, TASK, MODEL_GUIDANCE, version=1, epoch=0)
     prompt = policy.reasoner.encode(primary.rgb, build_prompt(state.instruction, policy.image_tokens(*primary.size)))
