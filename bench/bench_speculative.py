@@ -25,13 +25,13 @@ import torch
 
 from drivers.sim_scene import SimScene
 from gta_app.config import load_config
-from gta_app.messages import Box, Frame, Guidance
-from gta_app.policy.cot import CoT, format_cot
+from gta_app.policy.cot import format_cot
 from gta_app.policy.policy import Policy
 from gta_app.policy.reasoner import Decoding, Step
 from gta_app.policy.speculative import CPU_MAX_SPAN, GPU_MAX_SPAN, decode_with_draft
 from gta_app.runtime.cell import scene_objects
 from gta_app.runtime.devices import camera_models, table_height_m
+from gta_core.messages import Box, CoT, Frame, Guidance
 
 TASK = "pick up the red cube and put it in the blue bowl"
 GUIDANCE = Guidance(pick=Box(250, 200, 330, 270, phrase="red cube"))

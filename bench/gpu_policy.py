@@ -59,8 +59,8 @@ import torch  # noqa: E402
 from transformers import Qwen3VLConfig, Qwen3VLForConditionalGeneration  # noqa: E402
 from transformers.initialization import no_init_weights  # noqa: E402
 
+from drivers.piper.kinematics import PiperModel  # noqa: E402
 from gta_app.config import ControlConfig, PolicyConfig  # noqa: E402
-from gta_app.messages import ArmState, Frame, Guidance, ReasoningState  # noqa: E402
 from gta_app.policy.action_head import HeadConfig, SoftPromptedTransformer  # noqa: E402
 from gta_app.policy.action_space import build_action_space  # noqa: E402
 from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint, load_tokenizer, read_base_config  # noqa: E402
@@ -69,6 +69,7 @@ from gta_app.policy.prompt import build_instruction, build_prompt  # noqa: E402
 from gta_app.policy.reasoner import Reasoner  # noqa: E402
 from gta_app.policy.tiny import tiny_gtavla_config, write_tiny_checkpoint  # noqa: E402
 from gta_app.policy.vision import ImagePreprocessor  # noqa: E402
+from gta_core.messages import ArmState, Frame, Guidance, ReasoningState  # noqa: E402
 
 GIB = 1024**3
 QWEN3_VL_VOCAB_ROWS = 151669 + 12  # the real tokenizer plus the CoT tokens: the embedding a checkpoint holds
@@ -296,8 +297,8 @@ def bench_together(policy: Policy, seconds: float, device: torch.device) -> dict
 
     from gta_app.runtime.control import ControlLoop
     from gta_app.runtime.safety import SafetyFilter, WatchdogConfig
-    from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
     from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+    from gta_core.slots import DirectiveHolder, ReasoningCache
 
     control, steps = ControlConfig(), PolicyConfig().flow_steps
     arm, events = RecordingArm(), []
@@ -391,7 +392,7 @@ def main() -> None:
             loaded = real_depth_checkpoint(Path(work), device, torch.bfloat16)
             reasoner_capture = actor_capture = cuda_capture(shipped.cuda_graphs, device)
     policy = Policy(loaded, speculative=shipped.speculative, reasoner_capture=reasoner_capture,
-                    actor_capture=actor_capture)
+                    actor_capture=actor_capture, arm=PiperModel())
     policy.reasoner.cot_max_length = args.tokens + 1  # random weights never stop on their own
     print(f"shipped settings: speculative {shipped.speculative}, cuda_graphs {shipped.cuda_graphs}, "
           f"max span {policy.reasoner.max_span}, flow steps {shipped.flow_steps}; execution {policy.execution}")

@@ -14,7 +14,6 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from calibration.camera_model import CameraModel, save_camera_model
 from calibration.capture import (
     FEEDBACK_GRACE_S,
     CaptureSession,
@@ -38,6 +37,7 @@ from calibration.poses import (
 )
 from calibration.synthetic import MountedBoard, sim_board_mount
 from drivers.base import Arm, Camera
+from drivers.camera_model import CameraModel, save_camera_model
 from drivers.piper.kinematics import MAX_JOINT_SPEED_RAD_S
 
 SIM_FEEDBACK_GRACE_S = 3.0

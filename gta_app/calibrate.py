@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from calibration.camera_model import CameraModel
+from drivers.camera_model import CameraModel
 from calibration.capture import FEEDBACK_GRACE_S
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError, HandEyeResult

@@ -29,16 +29,16 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.camera_model import CameraModel
+from drivers.camera_model import CameraModel
 from drivers.piper.kinematics import flange_pose
 from drivers.sim_expert import grasp_point
 from drivers.sim_scene import NEAR_M, SceneObject, SimScene, object_mesh, transform
-from gta_app.policy.cot import CoT
 from gta_app.policy.prompt import PATH_POINTS, resample_path, to_model_point
 from gta_app.recording.payloads import metadata_value
+from gta_core.messages import CoT
+from gta_core.names import PRIMARY
 
 DETECTOR = "seed_vl"  # the first of the reference's detector_priority
-PRIMARY = "primary"
 PixelBox = tuple[float, float, float, float]
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tomllib
 
-from calibration.camera_model import (
+from drivers.camera_model import (
     CameraModel,
     look_at,
     matrix_to_quaternion,
@@ -19,8 +19,8 @@ from calibration.camera_model import (
 )
 from drivers.piper.kinematics import flange_pose
 from gta_app.config import ConfigError, load_config
-from gta_app.messages import Intrinsics
 from gta_app.runtime.devices import camera_models
+from gta_core.messages import Intrinsics
 
 SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 

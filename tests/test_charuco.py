@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calibration.camera_model import look_at
+from drivers.camera_model import look_at
 from calibration.charuco import (
     BoardNotFoundError,
     BoardSpec,

@@ -12,11 +12,13 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from gta_app.guidance import ClearGuidance, Help, Hold, NewTask, Quit, Resume, SetPick, SetPlace, SetPoint, SetTrace
-from gta_app.messages import (
+from gta_app.recording import payloads
+from gta_core.messages import (
     ActionChunk,
     ArmState,
     Box,
     CanFrame,
+    CoT,
     Event,
     Frame,
     Guidance,
@@ -27,8 +29,6 @@ from gta_app.messages import (
     Trace,
     frozen_array,
 )
-from gta_app.policy.cot import CoT
-from gta_app.recording import payloads
 from recording_samples import INTRINSICS, textured_image
 
 T0 = 1_765_000_000_123_456_789

@@ -11,14 +11,14 @@ from typer.testing import CliRunner
 
 from gta_app.cli import app
 from gta_app.guidance import parse_line
-from gta_app.messages import ActionChunk, Event, Frame, GuidanceEvent, JointCommand, ReasoningState, frozen_array
-from gta_app.policy.cot import CoT, format_cot, model_box_to_pixels
+from gta_app.policy.cot import format_cot, model_box_to_pixels
 from gta_app.recording.payloads import parsed_command
 from gta_app.recording.reader import open_recording
 from gta_app.recording.writer import Recorder
 from gta_app.viewer.drawing import GUIDANCE_COLOR, cot_overlay_path, guidance_overlay_path, image_path, joint_path
 from gta_app.viewer.playback import play
 from gta_app.viewer.sink import Viewer
+from gta_core.messages import ActionChunk, CoT, Event, Frame, GuidanceEvent, JointCommand, ReasoningState, frozen_array
 from recording_samples import INTRINSICS, arm_state, textured_image
 from rrd_contents import read_rrd, rgba, timed
 

@@ -7,9 +7,9 @@ from hypothesis.extra.numpy import arrays
 from runtime_fakes import arm_limits
 
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD
-from gta_app.messages import ArmState, frozen_array
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
-from gta_app.runtime.slots import ReasoningPace
+from gta_core.messages import ArmState, frozen_array
+from gta_core.slots import ReasoningPace
 
 LIMITS = arm_limits()
 LOWER, UPPER = LIMITS.lower, LIMITS.upper

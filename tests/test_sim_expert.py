@@ -15,8 +15,8 @@ from drivers.sim_expert import SimExpert
 from drivers.sim_layout import fixed_layout
 from drivers.sim_scene import SceneObject, SimScene
 from gta_app.config import load_config
-from gta_app.messages import Event
 from gta_app.runtime.cell import LeaderSinks, scene_objects, sim_cell
+from gta_core.messages import Event
 
 CONFIG = load_config()
 

@@ -20,25 +20,9 @@ import rerun as rr
 from rerun.chunk import RrdReader
 
 from gta_app.guidance import parse_line
-from gta_app.messages import (
-    STATE_NAMES,
-    ActionChunk,
-    ArmState,
-    Box,
-    Event,
-    Frame,
-    Guidance,
-    GuidanceEvent,
-    JointCommand,
-    Point,
-    ReasoningState,
-    Trace,
-    frozen_array,
-)
-from gta_app.policy.cot import CoT, format_cot, model_box_to_pixels, model_to_pixels
+from gta_app.policy.cot import format_cot, model_box_to_pixels, model_to_pixels
 from gta_app.recording.payloads import parsed_command, parsed_guidance
 from gta_app.runtime.console import Console
-from gta_app.runtime.slots import DirectiveHolder
 from gta_app.viewer.drawing import (
     GUIDANCE_COLOR,
     MODEL_COLOR,
@@ -50,6 +34,23 @@ from gta_app.viewer.drawing import (
 )
 from gta_app.viewer.process import ViewerError
 from gta_app.viewer.sink import Viewer
+from gta_core.messages import (
+    STATE_NAMES,
+    ActionChunk,
+    ArmState,
+    Box,
+    CoT,
+    Event,
+    Frame,
+    Guidance,
+    GuidanceEvent,
+    JointCommand,
+    Point,
+    ReasoningState,
+    Trace,
+    frozen_array,
+)
+from gta_core.slots import DirectiveHolder
 from rrd_contents import read_rrd, rgba, timed
 
 T0 = 1_765_000_000_000_000_000

@@ -44,12 +44,13 @@ from gta_app.guidance import (
     SetPoint,
     SetTrace,
 )
-from gta_app.messages import (
+from gta_core.messages import (
     STATE_NAMES,
     ActionChunk,
     ArmState,
     Box,
     CanFrame,
+    CoT,
     Event,
     Frame,
     Guidance,
@@ -61,8 +62,7 @@ from gta_app.messages import (
     Trace,
     frozen_array,
 )
-from gta_app.policy.cot import CoT
-from gta_app.recording.topics import camera_frame_id
+from gta_core.names import camera_frame_id
 
 # ---------------------------------------------------------------------------------------
 # Shared helpers

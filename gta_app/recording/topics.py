@@ -1,4 +1,5 @@
-"""The layout of a recording: topic names, channels and their schemas.
+"""The layout of a recording: channels and their schemas (the topic and frame names are
+`gta_core.names`, the payloads' encoders and decoders `gta_app/recording/payloads.py`).
 
 This module is the contract between the recorder, the reader, the replay drivers and any
 user tool that opens an episode in Foxglove or rerun. Images, calibration, transforms,
@@ -23,7 +24,9 @@ from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 from mcap_protobuf.schema import build_file_descriptor_set
 
-from gta_app.messages import Intrinsics
+from gta_core import names
+from gta_core.messages import Intrinsics
+
 
 SCHEMA_VERSION = 1
 """Version of this layout, written into the `episode` metadata of every recording."""
@@ -34,49 +37,21 @@ EPISODE_METADATA = "episode"
 ROLLOUT_KIND = "rollout"
 """The episode metadata `kind` of a `gta-app run` recording: the policy moved the arm."""
 SUMMARY_METADATA = "recorder"
-CAMERAS: tuple[str, ...] = ("primary", "wrist")
-
-TF = "/tf"
-ROBOT_STATE = "/robot/state"
-ROBOT_COMMAND = "/robot/command"
-CAN_RX = "/can/rx"
-CAN_TX = "/can/tx"
-REASONING = "/policy/reasoning"
-ANNOTATIONS = "/policy/reasoning/annotations"
-CHUNK = "/policy/chunk"
-GUIDANCE = "/operator/guidance"
-EVENTS = "/events"
-
-
-BASE_FRAME = "base"
-FLANGE_FRAME = "flange"
 
 
 class CameraLike(Protocol):
-    """What the recorder needs of a camera model (calibration.camera_model.CameraModel)."""
+    """What the recorder needs of a camera model (drivers.camera_model.CameraModel)."""
 
     name: str
     intrinsics: Intrinsics
-    parent: str  # BASE_FRAME or FLANGE_FRAME
+    parent: str  # names.BASE_FRAME or names.FLANGE_FRAME
     T_parent_camera: np.ndarray  # 4x4, metres
 
 
-def image_topic(camera: str) -> str:
-    return f"/camera/{camera}/image"
-
-
-def calibration_topic(camera: str) -> str:
-    return f"/camera/{camera}/calibration"
-
-
-def camera_frame_id(camera: str) -> str:
-    """The optical frame of a camera, shared by its images, calibration and extrinsics."""
-    return f"{camera}_camera"
-
-
-def stream_topics(cameras: Iterable[str] = CAMERAS) -> frozenset[str]:
+def stream_topics(cameras: Iterable[str] = names.CAMERA_ROLES) -> frozenset[str]:
     """Topics that flow continuously, where a gap means lost data (not a quiet moment)."""
-    return frozenset({ROBOT_STATE, ROBOT_COMMAND, CAN_RX, CAN_TX, *(image_topic(c) for c in cameras)})
+    streams = (names.ROBOT_STATE, names.ROBOT_COMMAND, names.CAN_RX, names.CAN_TX)
+    return frozenset({*streams, *(names.image_topic(c) for c in cameras)})
 
 
 # ---------------------------------------------------------------------------------------
@@ -172,25 +147,25 @@ class ChannelSpec:
 
 def camera_channel_specs(camera: str) -> tuple[ChannelSpec, ...]:
     return (
-        ChannelSpec(image_topic(camera), "foxglove.CompressedImage"),
-        ChannelSpec(calibration_topic(camera), "foxglove.CameraCalibration"),
+        ChannelSpec(names.image_topic(camera), "foxglove.CompressedImage"),
+        ChannelSpec(names.calibration_topic(camera), "foxglove.CameraCalibration"),
     )
 
 
-def channel_specs(cameras: Iterable[str] = CAMERAS) -> tuple[ChannelSpec, ...]:
+def channel_specs(cameras: Iterable[str] = names.CAMERA_ROLES) -> tuple[ChannelSpec, ...]:
     """Every channel of a recording, in registration order."""
     specs = [spec for camera in cameras for spec in camera_channel_specs(camera)]
     specs += [
-        ChannelSpec(TF, "foxglove.FrameTransform"),
-        ChannelSpec(ROBOT_STATE, "foxglove.JointStates"),
-        ChannelSpec(ROBOT_COMMAND, "foxglove.JointStates"),
-        ChannelSpec(CAN_RX, "gta_app.CanFrame"),
-        ChannelSpec(CAN_TX, "gta_app.CanFrame"),
-        ChannelSpec(REASONING, "gta_app.Reasoning"),
-        ChannelSpec(ANNOTATIONS, "foxglove.ImageAnnotations"),
-        ChannelSpec(CHUNK, "gta_app.ActionChunk"),
-        ChannelSpec(GUIDANCE, "gta_app.Guidance"),
-        ChannelSpec(EVENTS, "gta_app.Event"),
+        ChannelSpec(names.TF, "foxglove.FrameTransform"),
+        ChannelSpec(names.ROBOT_STATE, "foxglove.JointStates"),
+        ChannelSpec(names.ROBOT_COMMAND, "foxglove.JointStates"),
+        ChannelSpec(names.CAN_RX, "gta_app.CanFrame"),
+        ChannelSpec(names.CAN_TX, "gta_app.CanFrame"),
+        ChannelSpec(names.REASONING, "gta_app.Reasoning"),
+        ChannelSpec(names.ANNOTATIONS, "foxglove.ImageAnnotations"),
+        ChannelSpec(names.CHUNK, "gta_app.ActionChunk"),
+        ChannelSpec(names.GUIDANCE, "gta_app.Guidance"),
+        ChannelSpec(names.EVENTS, "gta_app.Event"),
     ]
     return tuple(specs)
 

@@ -14,12 +14,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from calibration.camera_model import CameraModel
 from drivers.base import Arm, Camera, FrameTap
+from drivers.camera_model import CameraModel
 from drivers.sim_layout import Layout, LayoutSpec, ObjectChoice, fixed_layout, sample_layout
 from drivers.sim_scene import SceneObject
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import Event, JointCommand
 from gta_app.runtime.devices import (
     ReplaySource,
     build_arm,
@@ -31,16 +30,13 @@ from gta_app.runtime.devices import (
     bus_name,
     camera_models,
 )
+from gta_core.messages import Event, JointCommand
+from gta_core.names import CAMERA_FREEZE, CAMERA_ROLES, CELL_FAULTS, PRIMARY, WORKER_FAULTS
 
 if TYPE_CHECKING:
     from drivers.piper.leader import PiperLeader
     from drivers.sim_cell import SimCell
     from drivers.sim_expert import SimExpert
-
-CELL_FAULTS = ("can-silence", "camera-freeze")
-WORKER_FAULTS = ("reasoner-crash", "actor-crash")
-CAMERA_NAMES = ("primary", "wrist")
-
 
 @dataclass(frozen=True)
 class SimFault:
@@ -48,7 +44,7 @@ class SimFault:
 
     kind: str
     at_s: float
-    camera: str = "primary"
+    camera: str = PRIMARY
 
 
 def parse_sim_fault(text: str) -> SimFault:
@@ -65,11 +61,11 @@ def parse_sim_fault(text: str) -> SimFault:
         raise ConfigError(f"--sim-fault {text!r}: {at!r} is not a number of seconds") from None
     if not at_s >= 0:
         raise ConfigError(f"--sim-fault {text!r}: the time must be >= 0 s")
-    if camera and kind != "camera-freeze":
+    if camera and kind != CAMERA_FREEZE:
         raise ConfigError(f"--sim-fault {text!r}: only camera-freeze takes a camera")
-    if camera and camera not in CAMERA_NAMES:
+    if camera and camera not in CAMERA_ROLES:
         raise ConfigError(f"--sim-fault {text!r}: camera must be primary or wrist, not {camera!r}")
-    return SimFault(kind, at_s, camera or "primary")
+    return SimFault(kind, at_s, camera or PRIMARY)
 
 
 def scene_objects(config: AppConfig) -> list[SceneObject]:
@@ -199,7 +195,7 @@ class Cell:
 
 def sim_cell(config: AppConfig, *, seed: int, layout: Layout | None = None, tap: FrameTap | None = None,
              on_event: Callable[[Event], None] | None = None, leader: LeaderSinks | None = None,
-             cameras: Iterable[str] = CAMERA_NAMES, fps: float | None = None, speed_percent: int | None = None) -> Cell:
+             cameras: Iterable[str] = CAMERA_ROLES, fps: float | None = None, speed_percent: int | None = None) -> Cell:
     """The simulated cell set out as `layout` (default: the layout of `seed`). With `leader`,
     the scripted expert plays the leader arm and the arm is only listened to."""
     layout = layout or scene_layout(config, seed)
@@ -216,11 +212,11 @@ def sim_cell(config: AppConfig, *, seed: int, layout: Layout | None = None, tap:
 
 def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Cell:
     """Cameras and an arm served from a recording; the arm follows the commands it is sent."""
-    from drivers.replay import ReplayClock
+    from gta_app.recording.replay import ReplayClock
 
     replay = ReplaySource(recording, ReplayClock(speed=speed), speed)
     models = camera_models(config)
-    cameras = build_cameras(config, models, CAMERA_NAMES, replay=replay)
+    cameras = build_cameras(config, models, CAMERA_ROLES, replay=replay)
 
     def ended() -> tuple[str, bool] | None:
         failed = [f"camera {name}: {camera.error}" for name, camera in cameras.items() if camera.error is not None]  # type: ignore[attr-defined]
@@ -235,7 +231,7 @@ def replay_cell(config: AppConfig, recording: Path, *, speed: float = 1.0) -> Ce
 
 
 def hardware_cell(config: AppConfig, *, tap: FrameTap | None = None, on_event: Callable[[Event], None] | None = None,
-                  leader: LeaderSinks | None = None, cameras: Iterable[str] = CAMERA_NAMES,
+                  leader: LeaderSinks | None = None, cameras: Iterable[str] = CAMERA_ROLES,
                   speed_percent: int | None = None, listen_only: bool = False,
                   without: str = "--sim or --replay", purpose: str = "run") -> Cell:
     """The Piper on SocketCAN and RealSense cameras, as the setup file names them. With

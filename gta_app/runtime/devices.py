@@ -15,15 +15,15 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from calibration.camera_model import CameraModel, camera_model_from_table
+from drivers.camera_model import CameraModel, camera_model_from_table
 from drivers.base import Camera, FrameTap
 from gta_app.config import AppConfig, ConfigError
-from gta_app.messages import Event, JointCommand
+from gta_core.messages import Event, JointCommand
 
 if TYPE_CHECKING:
     from drivers.piper.arm import PiperArm
     from drivers.piper.leader import PiperLeader
-    from drivers.replay import ReplayArm, ReplayClock
+    from gta_app.recording.replay import ReplayArm, ReplayClock
     from drivers.sim_cell import SimCell
     from drivers.sim_expert import SimExpert
     from drivers.sim_layout import Layout
@@ -103,7 +103,7 @@ class ReplaySource:
 
 def build_replay_arm(replay: ReplaySource) -> ReplayArm:
     """The recorded arm, following the commands it is sent."""
-    from drivers.replay import ReplayArm
+    from gta_app.recording.replay import ReplayArm
 
     return ReplayArm(replay.recording, follow_commands=True, speed=replay.speed, clock=replay.clock)
 
@@ -119,7 +119,7 @@ def build_camera(config: AppConfig, name: str, model: CameraModel, *, sim: SimCe
 
         return SimCamera(name, sim.scene, model, float(settings.fps) if fps is None else fps)
     if replay is not None:
-        from drivers.replay import ReplayCamera
+        from gta_app.recording.replay import ReplayCamera
 
         return ReplayCamera(replay.recording, name, speed=replay.speed, clock=replay.clock)
     if settings.driver != "realsense" or not settings.serial:

@@ -30,8 +30,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from gta_app.messages import STATE_NAMES, ArmState
-from gta_app.runtime.slots import ReasoningPace
+from gta_core.messages import STATE_NAMES, ArmState
+from gta_core.slots import ReasoningPace
 
 if TYPE_CHECKING:
     from gta_app.config import LimitsConfig

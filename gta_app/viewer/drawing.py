@@ -18,7 +18,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from gta_app.guidance import GuidanceCommand, apply
-from gta_app.messages import (
+from gta_core.messages import (
     STATE_NAMES,
     ActionChunk,
     ArmState,

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
-from gta_app.recording import payloads, topics
+from gta_app.recording import payloads
+from gta_core import names
 from gta_app.recording.reader import Recording, Truncation
 from gta_app.viewer.sink import Viewer
 
@@ -43,9 +44,9 @@ def play(
     """
     if speed < 0 or not math.isfinite(speed):
         raise ValueError(f"speed must be a finite number >= 0 (0 = as fast as possible), got {speed}")
-    cameras = {topics.image_topic(name): name for name in topics.CAMERAS}
-    wanted = [*cameras, topics.ROBOT_STATE, topics.ROBOT_COMMAND, topics.REASONING, topics.CHUNK,
-              topics.GUIDANCE, topics.EVENTS]  # fmt: skip
+    cameras = {names.image_topic(name): name for name in names.CAMERA_ROLES}
+    wanted = [*cameras, names.ROBOT_STATE, names.ROBOT_COMMAND, names.REASONING, names.CHUNK,
+              names.GUIDANCE, names.EVENTS]  # fmt: skip
     per_topic: dict[str, int] = {}
     stopped = None
     started = clock()
@@ -71,15 +72,15 @@ def play(
                 viewer.log_jpeg(cameras[topic], stamp, image.data)
             else:
                 viewer.log_frame(payloads.decode_frame(image, cameras[topic], message.sequence, stamp_ns=stamp))
-        elif topic == topics.ROBOT_STATE:
+        elif topic == names.ROBOT_STATE:
             viewer.log_state(payloads.arm_state_from_message(JointStates.FromString(data)))
-        elif topic == topics.ROBOT_COMMAND:
+        elif topic == names.ROBOT_COMMAND:
             viewer.log_command(payloads.command_from_message(JointStates.FromString(data)))
-        elif topic == topics.REASONING:
+        elif topic == names.REASONING:
             viewer.log_reasoning(payloads.reasoning_from_json(payloads.load_json(data)))
-        elif topic == topics.CHUNK:
+        elif topic == names.CHUNK:
             viewer.log_chunk(payloads.chunk_from_json(payloads.load_json(data)))
-        elif topic == topics.GUIDANCE:
+        elif topic == names.GUIDANCE:
             viewer.log_guidance_event(payloads.guidance_event_from_json(payloads.load_json(data), stamp))
         else:
             viewer.log_event(payloads.event_from_json(payloads.load_json(data), stamp))

@@ -19,7 +19,7 @@ from typing import Any
 
 import rerun as rr
 
-from gta_app.messages import ActionChunk, ArmState, Event, Frame, Guidance, GuidanceEvent, JointCommand, ReasoningState
+from gta_core.messages import ActionChunk, ArmState, Event, Frame, Guidance, GuidanceEvent, JointCommand, ReasoningState
 from gta_app.viewer.drawing import Drawing
 from gta_app.viewer.process import open_sink, sink_kind, stop_server
 

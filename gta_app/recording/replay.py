@@ -17,12 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.camera import StreamEnded, ThreadedCamera
 from drivers.piper.kinematics import GRIPPER_MAX_M, JOINT_LOWER_RAD, JOINT_UPPER_RAD, MAX_JOINT_SPEED_RAD_S
-from gta_app.clock import monotonic_ns, wall_ns
-from gta_app.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
-from gta_app.recording import payloads, topics
+from gta_app.recording import payloads
 from gta_app.recording.reader import RecordedMessage, Recording, RecordingError, open_recording
-from gta_app.runtime.slots import LatestSlot
+from gta_core import names
+from gta_core.clock import monotonic_ns, wall_ns
+from gta_core.messages import ArmState, Frame, Intrinsics, JointCommand, frozen_array
 
 
 class ReplayClock:
@@ -73,10 +74,10 @@ def check_replayable(path: str | Path, cameras: Iterable[str]) -> None:
     and readable arm states (the arm loads them all when it connects): checked before
     anything starts, so a bad file leaves nothing behind."""
     with open_recording(path) as recording:
-        for topic in (*(topics.image_topic(camera) for camera in cameras), topics.ROBOT_STATE):
+        for topic in (*(names.image_topic(camera) for camera in cameras), names.ROBOT_STATE):
             if next(recording.messages(topic, decode=False), None) is None:
                 raise RecordingError(f"{path} has no messages on {topic}: nothing to replay")
-        for _ in recording.messages(topics.ROBOT_STATE, decode=False):
+        for _ in recording.messages(names.ROBOT_STATE, decode=False):
             pass
 
 
@@ -88,8 +89,11 @@ def _clock(clock: ReplayClock | None, speed: float) -> ReplayClock:
     return clock
 
 
-class ReplayCamera:
+class ReplayCamera(ThreadedCamera):
     """Serves one recorded camera's frames at their recorded pace, on its own thread."""
+
+    thread_name = "replay-camera:{name}"
+    join_timeout_s = None
 
     def __init__(
         self,
@@ -100,21 +104,23 @@ class ReplayCamera:
         loop: bool = False,
         clock: ReplayClock | None = None,
     ) -> None:
-        self.name = camera
+        super().__init__(camera)
         self.path = Path(path)
         self.loop = loop
         self.clock = _clock(clock, speed)
-        self._topic = topics.image_topic(camera)
-        self._slot: LatestSlot[Frame] = LatestSlot()
+        self._topic = names.image_topic(camera)
         self._recorded_stamps: collections.OrderedDict[int, int] = collections.OrderedDict()
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
+        self._recording: Recording | None = None
+        self._frames: Iterator[Frame] = iter(())
         self.finished = threading.Event()  # set when a non-looping replay has served its last frame
         self.error: BaseException | None = None
 
     def start(self) -> None:
-        if self._thread is not None:
-            return
+        """Open the recording and start serving it; a started camera is left as it is."""
+        if self._thread is None:
+            super().start()
+
+    def _open(self) -> None:
         recording = open_recording(self.path)
         try:
             intrinsics = recording.intrinsics(self.name)
@@ -127,64 +133,58 @@ class ReplayCamera:
         except BaseException:
             recording.close()
             raise
-        self._stop.clear()
-        self._thread = threading.Thread(
-            target=self._run, args=(recording, intrinsics, first, messages), name=f"replay-camera:{self.name}", daemon=True
-        )
-        self._thread.start()
+        self._recording = recording
+        self._frames = self._serve(recording, intrinsics, first, messages)
 
-    def _run(self, recording: Recording, intrinsics: Intrinsics | None, first: RecordedMessage,
-             messages: Iterator[RecordedMessage]) -> None:
+    def _read(self) -> Frame | None:
         try:
-            period = None
-            offset = 0  # recording-time shift of the current loop
-            while not self._stop.is_set():
-                first_ns = last_ns = first.log_time_ns
-                interval = 0
-                for message in itertools.chain((first,), messages):
-                    if self._stop.is_set():
-                        return
-                    interval, last_ns = message.log_time_ns - last_ns, message.log_time_ns
-                    due = message.log_time_ns + offset
-                    if self._stop.wait(max(0.0, self.clock.seconds_until(due))):
-                        return
-                    seq = self._slot.latest_with_seq()[0] + 1
-                    frame = payloads.decode_frame(
-                        message.data, self.name, seq, stamp_ns=self.clock.wall_ns_for(due), intrinsics=intrinsics
-                    )
-                    self._recorded_stamps[seq] = message.log_time_ns
-                    if len(self._recorded_stamps) > 1024:
-                        self._recorded_stamps.popitem(last=False)
-                    self._slot.publish(frame)
-                if not self.loop:
-                    return
-                # One loop lasts from the first frame to one frame interval after the last.
-                period = period or (last_ns - first_ns) + max(interval, 1)
-                offset += period
-                messages = recording.messages(self._topic)
-                first = next(messages)
+            return next(self._frames)
+        except StopIteration:
+            raise StreamEnded from None
         except BaseException as exc:  # noqa: BLE001 - surfaced through .error
             self.error = exc
-        finally:
-            recording.close()
-            self.finished.set()
+            raise StreamEnded from None
 
-    def latest(self) -> Frame | None:
-        return self._slot.latest()
+    def _ended(self) -> None:
+        if self._recording is not None:
+            self._recording.close()
+            self._recording = None
+        self.finished.set()
 
-    def wait_newer(self, seq: int, timeout: float) -> Frame | None:
-        result = self._slot.wait_newer(seq, timeout)
-        return None if result is None else result[1]
+    def _serve(self, recording: Recording, intrinsics: Intrinsics | None, first: RecordedMessage,
+               messages: Iterator[RecordedMessage]) -> Iterator[Frame]:
+        """The frames, each when it is due; ends with the recording (unless looping) or a stop."""
+        period = None
+        offset = 0  # recording-time shift of the current loop
+        while not self._stop.is_set():
+            first_ns = last_ns = first.log_time_ns
+            interval = 0
+            for message in itertools.chain((first,), messages):
+                if self._stop.is_set():
+                    return
+                interval, last_ns = message.log_time_ns - last_ns, message.log_time_ns
+                due = message.log_time_ns + offset
+                if self._stop.wait(max(0.0, self.clock.seconds_until(due))):
+                    return
+                seq = self._next_seq()
+                frame = payloads.decode_frame(
+                    message.data, self.name, seq, stamp_ns=self.clock.wall_ns_for(due), intrinsics=intrinsics
+                )
+                self._recorded_stamps[seq] = message.log_time_ns
+                if len(self._recorded_stamps) > 1024:
+                    self._recorded_stamps.popitem(last=False)
+                yield frame
+            if not self.loop:
+                return
+            # One loop lasts from the first frame to one frame interval after the last.
+            period = period or (last_ns - first_ns) + max(interval, 1)
+            offset += period
+            messages = recording.messages(self._topic)
+            first = next(messages)
 
     def recorded_stamp_ns(self, frame: Frame) -> int | None:
         """The stamp `frame` carried in the recording (recent frames only)."""
         return self._recorded_stamps.get(frame.seq)
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join()
-            self._thread = None
 
 
 class ReplayArm:
@@ -226,7 +226,7 @@ class ReplayArm:
             states = list(recording.states())
             start_ns = recording.start_ns
         if not states:
-            raise ValueError(f"{self.path} has no arm states on {topics.ROBOT_STATE}")
+            raise ValueError(f"{self.path} has no arm states on {names.ROBOT_STATE}")
         self._stamps = [s.stamp_ns for s in states]
         self._values = np.array([np.append(s.q, s.gripper_m) for s in states])
         self._velocities = [s.joint_velocity for s in states]
