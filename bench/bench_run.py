@@ -2,8 +2,8 @@
 
 Each scenario is one real `Session` on the simulated cell with the built-in tiny model
 (recorder on, viewer off), run in a fresh subprocess so torch's thread settings and the
-allocator start clean. The probe only appends stamps from the session's fan-outs
-(on_can, on_frame, on_command, on_chunk, on_reasoning, on_event); figures cover the window
+allocator start clean. The probe is a subscriber that only appends stamps of what the session
+fans out (on_can, on_frame, on_command, on_chunk, on_reasoning, on_event); figures cover the window
 from the moment the workers start to the end of the episode.
 
 Scenarios (rounds interleaved so load from other processes falls on all of them alike):
@@ -45,6 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gta_app.runtime.subscribers import Subscriber
+
 TASK = "pick the red cup"
 WATCHED_FEEDBACK_ID = 0x2A5  # the first of the joint feedback ids the 50 ms watchdog watches
 TRIP_KINDS = ("watchdog", "fault")
@@ -77,8 +79,8 @@ SCENARIOS = {
 # child: one Session, probed
 
 
-class Probe:
-    """Cheap sinks on the session's fan-outs: they append stamps and nothing else."""
+class Probe(Subscriber):
+    """A cheap subscriber of the session: it appends stamps and nothing else."""
 
     def __init__(self) -> None:
         # Typed arrays, not lists of tuples: thousands of tracked objects a second would make
@@ -100,18 +102,18 @@ class Probe:
         self.tripped = threading.Event()
         self.frozen_objects = 0
 
-    def can(self, frame) -> None:
+    def on_can(self, frame) -> None:
         if frame.direction == "rx":
             self.rx_arrival.append(time.time_ns())
             self.rx_id.append(frame.arbitration_id)
             self.rx_stamp.append(frame.stamp_ns)
 
-    def frame(self, frame) -> None:
+    def on_frame(self, frame) -> None:
         stamps, seqs = self.frames.setdefault(frame.camera, (array("q"), array("q")))
         stamps.append(frame.stamp_ns)
         seqs.append(frame.seq)
 
-    def command(self, command) -> None:
+    def on_command(self, command) -> None:
         # The loop's executing chunk (private, read-only): a change marks the first command
         # computed from a newly started chunk.
         self.command_stamps.append(command.stamp_ns)
@@ -120,13 +122,13 @@ class Probe:
             self.starts.append((chunk.chunk.source_stamp_ns, command.stamp_ns))
         self._last_chunk = chunk
 
-    def chunk(self, chunk) -> None:
+    def on_chunk(self, chunk) -> None:
         self.chunks.append((chunk.source_stamp_ns, time.time_ns(), self.session.actor.stats().last_latency_ms))
 
-    def reasoning(self, state) -> None:
+    def on_reasoning(self, state) -> None:
         self.reasonings.append((state.source_stamp_ns, time.time_ns(), self.session.reasoner.stats().last_latency_ms))
 
-    def event(self, event) -> None:
+    def on_event(self, event) -> None:
         self.events.append((event.stamp_ns, event.kind, event.message))
         if event.kind == "episode_end" and self.control is not None:
             self.window_end_ns = time.time_ns()
@@ -174,11 +176,7 @@ def probed_session(config, options, probe: Probe, scenario: Scenario, stdin, std
 
     session = ProbedSession(config, options, stdin=stdin, stdout=stdout)
     probe.session = session
-    for fanout, sink in (
-        (session.on_can, probe.can), (session.on_frame, probe.frame), (session.on_command, probe.command),
-        (session.on_chunk, probe.chunk), (session.on_reasoning, probe.reasoning), (session.on_event, probe.event),
-    ):
-        fanout.sinks.append(sink)
+    session.subscribe(probe)
     return session
 
 

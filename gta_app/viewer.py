@@ -57,6 +57,7 @@ from gta_app.overlays import GUIDANCE_RGBA, MODEL_RGBA, OBJECT_RGBA, cot_in_pixe
 from gta_app.policy.cot import CoT
 from gta_app.recording import topics
 from gta_app.recording.reader import Recording, Truncation
+from gta_app.runtime.subscribers import Subscriber
 
 log = logging.getLogger(__name__)
 
@@ -526,6 +527,34 @@ class Viewer:
 
 
 # ---- replay: a recording's messages back through the same logging as a live run ----
+
+
+class ViewerSubscriber(Subscriber):
+    """A live session's messages into a `Viewer` (everything but the raw CAN frames)."""
+
+    def __init__(self, viewer: Viewer) -> None:
+        self._viewer = viewer
+
+    def on_frame(self, frame: Frame) -> None:
+        self._viewer.log_frame(frame)
+
+    def on_state(self, state: ArmState) -> None:
+        self._viewer.log_state(state)
+
+    def on_command(self, command: JointCommand) -> None:
+        self._viewer.log_command(command)
+
+    def on_reasoning(self, state: ReasoningState) -> None:
+        self._viewer.log_reasoning(state)
+
+    def on_chunk(self, chunk: ActionChunk) -> None:
+        self._viewer.log_chunk(chunk)
+
+    def on_guidance(self, event: GuidanceEvent) -> None:
+        self._viewer.log_guidance_event(event)
+
+    def on_event(self, event: Event) -> None:
+        self._viewer.log_event(event)
 
 
 @dataclass(frozen=True, slots=True)

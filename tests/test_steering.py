@@ -28,6 +28,7 @@ import pytest
 from gta_app.config import load_config
 from gta_app.runtime import session as session_module
 from gta_app.runtime.session import RunOptions, Session
+from gta_app.runtime.subscribers import Subscriber
 
 REASON_S = 0.6  # one reasoning cycle, as a real checkpoint's (the tiny model's is ~0.2 s)
 EVERY_S = 3.0
@@ -76,7 +77,7 @@ class Screen(io.TextIOBase):
             time.sleep(0.02)
 
 
-class Running:
+class Running(Subscriber):
     """A Session on the shipped sim setup, started in a thread, typed at through a pipe."""
 
     def __init__(self, monkeypatch, tmp_path, reason_fails_from_epoch: int | None = None) -> None:
@@ -104,12 +105,9 @@ class Running:
         options = RunOptions(task="pick the red cup", source="sim", record=False)
         self.session = Session(load_config(None), options, stdin=os.fdopen(read_fd, "rb", buffering=0),
                                stdout=self.screen)
-        self.session.on_event.sinks.append(self.events.append)
         self.chunks: list[tuple[int, int]] = []  # (wall ns submitted, epoch)
         self.changes: list[int] = []  # wall ns of each applied task or guidance change (epoch 1, 2, ...)
-        self.session.on_chunk.sinks.append(lambda chunk: self.chunks.append((time.time_ns(), chunk.epoch)))
-        self.session.on_guidance.sinks.append(
-            lambda event: self.changes.append(event.stamp_ns) if event.instruction is not None else None)
+        self.session.subscribe(self)
         self.code: int | None = None
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -117,6 +115,16 @@ class Running:
 
     def _run(self) -> None:
         self.code = self.session.run()
+
+    def on_event(self, event) -> None:
+        self.events.append(event)
+
+    def on_chunk(self, chunk) -> None:
+        self.chunks.append((time.time_ns(), chunk.epoch))
+
+    def on_guidance(self, event) -> None:
+        if event.instruction is not None:
+            self.changes.append(event.stamp_ns)
 
     def type(self, line: str) -> None:
         os.write(self.write_fd, (line + "\n").encode())

@@ -29,6 +29,7 @@ from gta_app.eval.scenarios import EpisodeSpec
 from gta_app.eval.sheet import thumbnail
 from gta_app.messages import Event, Frame, Guidance, ReasoningState
 from gta_app.runtime.session import RunOptions, Session
+from gta_app.runtime.subscribers import Subscriber
 
 PolicyFactory = Callable[[Callable[[], "SimScene | None"]], Any]
 POLL_S = 0.02
@@ -58,7 +59,7 @@ class EpisodeResult:
                 "guidance": self.spec.guidance_flags or self.spec.typed_line}
 
 
-class _Watch:
+class _Watch(Subscriber):
     """What the episode's event, frame and reasoning streams say, for the judge and the report."""
 
     def __init__(self, guidance: Guidance) -> None:
@@ -75,7 +76,7 @@ class _Watch:
         self._interval_s = SNAPSHOT_S
         self._last_thumbnail_s = -SNAPSHOT_S
 
-    def event(self, event: Event) -> None:
+    def on_event(self, event: Event) -> None:
         if self.ended:
             return  # the session's own hold at its end is no part of the episode
         if event.kind == "episode_end":
@@ -89,10 +90,10 @@ class _Watch:
             self.trips += event.kind == "watchdog"
             self.stop_cause = f"{event.kind}: {event.message}"  # the newest: what holds the arm now
 
-    def reasoning(self, state: ReasoningState) -> None:
+    def on_reasoning(self, state: ReasoningState) -> None:
         self._reasoning = state
 
-    def frame(self, frame: Frame) -> None:
+    def on_frame(self, frame: Frame) -> None:
         now = monotonic()
         if frame.camera != "primary" or not self.started.is_set() or now - self._last_thumbnail_s < self._interval_s:
             return
@@ -123,9 +124,7 @@ def run_episode(config: AppConfig, spec: EpisodeSpec, *, policy_for: PolicyFacto
 
         session = Session(config, options, stdin=console_in, stdout=out, policy=policy_for(scene))
         holder.append(session)
-        session.on_event.sinks.append(watch.event)
-        session.on_frame.sinks.append(watch.frame)
-        session.on_reasoning.sinks.append(watch.reasoning)
+        session.subscribe(watch)
         verdicts: list[Verdict] = []
         judge = threading.Thread(target=_judge, args=(session, spec, watch, typist, typed_at_s, verdicts),
                                  name="eval-judge", daemon=True)

@@ -52,6 +52,7 @@ from gta_app.messages import Event, Guidance, GuidanceEvent, ReasoningState
 from gta_app.policy.prompt import build_instruction
 from gta_app.runtime.control import ControlStats, TransitionInfo
 from gta_app.runtime.slots import Directive, DirectiveHolder, ReasoningCache
+from gta_app.runtime.subscribers import Subscriber
 from gta_app.runtime.workers import WorkerStats
 
 STATUS_HELP = "status                     rates, subtask, guidance, holds and faults"
@@ -211,6 +212,14 @@ class _Lines:
             left = [self._pending] if self._pending.strip() else []
         self._pending, self._dropped, self._head = "", 0, ""
         return left
+
+
+def print_line(text: str, stream: IO[str]) -> None:
+    """Print, or drop the text when the terminal is gone (after SIGHUP): stopping must go on."""
+    try:
+        print(text, file=stream, flush=True)
+    except (OSError, ValueError):
+        pass
 
 
 class Console:
@@ -482,3 +491,25 @@ class Console:
                     stamp_ns=wall_ns(), line=line, parsed=parsed, applied=applied, error=error, instruction=instruction
                 )
             )
+
+
+class Terminal(Subscriber):
+    """What the operator reads during a session: its lines and events go through the console
+    once it runs (events clipped to a line), straight to `stream` before it does, so a start
+    that fails still says why."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+        self.console: Console | None = None
+
+    def say(self, text: str) -> None:
+        if self.console is not None:
+            self.console.say(text)
+        else:
+            print_line(text, self.stream)
+
+    def on_event(self, event: Event) -> None:
+        if self.console is not None:
+            self.console.notify(event)
+        else:
+            print_line(f"[{event.kind}] {event.message}", self.stream)

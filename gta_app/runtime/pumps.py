@@ -1,38 +1,20 @@
-"""How driver output reaches the recorder and the viewer without slowing any driver down.
+"""How driver output reaches the session's subscribers without slowing any driver down.
 
-`Fanout` calls several sinks with one message; the frame and state pumps move the newest
-values out of the drivers' latest-value slots on threads of their own, so a camera reader or
-the CAN RX thread only ever publishes.
+The frame and state pumps move the newest values out of the drivers' latest-value slots on
+threads of their own, so a camera reader or the CAN RX thread only ever publishes; on a
+live bus the arm's states come from the CAN frames themselves (`StateTap`).
 """
 
 from __future__ import annotations
 
-import sys
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from typing import Any
 
 from drivers.base import Arm, Camera
 from drivers.piper.codec import ARM_STATUS
-from gta_app.messages import CanFrame
-
-
-class Fanout:
-    """Calls every sink with a message; a failing sink is reported once and never stops the rest."""
-
-    def __init__(self, name: str, sinks: Iterable[Callable[[Any], Any]] = ()) -> None:
-        self.name = name
-        self.sinks = list(sinks)
-        self._failed: set[int] = set()
-
-    def __call__(self, message: Any) -> None:
-        for i, sink in enumerate(self.sinks):
-            try:
-                sink(message)
-            except Exception as exc:  # a sink bug must not take the producer thread down
-                if i not in self._failed:
-                    self._failed.add(i)
-                    print(f"warning: {self.name} sink {getattr(sink, '__qualname__', sink)} failed: {exc}", file=sys.stderr)
+from gta_app.messages import ArmState, CanFrame
+from gta_app.runtime.subscribers import Subscriber
 
 
 class FramePump(threading.Thread):
@@ -98,3 +80,14 @@ def state_on_status_frame(arm: Callable[[], Arm], sink: Callable[[Any], Any]) ->
                 sink(state)
 
     return tap
+
+
+class StateTap(Subscriber):
+    """The arm's states from the CAN frames a session fans out (`state_on_status_frame`),
+    into `sink`: subscribed once the cell runs."""
+
+    def __init__(self, arm: Callable[[], Arm], sink: Callable[[ArmState], Any]) -> None:
+        self._tap = state_on_status_frame(arm, sink)
+
+    def on_can(self, frame: CanFrame) -> None:
+        self._tap(frame)

@@ -1,9 +1,13 @@
 """One episode: wiring and lifecycle of everything `gta-app run` starts.
 
-Start in dependency order (recorder, viewer, cell, control loop, policy, workers, console),
-supervise until the duration ends, the operator quits or a stop signal arrives, then stop in
-reverse. Whatever happens, the arm is left holding (never disabled) and the recording is
-closed with its `episode_end` event.
+Start in dependency order (the source checked and the viewer opened; the policy loaded and
+warmed up before anything live; then the recording, the cell and its pumps, the workers, the
+control loop and the console), supervise until the duration ends, the operator quits or a
+stop signal arrives, then stop in reverse. Whatever happens, the arm is left holding (never
+disabled) and the recording is closed with its `episode_end` event.
+
+The recorder, the viewer, the console and any probe are `Subscriber`s: the session hands one
+fan-out of them to every producer, so each message is delivered once to all of them.
 
 SIGINT (Ctrl-C), SIGTERM (`kill`, systemd) and SIGHUP (a closed terminal or SSH session) all
 stop the same way; the exit code says which: 128 + the signal number (130, 143, 129).
@@ -20,7 +24,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -34,17 +38,22 @@ from gta_app.exit_codes import (
     EXIT_RECORDING,
     EXIT_USAGE,
 )
-from gta_app.messages import ArmState, Event, Guidance, GuidanceEvent, ReasoningState
-from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME, ROLLOUT_KIND
+from gta_app.messages import Event, Guidance, GuidanceEvent
+from gta_app.recording.topics import ROLLOUT_KIND
 from gta_app.runtime.cell import (CAMERA_NAMES, WORKER_FAULTS, Cell, SimFault, hardware_cell, replay_cell, scene_layout,
                                   sim_cell)
-from gta_app.runtime.console import Console, collect_status
+from gta_app.runtime.console import Console, Terminal, collect_status, print_line
 from gta_app.runtime.control import ControlLoop
-from gta_app.runtime.pumps import Fanout, FramePump, StatePump, state_on_status_frame
+from gta_app.runtime.pumps import FramePump, StatePump, StateTap
 from gta_app.runtime.safety import SafetyFilter, SafetyLimits, WatchdogConfig
 from gta_app.runtime.slots import DirectiveHolder, ReasoningCache
 from gta_app.runtime.stop_signals import STOP_SIGNALS, SIGNAL_EXIT, SIGNAL_WHAT, raise_stop, set_signals, signal_of
+from gta_app.runtime.subscribers import Subscriber, Subscribers
 from gta_app.runtime.workers import ActorWorker, ReasonerWorker
+
+if TYPE_CHECKING:
+    from gta_app.recording.writer import Recorder
+    from gta_app.viewer import Viewer
 
 FIRST_FRAME_TIMEOUT_S = 5.0
 HOLD_SETTLE_S = 0.1  # ticks of holding before the control loop ends, so the last command is the hold
@@ -128,49 +137,39 @@ class Session:
         """`policy`: one to run instead of the setup's checkpoint (e.g. the evaluation's
         scripted expert); it has the `Policy` API."""
         self.config = config
-        self._given_policy = policy
         self.options = options
+        self._given_policy = policy
         self._stdin = stdin if stdin is not None else sys.stdin
         self._stdout = stdout if stdout is not None else sys.stdout
+        self.terminal = Terminal(self._stdout)
+        self._subscribers = Subscribers([self.terminal])
         self._quit = threading.Event()
         self._teardown: list[Callable[[], None]] = []
         self.recording_path: Path | None = None
         self.recording_failed = False  # the recording did not close cleanly: the run failed
         self.source_failed = False  # the replayed recording could not be read to its end
-        self.console: Console | None = None
-        self.recorder = None
-        self.viewer = None
-        self.cell: Cell | None = None
         self._supervising = False
         self._ended = False  # an episode_end event was sent
 
-        self.on_event = Fanout("event", [self._print_event])
-        self.on_frame = Fanout("frame", [])
-        self.on_state = Fanout("state", [])
-        self.on_can = Fanout("can", [])
-        self.on_command = Fanout("command", [])
-        self.on_chunk = Fanout("chunk", [])
-        self.on_reasoning = Fanout("reasoning", [])
-        self.on_guidance = Fanout("guidance", [])
+        self.directives = DirectiveHolder(options.task, options.guidance)
+        self.cache = ReasoningCache()
+        # What `_start` brings up, in its order; None until then (or when a start failed first).
+        self.viewer: Viewer | None = None
+        self.policy: Any = None  # a `Policy`, or one with its API
+        self.recorder: Recorder | None = None
+        self.cell: Cell | None = None
+        self.control: ControlLoop | None = None
+        self.reasoner: ReasonerWorker | None = None
+        self.actor: ActorWorker | None = None
 
-    # ---- output ---------------------------------------------------------------------------
-
-    def say(self, text: str) -> None:
-        if self.console is not None:
-            self.console.say(text)
-        else:
-            _print(text, self._stdout)
-
-    def _print_event(self, event: Event) -> None:
-        if self.console is not None:
-            self.console.notify(event)
-        else:
-            _print(f"[{event.kind}] {event.message}", self._stdout)
+    def subscribe(self, subscriber: Subscriber) -> None:
+        """Feed `subscriber` everything the episode produces (before `run`, for a whole episode)."""
+        self._subscribers.subscribe(subscriber)
 
     def event(self, kind: str, message: str) -> None:
         if kind == "episode_end":
             self._ended = True
-        self.on_event(Event(wall_ns(), kind, message))
+        self._subscribers.on_event(Event(wall_ns(), kind, message))
 
     # ---- lifecycle --------------------------------------------------------------------------
 
@@ -185,10 +184,10 @@ class Session:
         except KeyboardInterrupt as exc:
             stopped_by = signal_of(exc)
         except HardwareUnreachable as exc:
-            _print(f"error: {exc}", sys.stderr)
+            print_line(f"error: {exc}", sys.stderr)
             code, failure = EXIT_HARDWARE, str(exc)
         except ConfigError as exc:
-            _print(f"error: {exc}", sys.stderr)
+            print_line(f"error: {exc}", sys.stderr)
             code, failure = EXIT_USAGE, str(exc)
         finally:
             previous = set_signals(self._interrupt_during_stop, STOP_SIGNALS)
@@ -204,31 +203,53 @@ class Session:
         return SIGNAL_EXIT[stopped_by] if stopped_by is not None and code == EXIT_OK else code
 
     def _interrupt_during_stop(self, signum: int, frame: Any) -> None:
-        _print("still stopping: the arm is being left holding and the recording closed", sys.stderr)
+        print_line("still stopping: the arm is being left holding and the recording closed", sys.stderr)
 
     def _start(self) -> None:
-        config, opts = self.config, self.options
+        """Each step in turn; `_stop` undoes what was started, in reverse."""
+        self._check_source()
+        self._open_viewer()
+        self._load_policy()
+        self._warm_up_policy()
+        self._open_recording()
+        self.event("policy", f"checkpoint {self.policy.checkpoint_id}, action mode {self.policy.action_mode}")
+        self._start_cell()
+        self._start_pumps()
+        self.control = self._control_loop()
+        # The workers warm up (on CUDA: capture their graphs) on their own threads before the
+        # control loop starts, so nothing is commanded or watched while the GIL is busy.
+        self._start_workers()
+        self._start_control()
+        self._start_console()
+        self._record_flags()
+        self._begin_episode()
+
+    def _check_source(self) -> None:
+        """What can be checked of the source before anything loads."""
+        opts = self.options
         if opts.replay is not None:
             self._check_replay(opts.replay)
         if opts.source == "sim":
             _ = self.sim_layout  # a seed or [scene.random] that cannot be laid out fails before anything loads
-        self._open_viewer()
-        # The policy loads before anything live starts: loading holds the GIL for seconds,
-        # which would starve the CAN and camera threads and trip every watchdog. It also loads
-        # before the recording opens, so a bad checkpoint leaves no file behind.
-        given = self._given_policy
-        self.say(f"policy: {given.checkpoint_id}" if given is not None
-                 else f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
+
+    def _load_policy(self) -> None:
+        """The policy, checked against the task and the cameras. It loads before anything live
+        starts: loading holds the GIL for seconds, which would starve the CAN and camera threads
+        and trip every watchdog. It also loads before the recording opens, so a bad checkpoint
+        leaves no file behind."""
         from gta_app.guidance import GuidanceError, clean_task
         from gta_app.policy.checkpoint import CheckpointError
         from gta_app.policy.prompt import build_instruction
 
+        config, opts, given = self.config, self.options, self._given_policy
+        self.terminal.say(f"policy: {given.checkpoint_id}" if given is not None
+                          else f"loading the policy ({config.policy.checkpoint or 'built-in tiny model'}) ...")
         try:
             clean_task(opts.task, "--task")
         except GuidanceError as exc:
             raise ConfigError(str(exc)) from None
         try:
-            self.policy = given if given is not None else load_policy(config, opts.seed, self.say)
+            self.policy = given if given is not None else load_policy(config, opts.seed, self.terminal.say)
             self.policy.check_image_size(*self._image_size())
         except (CheckpointError, OSError) as exc:
             raise ConfigError(str(exc)) from exc
@@ -236,13 +257,17 @@ class Session:
                                                   self._image_size())
         if problem is not None:
             raise ConfigError(f"--task: {problem}")
-        warm_up(self.policy, self._image_size(), opts.task)
+
+    def _warm_up_policy(self) -> None:
+        warm_up(self.policy, self._image_size(), self.options.task)
         # The loaded model leaves ~400k tracked objects: a full collection later would hold the
         # GIL for ~0.2 s and stall every thread at once. Freeze them out of the collector.
         gc.collect()
         gc.freeze()
-        self._open_recording()
-        self.event("policy", f"checkpoint {self.policy.checkpoint_id}, action mode {self.policy.action_mode}")
+
+    def _start_cell(self) -> None:
+        """Bring the arm and the cameras up, adopt what the devices say of themselves and
+        record the camera models."""
         try:
             self.cell = self._build_cell()
             self.cell.start()
@@ -253,35 +278,44 @@ class Session:
         if self.recorder is not None:
             for model in self.cell.models.values():
                 self.recorder.record_calibration(model)
-        pumps: list[FramePump | StatePump] = [FramePump(camera, self.on_frame) for camera in self.cell.cameras.values()]
-        if self.cell.kind == "replay":
-            pumps.append(StatePump(self.cell.arm, self.on_state, config.control.rate_hz))
+
+    def _start_pumps(self) -> None:
+        """The cell's frames and states to the subscribers: on a live bus the states come from
+        the CAN frames the cell already taps, a replayed arm is polled."""
+        cell, subscribers = self.cell, self._subscribers
+        assert cell is not None
+        pumps: list[FramePump | StatePump] = [FramePump(camera, subscribers.on_frame) for camera in cell.cameras.values()]
+        if cell.kind == "replay":
+            pumps.append(StatePump(cell.arm, subscribers.on_state, self.config.control.rate_hz))
         else:
-            self.on_can.sinks.append(state_on_status_frame(lambda: self.cell.arm, self.on_state))
+            subscribers.subscribe(StateTap(lambda: cell.arm, subscribers.on_state))
         for pump in pumps:
             pump.start()
             self._teardown.append(pump.stop)
 
-        self.directives = DirectiveHolder(opts.task, opts.guidance)
-        self.cache = ReasoningCache()
-        self.control = ControlLoop(
-            self.cell.arm, safety_filter(config),
-            rate_hz=config.control.rate_hz, blend_s=config.control.blend_s, ease_in_s=config.control.ease_in_s,
-            realtime_priority=config.control.realtime_priority or None,
-            gil_switch_interval_s=config.control.gil_switch_interval_s,
+    def _control_loop(self) -> ControlLoop:
+        assert self.cell is not None
+        control = self.config.control
+        return ControlLoop(
+            self.cell.arm, safety_filter(self.config),
+            rate_hz=control.rate_hz, blend_s=control.blend_s, ease_in_s=control.ease_in_s,
+            realtime_priority=control.realtime_priority or None,
+            gil_switch_interval_s=control.gil_switch_interval_s,
             cameras=list(self.cell.cameras.values()), reasoning=self.cache,
-            epoch=lambda: self.directives.epoch, on_command=self.on_command, on_event=self.on_event,
+            epoch=lambda: self.directives.epoch, on_command=self._subscribers.on_command,
+            on_event=self._subscribers.on_event,
         )
-        # The workers warm up (on CUDA: capture their graphs) on their own threads before the
-        # control loop starts, so nothing is commanded or watched while the GIL is busy.
-        self._start_workers()
+
+    def _start_control(self) -> None:
+        assert self.control is not None
         self.control.start()
         self._teardown.append(self.control.stop)
 
-        self._start_console()
-        self._record_flags()
-        self.event("episode_start", f"task {opts.task!r} on the {self.cell.kind} cell")
-        for fault in opts.faults:
+    def _begin_episode(self) -> None:
+        """Mark the start and time the simulated faults the workers do not inject themselves."""
+        assert self.cell is not None
+        self.event("episode_start", f"task {self.options.task!r} on the {self.cell.kind} cell")
+        for fault in self.options.faults:
             if fault.kind not in WORKER_FAULTS:
                 timer = threading.Timer(fault.at_s, self._inject, (fault,))
                 timer.daemon = True
@@ -319,6 +353,7 @@ class Session:
         self.event("sim_fault", f"injected {fault.kind}{where} at {fault.at_s:g} s")
 
     def _open_recording(self) -> None:
+        from gta_app.recording.subscriber import RecorderSubscriber
         from gta_app.recording.writer import Recorder, default_recording_path
 
         config, opts = self.config, self.options
@@ -347,61 +382,32 @@ class Session:
         except (FileExistsError, OSError) as exc:
             raise ConfigError(f"cannot record to {path}: {exc}") from exc
         self.recording_path = path
-        r = self.recorder
-        self.on_event.sinks.append(r.record_event)
-        self.on_frame.sinks.append(r.record_frame)
-        self.on_state.sinks.extend([r.record_state, self._record_flange])
-        self.on_can.sinks.append(r.record_can)
-        self.on_command.sinks.append(r.record_command)
-        self.on_chunk.sinks.append(r.record_chunk)
-        self.on_reasoning.sinks.append(self._record_reasoning)
-        self.on_guidance.sinks.append(r.record_guidance)
-        self.say(f"recording to {path}")
-
-    def _record_flange(self, state: ArmState) -> None:
-        assert self.recorder is not None
-        if state.flange_pose is not None:
-            self.recorder.record_transform(BASE_FRAME, FLANGE_FRAME, state.flange_pose, state.stamp_ns)
-
-    def _record_reasoning(self, state: ReasoningState) -> None:
-        from gta_app.overlays import annotation_layers
-
-        assert self.recorder is not None
-        self.recorder.record_reasoning(state)
-        width, height = self._image_size()
-        layers = annotation_layers(state.cot, self.directives.current().guidance, (width, height))
-        self.recorder.record_annotations(state.source_stamp_ns, **layers)
+        self._subscribers.subscribe(RecorderSubscriber(self.recorder, self.directives, self._image_size()))
+        self.terminal.say(f"recording to {path}")
 
     def _open_viewer(self) -> None:
-        from gta_app.viewer import Viewer, ViewerError
+        from gta_app.viewer import Viewer, ViewerError, ViewerSubscriber
 
         sink = self.options.viewer or self.config.viewer.sink
         try:
             self.viewer = Viewer(sink)
         except ViewerError as exc:
             raise ConfigError(f"viewer: {exc}") from exc
-        v = self.viewer
-        if v.url:
-            self.say(f"viewer: {v.url}")
-        self._teardown.append(v.close)
-        if not v.enabled:
-            return
-        self.on_event.sinks.append(v.log_event)
-        self.on_frame.sinks.append(v.log_frame)
-        self.on_state.sinks.append(v.log_state)
-        self.on_command.sinks.append(v.log_command)
-        self.on_chunk.sinks.append(v.log_chunk)
-        self.on_reasoning.sinks.append(v.log_reasoning)
-        self.on_guidance.sinks.append(v.log_guidance_event)
+        if self.viewer.url:
+            self.terminal.say(f"viewer: {self.viewer.url}")
+        self._teardown.append(self.viewer.close)
+        if self.viewer.enabled:
+            self._subscribers.subscribe(ViewerSubscriber(self.viewer))
 
     def _build_cell(self) -> Cell:
         opts = self.options
         if opts.source == "sim":
-            return sim_cell(self.config, tap=self.on_can, on_event=self.on_event, seed=opts.seed, layout=self.sim_layout)
+            return sim_cell(self.config, tap=self._subscribers.on_can, on_event=self._subscribers.on_event,
+                            seed=opts.seed, layout=self.sim_layout)
         if opts.source == "replay":
             assert opts.replay is not None
             return replay_cell(self.config, opts.replay)
-        return hardware_cell(self.config, tap=self.on_can, on_event=self.on_event)
+        return hardware_cell(self.config, tap=self._subscribers.on_can, on_event=self._subscribers.on_event)
 
     @functools.cached_property
     def sim_layout(self) -> Layout:
@@ -412,12 +418,13 @@ class Session:
         return cam.width, cam.height
 
     def _start_workers(self) -> None:
-        assert self.cell is not None
+        assert self.cell is not None and self.control is not None
         crash = {f.kind: f.at_s for f in self.options.faults if f.kind in WORKER_FAULTS}
         p = self.config.policy
         self.reasoner = ReasonerWorker(
             self.policy, self.cell.cameras["primary"], self.directives, self.cache,
-            on_reasoning=self.on_reasoning, on_event=self.on_event, num_threads=p.torch_threads,
+            on_reasoning=self._subscribers.on_reasoning, on_event=self._subscribers.on_event,
+            num_threads=p.torch_threads,
             device=p.reasoner_device, crash_at_s=crash.get("reasoner-crash"),
             warm_up=lambda: self.policy.prepare_reasoner(self._image_size(), self.options.task),
         )
@@ -425,7 +432,8 @@ class Session:
         self.actor = ActorWorker(
             self.policy, self.cell.cameras["wrist"], self.cell.arm, self.cache, self.control,
             epoch=lambda: self.directives.epoch, steps=p.flow_steps, ik=ik,
-            gripper_open_m=self.config.limits.gripper_max_m, on_chunk=self.on_chunk, on_event=self.on_event,
+            gripper_open_m=self.config.limits.gripper_max_m, on_chunk=self._subscribers.on_chunk,
+            on_event=self._subscribers.on_event,
             num_threads=p.torch_threads, device=p.actor_device, crash_at_s=crash.get("actor-crash"),
             primary_camera=self.cell.cameras["primary"] if self.policy.needs_primary_frame else None,
             warm_up=lambda: self.policy.prepare_actor(self._image_size(), steps=p.flow_steps),
@@ -439,20 +447,19 @@ class Session:
         gc.freeze()
 
     def _start_console(self) -> None:
-        self.console = Console(
+        control, reasoner, actor = self.control, self.reasoner, self.actor
+        assert control is not None and reasoner is not None and actor is not None
+        console = Console(
             self._stdin, self._stdout, self.directives, image_size=self._image_size(),
-            on_guidance_event=self._guidance_event, on_hold=self.control.hold, on_resume=self.control.resume,
+            on_guidance_event=self._subscribers.on_guidance, on_hold=control.hold, on_resume=control.resume,
             on_quit=self._quit.set,
-            status=lambda: collect_status(self.directives, self.cache, self.control.stats,
-                                          self.reasoner.stats, self.actor.stats),
+            status=lambda: collect_status(self.directives, self.cache, control.stats, reasoner.stats, actor.stats),
             check_instruction=lambda instruction: self.policy.instruction_problem(instruction, self._image_size()),
             transition_s=safety_filter(self.config).watchdogs.transition_limit_s,
         )
-        self.console.start()
-        self._teardown.append(self.console.stop)
-
-    def _guidance_event(self, event: GuidanceEvent) -> None:
-        self.on_guidance(event)
+        self.terminal.console = console
+        console.start()
+        self._teardown.append(console.stop)
 
     def _record_flags(self) -> None:
         """Up-front guidance flags are recorded like a typed line that was applied."""
@@ -462,9 +469,9 @@ class Session:
         if opts.guidance_flags is None:
             return
         instruction = build_instruction(opts.task, opts.guidance, self._image_size())
-        self.on_guidance(GuidanceEvent(wall_ns(), opts.guidance_flags, dataclasses.asdict(opts.guidance),
-                                       True, None, instruction))
-        self.say(f"guidance from flags: {instruction}")
+        self._subscribers.on_guidance(GuidanceEvent(wall_ns(), opts.guidance_flags,
+                                                    dataclasses.asdict(opts.guidance), True, None, instruction))
+        self.terminal.say(f"guidance from flags: {instruction}")
 
     def _supervise(self) -> signal.Signals | None:
         """Wait for the end of the episode; the stop signal when one ended it."""
@@ -496,32 +503,24 @@ class Session:
             why = (f"interrupted ({SIGNAL_WHAT[stopped_by]})" if stopped_by is not None
                    else f"failed: {failure}" if failure else "stopped")
             self.event("episode_end", why if self._supervising else f"{why} while starting")
-        control = getattr(self, "control", None)
-        if control is not None:
-            control.hold("episode ending")
+        if self.control is not None:
+            self.control.hold("episode ending")
             threading.Event().wait(HOLD_SETTLE_S)
         while self._teardown:
             step = self._teardown.pop()
             try:
                 step()
             except Exception as exc:
-                _print(f"warning: while stopping, {getattr(step, '__qualname__', step)} failed: {exc}", sys.stderr)
+                print_line(f"warning: while stopping, {getattr(step, '__qualname__', step)} failed: {exc}", sys.stderr)
         if self.recorder is not None:
             try:
                 self.recorder.close()
             except Exception as exc:
                 self.recording_failed = True
-                _print(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
+                print_line(f"error: the recording {self.recording_path} did not close cleanly: {exc}; "
                        f"run `gta-app recover` on it", sys.stderr)
             else:
                 stats = self.recorder.stats()
-                _print(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
+                print_line(f"recorded {sum(stats.written.values())} messages to {self.recording_path}"
                        + (f" ({stats.total_dropped} dropped)" if stats.total_dropped else ""), self._stdout)
 
-
-def _print(text: str, stream: IO[str]) -> None:
-    """Print, or drop the text when the terminal is gone (after SIGHUP): stopping must go on."""
-    try:
-        print(text, file=stream, flush=True)
-    except (OSError, ValueError):
-        pass

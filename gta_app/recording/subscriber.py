@@ -1,0 +1,53 @@
+"""A live session's messages into a `Recorder`, with what the recording derives from them.
+
+Besides one topic per message, the recording keeps the flange pose of every arm state on
+/tf and, for every reasoning, its chain of thought and the operator's guidance in force
+drawn as overlays on the primary image (/policy/reasoning/annotations).
+"""
+
+from __future__ import annotations
+
+from gta_app.messages import ActionChunk, ArmState, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
+from gta_app.overlays import annotation_layers
+from gta_app.recording.topics import BASE_FRAME, FLANGE_FRAME
+from gta_app.recording.writer import Recorder
+from gta_app.runtime.slots import DirectiveHolder
+from gta_app.runtime.subscribers import Subscriber
+
+
+class RecorderSubscriber(Subscriber):
+    """Feeds `recorder`; `directives` gives the guidance drawn with each reasoning and
+    `image_size` the primary image (width, height) the overlays are in."""
+
+    def __init__(self, recorder: Recorder, directives: DirectiveHolder, image_size: tuple[int, int]) -> None:
+        self._recorder = recorder
+        self._directives = directives
+        self._image_size = image_size
+
+    def on_frame(self, frame: Frame) -> None:
+        self._recorder.record_frame(frame)
+
+    def on_state(self, state: ArmState) -> None:
+        self._recorder.record_state(state)
+        if state.flange_pose is not None:
+            self._recorder.record_transform(BASE_FRAME, FLANGE_FRAME, state.flange_pose, state.stamp_ns)
+
+    def on_can(self, frame: CanFrame) -> None:
+        self._recorder.record_can(frame)
+
+    def on_command(self, command: JointCommand) -> None:
+        self._recorder.record_command(command)
+
+    def on_reasoning(self, state: ReasoningState) -> None:
+        self._recorder.record_reasoning(state)
+        layers = annotation_layers(state.cot, self._directives.current().guidance, self._image_size)
+        self._recorder.record_annotations(state.source_stamp_ns, **layers)
+
+    def on_chunk(self, chunk: ActionChunk) -> None:
+        self._recorder.record_chunk(chunk)
+
+    def on_guidance(self, event: GuidanceEvent) -> None:
+        self._recorder.record_guidance(event)
+
+    def on_event(self, event: Event) -> None:
+        self._recorder.record_event(event)
