@@ -202,7 +202,7 @@ def hist_diff(a, b) -> np.ndarray:
 
 
 def hist_percentiles_us(histogram: np.ndarray) -> dict[str, float]:
-    from gta_app.runtime.control import HISTOGRAM_BIN_US, histogram_percentile
+    from gta_app.runtime.tick_clock import HISTOGRAM_BIN_US, histogram_percentile
 
     nonzero = np.flatnonzero(histogram)
     top = float((nonzero[-1] + 1) * HISTOGRAM_BIN_US) if len(nonzero) else 0.0

@@ -1,6 +1,7 @@
 """The fixed-rate control loop: the only writer of arm commands.
 
-Every tick (absolute monotonic deadlines: sleep, then a short spin) the loop samples the
+Every tick (on the absolute deadlines of its `LoopClock`, `runtime/tick_clock.py`, which
+also holds the timing knobs and records each wake-up's lateness) the loop samples the
 trajectory being executed at wall-clock "now", passes it through the safety filter and sends
 it. A submitted chunk replaces the pending one (latest wins) and is started at the next tick
 by blending from what is being executed over `blend_s`; on start and after resume the first
@@ -13,33 +14,23 @@ is executing at once and holds its last command until the first chunk of the new
 arrives, then eases into it by itself. Nothing latches and no `go` is needed. The wait is
 bounded by the transition watchdog (`WatchdogConfig.transition_limit_s`), which stands in
 for the chunk watchdog meanwhile; the other watchdogs run throughout.
-
-Two process-level knobs tighten the timing when model threads share the cores: a SCHED_FIFO
-priority for the loop thread (`realtime_priority`, needs CAP_SYS_NICE or an rtprio limit)
-and a shorter GIL switch interval (`gil_switch_interval_s`, process-wide while the loop runs),
-which bounds how long a model thread can keep the loop waiting for the interpreter.
 """
 
 from __future__ import annotations
 
-import os
-import sys
 import threading
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from drivers.base import Arm, Camera
-from gta_app.clock import monotonic_ns, wall_ns
+from gta_app.clock import wall_ns
 from gta_app.messages import ActionChunk, ArmState, Event, JointCommand
 from gta_app.runtime.safety import NO_CAUSES, Cause, SafetyFilter, Transition
 from gta_app.runtime.slots import ReasoningCache, ReasoningPace
+from gta_app.runtime.tick_clock import LoopClock, period_error_us
 from gta_app.runtime.trajectory import Blend, ChunkTrajectory, HoldTrajectory, Trajectory
-
-HISTOGRAM_BIN_US = 10
-HISTOGRAM_BINS = 2000  # 0..20 ms in 10 us bins, then one overflow bin
 
 
 @dataclass(frozen=True)
@@ -86,18 +77,43 @@ class ControlStats:
     transitions: int = 0
 
 
-def histogram_percentile(histogram: Sequence[int], q: float) -> float:
-    """The q-quantile (0..1) in microseconds of a 10 us-bin histogram (bin upper edge)."""
-    total = sum(histogram)
-    if total == 0:
-        return 0.0
-    rank = q * total
-    running = 0
-    for i, count in enumerate(histogram):
-        running += count
-        if running >= rank:
-            return float((i + 1) * HISTOGRAM_BIN_US)
-    return float(len(histogram) * HISTOGRAM_BIN_US)
+@dataclass(slots=True)
+class LoopCounts:
+    """What the loop counts as it runs (read by `ControlLoop.stats()`)."""
+
+    ticks: int = 0  # commands sent
+    holds: int = 0
+    chunks_started: int = 0
+    chunks_skipped_epoch: int = 0
+    chunks_skipped_past: int = 0
+    chunks_rejected: int = 0
+    clamped_ticks: int = 0
+    errors: int = 0
+    transitions: int = 0
+
+
+class ChunkInbox:
+    """The newest submitted chunk (latest wins) and what the chunk watchdog and the epoch
+    tracking need of all submissions. Written by the actor, taken by the loop thread."""
+
+    __slots__ = ("pending", "newest_ns", "newest_epoch", "_lock")
+
+    def __init__(self) -> None:
+        self.pending: ActionChunk | None = None
+        self.newest_ns: int | None = None  # source stamp of the newest chunk submitted
+        self.newest_epoch = 0  # highest epoch of any chunk submitted
+        self._lock = threading.Lock()  # take-and-clear must not lose a chunk submitted meanwhile
+
+    def put(self, chunk: ActionChunk) -> None:
+        with self._lock:
+            self.newest_ns = chunk.source_stamp_ns
+            self.newest_epoch = max(self.newest_epoch, chunk.epoch)
+            self.pending = chunk
+
+    def take(self) -> ActionChunk | None:
+        with self._lock:
+            chunk, self.pending = self.pending, None
+        return chunk
 
 
 class ControlLoop:
@@ -125,66 +141,37 @@ class ControlLoop:
                 f"rate_hz must be > 0 and blend_s, ease_in_s, spin_s >= 0 "
                 f"(got {rate_hz}, {blend_s}, {ease_in_s}, {spin_s})"
             )
-        self._arm = arm
-        self._safety = safety
-        self.rate_hz = rate_hz
-        self.period_s = 1.0 / rate_hz
-        self._period_ns = round(1e9 / rate_hz)
-        self._spin_ns = round(spin_s * 1e9)
-        self._realtime_priority = realtime_priority
-        self._gil_switch_interval_s = gil_switch_interval_s
-        self._saved_switch_interval: float | None = None
-        self.blend_s = blend_s
-        self.ease_in_s = ease_in_s
-        self._cameras = tuple(cameras)
-        self._reasoning = reasoning
-        self._epoch = epoch
-        self._on_command = on_command
-        self._on_event = on_event
-
-        self._pending: ActionChunk | None = None
-        self._pending_lock = threading.Lock()  # take-and-clear must not lose a chunk submitted meanwhile
-        self._newest_chunk_ns: int | None = None
-        self._newest_chunk_epoch = 0  # highest epoch of any chunk submitted
-        self._transition: Transition | None = None
-        self._transitions = 0
-        self._operator_hold: str | None = None
-        self._resume_requested = False
+        self._arm, self._safety = arm, safety
+        self.blend_s, self.ease_in_s = blend_s, ease_in_s
+        self._clock = LoopClock(rate_hz, spin_s=spin_s, realtime_priority=realtime_priority,
+                                gil_switch_interval_s=gil_switch_interval_s)
+        self._counts = LoopCounts()
+        self._inbox = ChunkInbox()
+        # What the watchdogs read besides the arm, and where commands and events go.
+        self._cameras, self._reasoning, self._epoch = tuple(cameras), reasoning, epoch
+        self._on_command, self._on_event = on_command, on_event
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-
+        # What is executed: the trajectory sampled each tick, the chunk started in it, the last
+        # two commands (swapped each tick, so a tick allocates no array).
         self._active: Trajectory | None = None
         self._chunk: ChunkTrajectory | None = None
-        self._chunk_started_ns = 0
-        self._ease_next = True
-        self._max_epoch = 0
+        self._chunk_started_ns, self._ease_next, self._max_epoch = 0, True, 0
+        self._previous, self._command = np.empty(7), np.empty(7)
+        # Why the arm holds: the operator, latched watchdog trips, causes present now, a change of epoch.
+        self._holding = False
+        self._operator_hold: str | None = None
+        self._resume_requested = False
         self._latched: dict[str, Cause] = {}
         self._causes: tuple[Cause, ...] = NO_CAUSES
-        self._holding = False
-        self._previous = np.empty(7)
-        self._command = np.empty(7)
-        self._last_error: str | None = None
-
-        self._histogram = [0] * (HISTOGRAM_BINS + 1)
-        self._max_late_ns = 0
-        self.ticks = 0
-        self._missed = 0
-        self._holds = 0
-        self._started = 0
-        self._skipped_epoch = 0
-        self._skipped_past = 0
-        self._rejected = 0
-        self._clamped = 0
-        self._errors = 0
+        self._transition: Transition | None = None
+        self._last_error: str | None = None  # the last tick failure reported, so a repeat is not
 
     # ---- producer / operator side -------------------------------------------------------
 
     def submit(self, chunk: ActionChunk) -> None:
         """Offer a chunk; the newest one wins and is considered at the next tick. Never blocks."""
-        with self._pending_lock:
-            self._newest_chunk_ns = chunk.source_stamp_ns
-            self._newest_chunk_epoch = max(self._newest_chunk_epoch, chunk.epoch)
-            self._pending = chunk
+        self._inbox.put(chunk)
 
     def hold(self, reason: str) -> None:
         """Hold position until `resume()` (the operator's stop)."""
@@ -209,15 +196,18 @@ class ControlLoop:
     def holding(self) -> bool:
         return self._holding
 
+    @property
+    def ticks(self) -> int:
+        """Commands sent so far."""
+        return self._counts.ticks
+
     # ---- lifecycle ----------------------------------------------------------------------
 
     def start(self) -> None:
         if self._thread is not None:
             raise RuntimeError("control loop already started")
         self._stop.clear()
-        if self._gil_switch_interval_s is not None:
-            self._saved_switch_interval = sys.getswitchinterval()
-            sys.setswitchinterval(self._gil_switch_interval_s)
+        self._clock.tighten()
         self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
         self._thread.start()
 
@@ -227,51 +217,13 @@ class ControlLoop:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
-        if self._saved_switch_interval is not None:
-            sys.setswitchinterval(self._saved_switch_interval)
-            self._saved_switch_interval = None
-
-    def _raise_priority(self) -> None:
-        """Ask for SCHED_FIFO on this thread; without the privilege say so and run on."""
-        assert self._realtime_priority is not None
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._realtime_priority))
-        except OSError as error:
-            self._emit(
-                "control",
-                f"real-time priority {self._realtime_priority} refused ({error.strerror}); running at normal "
-                "priority (grant it with CAP_SYS_NICE or an rtprio limit in /etc/security/limits.conf)",
-            )
+        self._clock.relax()
 
     def _run(self) -> None:
-        if self._realtime_priority is not None:
-            self._raise_priority()
-        period = self._period_ns
-        spin = self._spin_ns
-        histogram = self._histogram
-        top = HISTOGRAM_BINS
-        bin_ns = HISTOGRAM_BIN_US * 1000
-        sleep = time.sleep
-        clock = monotonic_ns
-        deadline = clock() + period
-        while not self._stop.is_set():
-            remaining = deadline - clock()
-            if remaining > spin:
-                sleep((remaining - spin) * 1e-9)
-            now = clock()
-            while now < deadline:
-                now = clock()
-            late = now - deadline
-            histogram[min(late // bin_ns, top)] += 1
-            if late > self._max_late_ns:
-                self._max_late_ns = late
-            self.step(wall_ns())
-            deadline += period
-            behind = clock() - deadline
-            if behind > 0:
-                skipped = behind // period + 1
-                self._missed += skipped
-                deadline += skipped * period
+        refused = self._clock.raise_priority()
+        if refused is not None:
+            self._emit("control", refused)
+        self._clock.run(self.step, self._stop)
 
     # ---- one tick -----------------------------------------------------------------------
 
@@ -280,7 +232,7 @@ class ControlLoop:
         try:
             self._step(now_ns)
         except Exception as error:  # a failing send or callback must not end the loop
-            self._errors += 1
+            self._counts.errors += 1
             message = f"control tick failed: {type(error).__name__}: {error}"
             if message != self._last_error:
                 self._last_error = message
@@ -301,7 +253,7 @@ class ControlLoop:
                 self._emit("resume", f"resumed; easing in from the measured pose over {self.ease_in_s:g} s")
 
         transition = self._track_transition(now_ns)
-        causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_pace(), self._newest_chunk_ns,
+        causes = self._safety.check(now_ns, state, self._frame_stamps(), self._reasoning_pace(), self._inbox.newest_ns,
                                     transition)
         if causes:  # a cause that went away and came back is a new trip, and says so again
             present = {c.key for c in self._causes}
@@ -316,9 +268,8 @@ class ControlLoop:
                 self._enter_hold()
         else:
             self._holding = False
-            if self._pending is not None:
-                with self._pending_lock:
-                    pending, self._pending = self._pending, None
+            if self._inbox.pending is not None:
+                pending = self._inbox.take()
                 if pending is not None:
                     self._consider(pending, now_ns)
             if self._chunk is not None and now_ns > self._chunk.end_ns:
@@ -328,16 +279,16 @@ class ControlLoop:
         active = self._active.settled(now_ns)
         self._active = active
         target = active.sample(now_ns)
-        command, rejected = self._safety.limit(target, self._previous, self.period_s, self._command)
+        command, rejected = self._safety.limit(target, self._previous, self._clock.period_s, self._command)
         if rejected is not None:
             self._chunk = None
             self._active = HoldTrajectory(self._previous)
             self._emit("fault", rejected)
         elif not np.array_equal(command, target):
-            self._clamped += 1
+            self._counts.clamped_ticks += 1
         self._arm.command(command[:6], float(command[6]))
         self._previous, self._command = command, self._previous
-        self.ticks += 1
+        self._counts.ticks += 1
         if self._on_command is not None:
             self._on_command(JointCommand(stamp_ns=now_ns, q=command[:6].copy(), gripper_m=float(command[6])))
 
@@ -345,10 +296,10 @@ class ControlLoop:
         """Begin, follow or end the wait for the current epoch's first chunk."""
         current = self._epoch() if self._epoch is not None else 0
         waiting = self._transition
-        if current > self._newest_chunk_epoch:  # no chunk of the current epoch has arrived yet
+        if current > self._inbox.newest_epoch:  # no chunk of the current epoch has arrived yet
             if waiting is None or waiting.epoch != current:
                 waiting = self._transition = Transition(current, now_ns)
-                self._transitions += 1
+                self._counts.transitions += 1
                 if self._chunk is not None or isinstance(self._active, Blend):
                     self._active = HoldTrajectory(self._previous)  # stop the old epoch's motion here
                 self._chunk = None
@@ -375,7 +326,7 @@ class ControlLoop:
 
     def _enter_hold(self) -> None:
         self._holding = True
-        self._holds += 1
+        self._counts.holds += 1
         self._chunk = None
         self._active = HoldTrajectory(self._previous)
 
@@ -383,19 +334,19 @@ class ControlLoop:
         """Start `chunk` now if it is of the current epoch and still has future actions."""
         current = self._epoch() if self._epoch is not None else 0
         if chunk.epoch < max(current, self._max_epoch):
-            self._skipped_epoch += 1
+            self._counts.chunks_skipped_epoch += 1
             return
         if chunk.due_ns(len(chunk.actions) - 1) <= now_ns:
-            self._skipped_past += 1
+            self._counts.chunks_skipped_past += 1
             return
         if not np.isfinite(chunk.actions).all():
-            self._rejected += 1
+            self._counts.chunks_rejected += 1
             self._emit("fault", f"chunk from reasoning v{chunk.reasoning_version} rejected: non-finite actions")
             return
         try:
             trajectory = ChunkTrajectory(chunk)
         except ValueError as error:
-            self._rejected += 1
+            self._counts.chunks_rejected += 1
             self._emit("fault", f"chunk from reasoning v{chunk.reasoning_version} rejected: {error}")
             return
         duration = self.ease_in_s if self._ease_next else self.blend_s
@@ -404,7 +355,7 @@ class ControlLoop:
         self._chunk_started_ns = now_ns
         self._ease_next = False
         self._max_epoch = max(self._max_epoch, chunk.epoch)
-        self._started += 1
+        self._counts.chunks_started += 1
 
     def _frame_stamps(self) -> list[tuple[str, int]]:
         stamps = []
@@ -424,8 +375,8 @@ class ControlLoop:
     # ---- introspection ------------------------------------------------------------------
 
     def stats(self) -> ControlStats:
-        histogram = tuple(self._histogram)
-        worst_us = self._max_late_ns / 1000.0  # bins give upper edges; never report above the true worst
+        clock, counts = self._clock, self._counts
+        histogram = tuple(clock.histogram)
         chunk = self._chunk
         info = None
         if chunk is not None:
@@ -444,24 +395,21 @@ class ControlLoop:
         if self._operator_hold is not None:
             reasons = (f"operator: {self._operator_hold}",) + reasons
         return ControlStats(
-            ticks=self.ticks,
-            missed_deadlines=self._missed,
-            period_error_us={
-                **{f"p{round(q * 100)}": min(histogram_percentile(histogram, q), worst_us) for q in (0.5, 0.9, 0.99)},
-                "max": worst_us,
-            },
+            ticks=counts.ticks,
+            missed_deadlines=clock.missed,
+            period_error_us=period_error_us(histogram, clock.max_late_ns),
             holding=self._holding,
             hold_reasons=reasons,
-            holds=self._holds,
-            chunks_started=self._started,
-            chunks_skipped_epoch=self._skipped_epoch,
-            chunks_skipped_past=self._skipped_past,
-            chunks_rejected=self._rejected,
-            clamped_ticks=self._clamped,
+            holds=counts.holds,
+            chunks_started=counts.chunks_started,
+            chunks_skipped_epoch=counts.chunks_skipped_epoch,
+            chunks_skipped_past=counts.chunks_skipped_past,
+            chunks_rejected=counts.chunks_rejected,
+            clamped_ticks=counts.clamped_ticks,
             active_chunk=info,
             blending=isinstance(self._active, Blend),
-            errors=self._errors,
+            errors=counts.errors,
             histogram=histogram,
             transition=transition,
-            transitions=self._transitions,
+            transitions=counts.transitions,
         )
