@@ -165,7 +165,7 @@ class ControlLoop:
         self._latched: dict[str, Cause] = {}
         self._causes: tuple[Cause, ...] = NO_CAUSES
         self._transition: Transition | None = None
-        self._last_error: str | None = None  # the last tick failure reported, so a repeat is not
+        self._last_error: str | None = None  # the last tick failure reported: a repeat of it is not
 
     # ---- producer / operator side -------------------------------------------------------
 

@@ -137,8 +137,8 @@ class Session:
         """`policy`: one to run instead of the setup's checkpoint (e.g. the evaluation's
         scripted expert); it has the `Policy` API."""
         self.config = config
-        self.options = options
         self._given_policy = policy
+        self.options = options
         self._stdin = stdin if stdin is not None else sys.stdin
         self._stdout = stdout if stdout is not None else sys.stdout
         self.terminal = Terminal(self._stdout)
