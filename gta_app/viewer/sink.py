@@ -19,9 +19,10 @@ from typing import Any
 
 import rerun as rr
 
-from gta_core.messages import ActionChunk, ArmState, Event, Frame, Guidance, GuidanceEvent, JointCommand, ReasoningState
 from gta_app.viewer.drawing import Drawing
 from gta_app.viewer.process import open_sink, sink_kind, stop_server
+from gta_core.messages import ActionChunk, ArmState, Event, Frame, Guidance, GuidanceEvent, JointCommand, ReasoningState
+from gta_core.subscribers import Subscriber
 
 log = logging.getLogger(__name__)
 
@@ -240,3 +241,31 @@ class Viewer:
             if draw.__name__ not in self._reported:
                 self._reported.add(draw.__name__)
                 log.exception("viewer could not log %s", draw.__name__)
+
+
+class ViewerSubscriber(Subscriber):
+    """A live session's messages into a `Viewer` (everything but the raw CAN frames)."""
+
+    def __init__(self, viewer: Viewer) -> None:
+        self._viewer = viewer
+
+    def on_frame(self, frame: Frame) -> None:
+        self._viewer.log_frame(frame)
+
+    def on_state(self, state: ArmState) -> None:
+        self._viewer.log_state(state)
+
+    def on_command(self, command: JointCommand) -> None:
+        self._viewer.log_command(command)
+
+    def on_reasoning(self, state: ReasoningState) -> None:
+        self._viewer.log_reasoning(state)
+
+    def on_chunk(self, chunk: ActionChunk) -> None:
+        self._viewer.log_chunk(chunk)
+
+    def on_guidance(self, event: GuidanceEvent) -> None:
+        self._viewer.log_guidance_event(event)
+
+    def on_event(self, event: Event) -> None:
+        self._viewer.log_event(event)
