@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from drivers.camera_model import CameraModel
 from calibration.capture import FEEDBACK_GRACE_S
 from calibration.charuco import BoardSpec
 from calibration.handeye import CalibrationError, HandEyeResult
 from calibration.poses import CellGeometry
+from drivers.camera_model import CameraModel
 from calibration.procedure import (
     SIM_CAMERA_FPS,
     SIM_FEEDBACK_GRACE_S,

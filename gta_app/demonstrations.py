@@ -40,7 +40,6 @@ from gta_app.recording.writer import Recorder, default_recording_path
 from gta_app.runtime.cell import Cell, LeaderSinks, hardware_cell, scene_layout, scene_objects, sim_cell
 from gta_app.runtime.pumps import FramePump
 from gta_app.runtime.stop_signals import SIGNAL_WHAT, StopSignal, signal_of
-from gta_core import names
 from gta_core.clock import wall_ns
 from gta_core.messages import ArmState, CanFrame, Event, JointCommand
 
@@ -95,9 +94,7 @@ class EpisodeSink:
         recorder = self.recorder
         if recorder is None or state is None:
             return
-        self.states += recorder.record_state(state)
-        if state.flange_pose is not None:
-            recorder.record_transform(names.BASE_FRAME, names.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
+        self.states += recorder.record_arm(state)
 
     def can(self, frame: CanFrame) -> None:
         recorder = self.recorder

@@ -30,9 +30,9 @@ CHILD = """
 import sys, time
 import numpy as np
 sys.path.insert(0, {here!r})
+from gta_app.recording.writer import Recorder
 from gta_core.clock import wall_ns
 from gta_core.messages import CanFrame, Event, Frame
-from gta_app.recording.writer import Recorder
 from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 
 images = [textured_image(120, 160, k / 5) for k in range(6)]

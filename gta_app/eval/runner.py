@@ -22,13 +22,13 @@ import numpy as np
 
 from drivers.sim_scene import SimScene
 
-from gta_core.clock import monotonic
 from gta_app.config import AppConfig
 from gta_app.eval.judge import SuccessJudge, Verdict
 from gta_app.eval.scenarios import EpisodeSpec
 from gta_app.eval.sheet import thumbnail
-from gta_core.messages import Event, Frame, Guidance, ReasoningState
 from gta_app.runtime.session import RunOptions, Session
+from gta_core.clock import monotonic
+from gta_core.messages import Event, Frame, Guidance, ReasoningState
 from gta_core.subscribers import Subscriber
 
 PolicyFactory = Callable[[Callable[[], "SimScene | None"]], Any]

@@ -1,16 +1,15 @@
 """A live session's messages into a `Recorder`, with what the recording derives from them.
 
 Besides one topic per message, the recording keeps the flange pose of every arm state on
-/tf and, for every reasoning, its chain of thought and the operator's guidance in force
+/tf (`Recorder.record_arm`) and, for every reasoning, its chain of thought and the operator's guidance in force
 drawn as overlays on the primary image (/policy/reasoning/annotations).
 """
 
 from __future__ import annotations
 
-from gta_core.messages import ActionChunk, ArmState, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 from gta_app.overlays import annotation_layers
-from gta_core.names import BASE_FRAME, FLANGE_FRAME
 from gta_app.recording.writer import Recorder
+from gta_core.messages import ActionChunk, ArmState, CanFrame, Event, Frame, GuidanceEvent, JointCommand, ReasoningState
 from gta_core.slots import DirectiveHolder
 from gta_core.subscribers import Subscriber
 
@@ -28,9 +27,7 @@ class RecorderSubscriber(Subscriber):
         self._recorder.record_frame(frame)
 
     def on_state(self, state: ArmState) -> None:
-        self._recorder.record_state(state)
-        if state.flange_pose is not None:
-            self._recorder.record_transform(BASE_FRAME, FLANGE_FRAME, state.flange_pose, state.stamp_ns)
+        self._recorder.record_arm(state)
 
     def on_can(self, frame: CanFrame) -> None:
         self._recorder.record_can(frame)

@@ -199,6 +199,13 @@ class Recorder:
     def record_state(self, state: ArmState) -> bool:
         return self._message(names.ROBOT_STATE, state.stamp_ns, lambda: payloads.state_message(state).SerializeToString())
 
+    def record_arm(self, state: ArmState) -> bool:
+        """A live arm's state and, when it reports one, its flange pose on /tf."""
+        recorded = self.record_state(state)
+        if state.flange_pose is not None:
+            self.record_transform(names.BASE_FRAME, names.FLANGE_FRAME, state.flange_pose, state.stamp_ns)
+        return recorded
+
     def record_command(self, command: JointCommand) -> bool:
         return self._message(
             names.ROBOT_COMMAND, command.stamp_ns, lambda: payloads.command_message(command).SerializeToString()

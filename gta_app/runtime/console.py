@@ -49,11 +49,11 @@ from gta_app.guidance import (
 from gta_app.policy.prompt import build_instruction
 from gta_app.recording.payloads import parsed_command
 from gta_app.runtime.control import ControlStats, TransitionInfo
-from gta_core.subscribers import Subscriber
 from gta_app.runtime.workers import WorkerStats
 from gta_core.clock import wall_ns
 from gta_core.messages import Event, Guidance, GuidanceEvent, ReasoningState
 from gta_core.slots import Directive, DirectiveHolder, ReasoningCache
+from gta_core.subscribers import Subscriber
 
 STATUS_HELP = "status                     rates, subtask, guidance, holds and faults"
 POLL_S = 0.2

@@ -15,18 +15,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from drivers.camera_model import CameraModel, camera_model_from_table
 from drivers.base import Camera, FrameTap
+from drivers.camera_model import CameraModel, camera_model_from_table
 from gta_app.config import AppConfig, ConfigError
 from gta_core.messages import Event, JointCommand
 
 if TYPE_CHECKING:
     from drivers.piper.arm import PiperArm
     from drivers.piper.leader import PiperLeader
-    from gta_app.recording.replay import ReplayArm, ReplayClock
     from drivers.sim_cell import SimCell
     from drivers.sim_expert import SimExpert
     from drivers.sim_layout import Layout
+    from gta_app.recording.replay import ReplayArm, ReplayClock
 
 
 def camera_models(config: AppConfig) -> dict[str, CameraModel]:

@@ -13,8 +13,8 @@ from typing import Any
 
 from drivers.base import Arm, Camera
 from drivers.piper.arm import state_on_status_frame
-from gta_core.subscribers import Subscriber
 from gta_core.messages import ArmState, CanFrame
+from gta_core.subscribers import Subscriber
 
 
 class FramePump(threading.Thread):

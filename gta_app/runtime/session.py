@@ -319,8 +319,8 @@ class Session:
                 self._teardown.append(timer.cancel)
 
     def _check_replay(self, path: Path) -> None:
-        from gta_app.recording.replay import check_replayable
         from gta_app.recording.reader import RecordingError
+        from gta_app.recording.replay import check_replayable
 
         try:
             check_replayable(path, CAMERA_ROLES)

@@ -11,9 +11,9 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
 
 from gta_app.recording import payloads
-from gta_core import names
 from gta_app.recording.reader import Recording, Truncation
 from gta_app.viewer.sink import Viewer
+from gta_core import names
 
 
 @dataclass(frozen=True, slots=True)
