@@ -1,10 +1,21 @@
-"""Fixtures shared across test modules."""
+"""Fixtures shared across test modules, and each test's group marker from its folder
+(tests/unit, tests/sim, tests/e2e: `pytest -m unit` is the fast inner loop; CI runs all)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import pytest
+
+GROUPS = ("unit", "sim", "e2e")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        group = item.path.parent.name
+        if group not in GROUPS:
+            raise pytest.UsageError(f"{item.path}: a test module belongs in one of tests/{', tests/'.join(GROUPS)}")
+        item.add_marker(group)
 
 
 @pytest.fixture(scope="session")

@@ -23,7 +23,7 @@ from gta_core import names
 from gta_core.messages import CanFrame, Event, Frame
 from recording_samples import arm_state, chunk_offsets, corrupt_chunk, textured_image
 
-HERE = Path(__file__).parent
+HERE = Path(__file__).resolve().parents[1]  # the tests folder, with the sample helpers
 T0 = 1_765_000_000_000_000_000
 
 CHILD = """

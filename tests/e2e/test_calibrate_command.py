@@ -11,10 +11,9 @@ from typer.testing import CliRunner
 
 from calibration.handeye import rotation_angle_deg
 from gta_app.cli import app
-from gta_app.config import load_config
+from gta_app.config import SIM_SETUP, load_config
 from gta_app.runtime.devices import camera_models
 
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 FAST = ["--sim", "--yes", "--views", "6", "--max-speed", "1.5"]
 
 

@@ -243,7 +243,7 @@ def test_write_failure_is_surfaced_through_error_and_close(tmp_path):
         import resource, signal, sys, time
         from gta_app.recording.writer import Recorder, RecorderError
         from gta_core.messages import Frame
-        sys.path.insert(0, {str(__import__("pathlib").Path(__file__).parent)!r})
+        sys.path.insert(0, {str(__import__("pathlib").Path(__file__).resolve().parents[1])!r})
         from recording_samples import textured_image
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (300_000, resource.RLIM_INFINITY))

@@ -18,11 +18,10 @@ from drivers.camera_model import (
     save_camera_model,
 )
 from drivers.piper.kinematics import flange_pose
-from gta_app.config import ConfigError, load_config
+from gta_app.config import SIM_SETUP, ConfigError, load_config
 from gta_app.runtime.devices import camera_models
 from gta_core.messages import Intrinsics
 
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 
 
 def random_rotation(rng: np.random.Generator) -> np.ndarray:

@@ -25,7 +25,7 @@ from drivers.piper.sim import SimPiper
 import drivers.sim_cell
 from drivers.sim_expert import SimExpert
 from gta_app.cli import app
-from gta_app.config import load_config
+from gta_app.config import SIM_SETUP, load_config
 from gta_app.demonstrations import place_anchor, target_object
 from gta_app.recording.reader import open_recording
 from gta_app.recording.state_cycles import check_state_cycles
@@ -203,7 +203,7 @@ def test_a_task_must_name_a_scene_object_in_the_simulated_cell(tmp_path: Path) -
 
 def test_an_object_out_of_reach_ends_the_session_with_no_file_left(tmp_path: Path) -> None:
     setup = tmp_path / "far.toml"
-    sim_toml = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+    sim_toml = SIM_SETUP
     document = tomlkit.parse(sim_toml.read_text())
     del document["scene"]["random"]  # the fixed layout: objects stand where the file puts them
     setup.write_text(tomlkit.dumps(document) + '\n[[scene.objects]]\nname = "far cup"\nshape = "cup"\n'
@@ -217,7 +217,7 @@ def test_an_object_out_of_reach_ends_the_session_with_no_file_left(tmp_path: Pat
 
 
 def test_hardware_recording_without_a_follower_on_the_bus_says_what_to_check(tmp_path: Path) -> None:
-    sim_toml = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
+    sim_toml = SIM_SETUP
     channel = f"bench-{uuid.uuid4().hex}"
     text = sim_toml.read_text().replace('driver = "sim"\ninterface = "virtual"\nchannel = "gta-sim"',
                                         f'driver = "piper"\ninterface = "virtual"\nchannel = "{channel}"')

@@ -36,10 +36,9 @@ from drivers.camera_model import (
     save_camera_model,
 )
 from drivers.piper.kinematics import flange_pose
-from gta_app.config import load_config
+from gta_app.config import SIM_SETUP, load_config
 from gta_app.runtime.devices import camera_models
 
-SIM_SETUP = Path(__file__).resolve().parent.parent / "calibration" / "setups" / "sim.toml"
 SPEC = BoardSpec()
 GEOMETRY = CellGeometry()
 VIEWS = 9
