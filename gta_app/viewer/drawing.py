@@ -18,6 +18,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from gta_app.guidance import GuidanceCommand, apply
+from gta_app.overlays import GUIDANCE_RGBA, MODEL_RGBA, OBJECT_RGBA, cot_in_pixels
+from gta_app.recording import payloads
 from gta_core.messages import (
     STATE_NAMES,
     ActionChunk,
@@ -30,12 +32,9 @@ from gta_core.messages import (
     JointCommand,
     ReasoningState,
 )
-from gta_app.overlays import GUIDANCE_RGBA, MODEL_RGBA, OBJECT_RGBA, cot_in_pixels
-from gta_app.recording import payloads
+from gta_core.names import PRIMARY, WRIST
 
 TIMELINE = "time"
-PRIMARY = "primary"
-WRIST = "wrist"
 
 # Entity paths (one place, so the blueprint, the tests and the replay agree).
 COT_TEXT = "reasoning/cot"
