@@ -164,7 +164,7 @@ def _judge(session: Session, spec: EpisodeSpec, watch: _Watch, typist: Any, type
             typist.write(spec.typed_line + "\n")
             typed = True
         verdict = judge.observe(now, scene.update())
-        control = getattr(session, "control", None)
+        control = session.control
         held = watch.stop_cause is not None and control is not None and control.holding
         held_since = (held_since or now) if held else None
         if verdict is None and held_since is not None and now - held_since >= HELD_END_S:
