@@ -110,8 +110,9 @@ def run(
     config: Path | None = CONFIG_OPTION,
     sim: bool = typer.Option(False, "--sim", help="Run on the simulated cell (simulated Piper on a virtual CAN bus, rendered cameras)."),
     replay: Path | None = typer.Option(None, "--replay", help="Run the whole app on a recording through the replay drivers."),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="GTA-VLA checkpoint directory (default: the built-in tiny model)."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="GTA-VLA checkpoint directory (default: on the simulated cell the shipped simulated-cell checkpoint, else the built-in tiny model)."),
     base_model: Path | None = typer.Option(None, "--base-model", help="Local Qwen3-VL base-model directory (tokenizer, preprocessor)."),
+    tiny: bool = typer.Option(False, "--tiny", help="Run the built-in tiny random model (meaningless actions: for tests of the pipeline)."),
     duration: float | None = typer.Option(None, "--duration", min=0.1, help="End the episode cleanly after this many seconds."),
     record: Path | None = typer.Option(None, "--record", help="Recording path (default: recordings/<time>_<task>.mcap)."),
     no_record: bool = typer.Option(False, "--no-record", help="Do not record this episode."),
@@ -133,6 +134,7 @@ def run(
     from gta_app.guidance import GuidanceError, guidance_from_flags
     from gta_app.runtime.cell import parse_sim_fault
     from gta_app.runtime.session import RunOptions, Session
+    from gta_app.sim_policy import with_sim_policy, without_checkpoint
 
     task = _task(task)
     if sim and replay is not None:
@@ -141,6 +143,8 @@ def run(
         _usage("--record and --no-record exclude each other")
     if replay is not None and not replay.is_file():
         _usage(f"--replay {replay}: no such recording")
+    if tiny and checkpoint is not None:
+        _usage("--tiny and --checkpoint exclude each other")
     try:
         values = dict(parse_override(text) for text in overrides)
         faults = tuple(parse_sim_fault(text) for text in sim_fault)
@@ -151,6 +155,10 @@ def run(
     values |= {key: value for key, value in policy_flags.items() if value is not None}  # a flag not given keeps --set's
     setup = load_setup(config, values)
     source = "replay" if replay is not None else "sim" if sim or setup.arm.driver == "sim" else "hardware"
+    if tiny:
+        setup = without_checkpoint(setup)
+    elif source == "sim":
+        setup = with_sim_policy(setup)
     if faults and any(f.kind in CELL_FAULTS for f in faults) and source != "sim":
         _usage("--sim-fault can-silence/camera-freeze need the simulated cell (--sim)")
     primary = setup.cameras[PRIMARY]
@@ -410,8 +418,8 @@ def eval_command(
     episodes: int = typer.Option(10, "--episodes", "-n", min=1, help="Episodes per policy, on seeds S .. S+N-1."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of the first episode's layout."),
     guidance: str = typer.Option("none", "--guidance", help="none | box | point | trace (on the intended object, up front) | typed-box (typed on the console mid-episode)."),
-    policy: list[str] = typer.Option([], "--policy", help="checkpoint | tiny | expert, one row each (repeat it); default: checkpoint with --checkpoint, else tiny."),
-    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="GTA-VLA checkpoint directory."),
+    policy: list[str] = typer.Option([], "--policy", help="checkpoint | tiny | expert, one row each (repeat it); default: checkpoint."),
+    checkpoint: Path | None = typer.Option(None, "--checkpoint", help="GTA-VLA checkpoint directory (default: the shipped simulated-cell checkpoint)."),
     base_model: Path | None = typer.Option(None, "--base-model", help="Local Qwen3-VL base-model directory."),
     duration: float = typer.Option(30.0, "--duration", min=0.5, help="Longest episode, seconds (it ends at once when judged)."),
     typed_at: float = typer.Option(3.0, "--typed-at", min=0.0, help="With --guidance typed-box: seconds into the episode."),
@@ -435,7 +443,7 @@ def eval_command(
         _usage(f"--scenario {scenario!r}: scenarios are {', '.join(SCENARIOS)}")
     if guidance not in GUIDANCE_MODES:
         _usage(f"--guidance {guidance!r}: use one of {', '.join(GUIDANCE_MODES)}")
-    policies = policy or ["checkpoint" if checkpoint is not None else "tiny"]
+    policies = policy or ["checkpoint"]
     try:
         values = dict(parse_override(text) for text in overrides)
     except ConfigError as exc:

@@ -13,6 +13,7 @@ from gta_app.eval.runner import EpisodeResult, PolicyFactory, run_episode
 from gta_app.eval.scenarios import episode_spec
 from gta_app.policy.checkpoint import CheckpointError
 from gta_app.runtime.session import load_policy
+from gta_app.sim_policy import with_sim_policy
 from gta_core.exit_codes import EXIT_INTERRUPTED, EXIT_USAGE
 
 POLICIES = ("checkpoint", "tiny", "expert")
@@ -51,8 +52,7 @@ def evaluate(config: AppConfig, *, scenario: str, episodes: int, seed: int, guid
     unknown = [p for p in policies if p not in POLICIES]
     if unknown:
         raise ConfigError(f"unknown policy {unknown[0]!r}; policies: {', '.join(POLICIES)}")
-    if "checkpoint" in policies and config.policy.checkpoint is None:
-        raise ConfigError("--policy checkpoint needs --checkpoint DIR (and --base-model DIR)")
+    config = with_sim_policy(config)  # the checkpoint row runs the shipped one unless told another
     specs = [episode_spec(config, scenario, s, guidance) for s in range(seed, seed + episodes)]
     models = load_models(config, policies, seed, say)
     rows = []

@@ -135,7 +135,6 @@ def test_bad_eval_options_are_one_line_usage_errors(tmp_path: Path) -> None:
     cases = [
         (["--scenario", "juggle"], "error: --scenario 'juggle': scenarios are default, pick-each, two-red-cups"),
         (["--guidance", "wave"], "error: --guidance 'wave': use one of none, box, point, trace, typed-box"),
-        (["--policy", "checkpoint", "-o", str(tmp_path / "a")], "error: --policy checkpoint needs --checkpoint DIR"),
         (["--policy", "oracle", "-o", str(tmp_path / "b")], "error: unknown policy 'oracle'; policies: checkpoint, tiny, expert"),
         (["-o", str(tmp_path / "taken")], f"error: --output-dir {tmp_path / 'taken'} is not an empty folder"),
         (["--checkpoint", str(tmp_path / "none"), "--base-model", str(tmp_path / "none"), "-o", str(tmp_path / "c")],
@@ -145,7 +144,7 @@ def test_bad_eval_options_are_one_line_usage_errors(tmp_path: Path) -> None:
         result = CliRunner().invoke(app, ["eval", *args])
         assert result.exit_code == 2, (args, result.output)
         assert result.output.strip().splitlines() == [result.output.strip()] and result.output.startswith(message)
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    assert not (tmp_path / "b").exists()
 
 
 def test_two_tiny_model_episodes_run_end_to_end_and_write_their_json(tmp_path: Path) -> None:

@@ -34,7 +34,7 @@ def test_a_recording_the_disk_refuses_is_a_failed_run(tmp_path):
     cached_tiny_checkpoint(0)  # written before the limit applies; the run reads it
     path = tmp_path / "full.mcap"
     result = subprocess.run(
-        [*APP, "run", "--task", "pick the red cup", "--sim", "--duration", "30", "--record", str(path)],
+        [*APP, "run", "--task", "pick the red cup", "--sim", "--tiny", "--duration", "30", "--record", str(path)],
         stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=120,
         env=dict(os.environ, PYTHONUNBUFFERED="1"), preexec_fn=file_size_limit(1_000_000),
     )

@@ -59,7 +59,7 @@ def events(by_topic: dict[str, list]) -> list[dict]:
 @pytest.fixture(scope="module")
 def sim_episode(tmp_path_factory) -> tuple[subprocess.CompletedProcess[str], Path]:
     path = tmp_path_factory.mktemp("sim") / "episode.mcap"
-    result = run_app("--task", "pick the red cup", "--sim", "--duration", "6", "--record", str(path),
+    result = run_app("--task", "pick the red cup", "--sim", "--tiny", "--duration", "6", "--record", str(path),
                      "--box", "200,150,300,250", "--object", "red cup")
     return result, path
 
@@ -156,8 +156,10 @@ def test_replay_runs_the_whole_app_through_the_mock_drivers(sim_episode, tmp_pat
 )
 def test_each_sim_fault_holds_the_arm_in_time(tmp_path, fault, watchdog, limit_s, source_topic):
     path = tmp_path / "fault.mcap"
-    result = run_app("--task", "pick the red cup", "--sim", "--duration", "7", "--record", str(path),
-                     "--sim-fault", fault)
+    # The tiny model reasons and acts in well under the defaults' 2 s and 1 s, which the trips are checked against
+    # (the simulated cell's own setup allows its CPU-run checkpoint the longest limits).
+    result = run_app("--task", "pick the red cup", "--sim", "--tiny", "--duration", "7", "--record", str(path),
+                     "--sim-fault", fault, "--set", "watchdog.reasoning_s=2.0", "--set", "watchdog.chunk_s=1.0")
     assert result.returncode == 0, result.stderr  # the process kept running to the end
     by_topic = topic_messages(path)  # and the recording is valid
     fault_ns = next(m.log_time_ns for m in by_topic["/events"] if "injected" in m.data["message"])
@@ -177,7 +179,7 @@ def test_each_sim_fault_holds_the_arm_in_time(tmp_path, fault, watchdog, limit_s
 def test_each_stop_signal_exits_quickly_with_its_code_and_a_finished_recording(tmp_path, signum, code, what):
     path = tmp_path / "interrupted.mcap"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    process = subprocess.Popen([*APP, "run", "--task", "pick the blue cup", "--sim", "--record", str(path)],
+    process = subprocess.Popen([*APP, "run", "--task", "pick the blue cup", "--sim", "--tiny", "--record", str(path)],
                                stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     try:
         for line in process.stdout:
@@ -204,7 +206,7 @@ def test_each_stop_signal_exits_quickly_with_its_code_and_a_finished_recording(t
 def test_console_over_a_pty_steers_the_next_reasoning_cycle(tmp_path):
     path = tmp_path / "console.mcap"
     master, slave = pty.openpty()
-    process = subprocess.Popen([*APP, "run", "--task", "pick the red cup", "--sim", "--record", str(path)],
+    process = subprocess.Popen([*APP, "run", "--task", "pick the red cup", "--sim", "--tiny", "--record", str(path)],
                                stdin=slave, stdout=slave, stderr=slave, env=dict(os.environ, PYTHONUNBUFFERED="1"))
     os.close(slave)
     screen = bytearray()

@@ -92,7 +92,7 @@ def test_set_that_switches_a_protection_off_is_refused_before_anything_starts(ov
 @pytest.mark.parametrize("flag", ["--reasoner-device", "--actor-device"])
 def test_a_cuda_device_on_a_cpu_only_torch_is_a_usage_error(tmp_path, flag):
     path = tmp_path / "never.mcap"
-    result = run_app("--task", "pick the red cup", "--sim", flag, "cuda:0", "--record", str(path))
+    result = run_app("--task", "pick the red cup", "--sim", "--tiny", flag, "cuda:0", "--record", str(path))
     assert result.returncode == 2, result.stderr
     assert "error: device cuda:0 is not available: this torch was built without CUDA" in result.stderr
     assert "Traceback" not in result.stderr
@@ -138,7 +138,7 @@ def test_a_file_that_cannot_be_replayed_is_one_error_and_records_nothing(tmp_pat
 
 def test_a_viewer_file_in_a_missing_folder_is_a_usage_error(tmp_path):
     path = tmp_path / "never.mcap"
-    result = run_app("--task", "pick the red cup", "--sim", "--viewer", str(tmp_path / "absent" / "view.rrd"),
+    result = run_app("--task", "pick the red cup", "--sim", "--tiny", "--viewer", str(tmp_path / "absent" / "view.rrd"),
                      "--record", str(path))
     assert result.returncode == 2, result.stderr
     assert result.stderr.strip() == f"error: viewer: cannot write {tmp_path / 'absent' / 'view.rrd'}: folder {tmp_path / 'absent'} does not exist"

@@ -1,5 +1,6 @@
-"""Steering the real session on the simulated cell with the shipped setup: typed lines are
-planned transitions that never latch the arm, and a real fault during one still holds it.
+"""Steering the real session on the simulated cell, its setup at the default reasoning and
+chunk limits: typed lines are planned transitions that never latch the arm, and a real
+fault during one still holds it.
 
 The session runs in-process (its own thread), with the operator typing into a pipe that is
 the console's stdin, exactly the input path of a terminal. The tiny model reasons in about
@@ -31,6 +32,9 @@ from gta_app.runtime.session import RunOptions, Session
 from gta_core.subscribers import Subscriber
 
 REASON_S = 0.6  # one reasoning cycle, as a real checkpoint's (the tiny model's is ~0.2 s)
+# The reasoning and chunk limits a GPU-run checkpoint keeps (the simulated cell's own setup
+# stretches them to the longest for its CPU-run checkpoint): where a change used to latch.
+WATCHDOG_DEFAULTS = {"watchdog.reasoning_s": 2.0, "watchdog.chunk_s": 1.0}
 EVERY_S = 3.0
 LINES = (  # 10 lines, one every 3 s: 30 s of steering
     "p 320 240 red cup",
@@ -78,7 +82,8 @@ class Screen(io.TextIOBase):
 
 
 class Running(Subscriber):
-    """A Session on the shipped sim setup, started in a thread, typed at through a pipe."""
+    """A Session on the sim setup (default reasoning and chunk limits), started in a thread,
+    typed at through a pipe."""
 
     def __init__(self, monkeypatch, tmp_path, reason_fails_from_epoch: int | None = None) -> None:
         real_load = session_module.load_policy
@@ -103,7 +108,7 @@ class Running(Subscriber):
         self.screen = Screen()
         self.events = []
         options = RunOptions(task="pick the red cup", source="sim", record=False)
-        self.session = Session(load_config(None), options, stdin=os.fdopen(read_fd, "rb", buffering=0),
+        self.session = Session(load_config(None, WATCHDOG_DEFAULTS), options, stdin=os.fdopen(read_fd, "rb", buffering=0),
                                stdout=self.screen)
         self.chunks: list[tuple[int, int]] = []  # (wall ns submitted, epoch)
         self.changes: list[int] = []  # wall ns of each applied task or guidance change (epoch 1, 2, ...)

@@ -42,7 +42,7 @@ def test_a_place_box_without_its_phrase_is_refused(tmp_path: Path) -> None:
 def test_a_task_over_the_models_token_limit_is_refused_before_recording(tmp_path: Path) -> None:
     path = tmp_path / "x.mcap"
     task = "pick the red cup " * 100  # 1700 bytes: one token each for the tiny model's byte-level tokenizer
-    result = invoke("run", "--sim", "--task", task, "--record", str(path))
+    result = invoke("run", "--sim", "--tiny", "--task", task, "--record", str(path))
     assert result.exit_code == 2, result.output
     assert ("error: --task: the instruction would be 1699 tokens; this model takes at most 1438 (one thought has "
             "1536 tokens of context: 74 for the image and the prompt frame, 24 for the chain of thought)") in result.output
