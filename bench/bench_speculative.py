@@ -12,7 +12,10 @@ Figures are over cycles 2..N (the first has no draft):
   then, tokenised by the tiny tokenizer (one token per digit, as Qwen's): the alignment on
   the CoT a trained model gives, which random weights never do. Passes only, for both caps.
 
-    .venv/bin/python bench/bench_speculative.py [--cycles 12] [--tokens 96] [--max-span 8] [--threads 1]
+    .venv/bin/python bench/bench_speculative.py [--cycles 12] [--tokens 96] [--max-span 8] [--threads 1] [--sim-policy]
+
+`--sim-policy` runs the static and moving scenes with the shipped simulated-cell checkpoint
+(`gta_app/assets/`) on its own task instead: the acceptance a trained CoT gives.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import time
 import numpy as np
 import torch
 
+from drivers.piper.kinematics import PiperModel
 from drivers.sim_scene import SimScene
 from gta_app.config import load_config
 from gta_app.policy.cot import format_cot
@@ -31,9 +35,11 @@ from gta_app.policy.reasoner import Decoding, Step
 from gta_app.policy.speculative import CPU_MAX_SPAN, GPU_MAX_SPAN, decode_with_draft
 from gta_app.runtime.cell import scene_objects
 from gta_app.runtime.devices import camera_models, table_height_m
+from gta_app.sim_policy import BASE_MODEL, CHECKPOINT
 from gta_core.messages import Box, CoT, Frame, Guidance
 
 TASK = "pick up the red cube and put it in the blue bowl"
+SIM_TASK = "pick the red cup"  # what the shipped simulated-cell checkpoint was trained on
 GUIDANCE = Guidance(pick=Box(250, 200, 330, 270, phrase="red cube"))
 Q0 = np.array([0.0, 1.2, -1.0, 0.0, 0.6, 0.0])
 DQ_PER_CYCLE = np.array([0.03, 0.015, -0.01, 0.0, 0.01, 0.02])  # ~0.06 rad/s at 2 Hz reasoning
@@ -52,7 +58,8 @@ def moving_frames(cycles: int) -> list[Frame]:
     return frames
 
 
-def run_cycles(policies: tuple[Policy, ...], frames: list[Frame]) -> list[list[tuple[str, dict[str, float], float]]]:
+def run_cycles(policies: tuple[Policy, ...], frames: list[Frame], task: str,
+               guidance: Guidance) -> list[list[tuple[str, dict[str, float], float]]]:
     """Per policy, (cot_text, timings, wall ms) of one reasoning cycle per frame, one epoch.
 
     The policies take turns on each frame, so both see the same load from other processes.
@@ -61,13 +68,14 @@ def run_cycles(policies: tuple[Policy, ...], frames: list[Frame]) -> list[list[t
     for version, frame in enumerate(frames):
         for policy, cycles in zip(policies, out):
             start = time.perf_counter()
-            state = policy.reason(frame, TASK, GUIDANCE, version=version, epoch=0)
+            state = policy.reason(frame, task, guidance, version=version, epoch=0)
             cycles.append((state.cot_text, dict(state.timings), (time.perf_counter() - start) * 1000.0))
     return out
 
 
-def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, frames: list[Frame]) -> None:
-    plain, fast = run_cycles((plain_policy, fast_policy), frames)
+def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, frames: list[Frame], task: str = TASK,
+                       guidance: Guidance = GUIDANCE) -> None:
+    plain, fast = run_cycles((plain_policy, fast_policy), frames, task, guidance)
     same = all(p[0] == f[0] for p, f in zip(plain, fast))
     plain, fast = plain[1:], fast[1:]
     passes = [np.mean([c[1]["forward_passes"] for c in run]) for run in (plain, fast)]
@@ -160,9 +168,21 @@ def main() -> None:
     parser.add_argument("--tokens", type=int, default=96, help="cot_max_length: random weights rarely stop earlier")
     parser.add_argument("--max-span", type=int, default=CPU_MAX_SPAN, help="draft tokens verified per pass, at most")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--sim-policy", action="store_true", help="the shipped simulated-cell checkpoint on its "
+                        f"own task ({SIM_TASK!r}, its own CoT length) instead of the tiny random one")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
+    frames = moving_frames(args.cycles)
+    if args.sim_policy:
+        fast = Policy.load(CHECKPOINT, BASE_MODEL, arm=PiperModel())
+        plain = Policy(fast.loaded, speculative=False)
+        fast.reasoner.max_span = args.max_span
+        print(f"shipped checkpoint {fast.checkpoint_id}, torch {torch.__version__}, {args.threads} thread(s), "
+              f"span cap {args.max_span}")
+        report_model_scene("static scene", plain, fast, [frames[0]] * args.cycles, SIM_TASK, Guidance())
+        report_model_scene("moving arm (sim cell)", plain, fast, frames, SIM_TASK, Guidance())
+        return
     fast = Policy.tiny()
     plain = Policy(fast.loaded, speculative=False)
     for policy in (fast, plain):
@@ -170,7 +190,6 @@ def main() -> None:
     fast.reasoner.max_span = args.max_span
     print(f"tiny checkpoint {fast.checkpoint_id}, torch {torch.__version__}, {args.threads} thread(s), "
           f"span cap {args.max_span}")
-    frames = moving_frames(args.cycles)
     report_model_scene("static scene", plain, fast, [frames[0]] * args.cycles)
     report_model_scene("moving arm (sim cell)", plain, fast, frames)
     report_scripted(fast, args.cycles * 4)
