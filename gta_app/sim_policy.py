@@ -15,8 +15,9 @@ BASE_MODEL = ASSETS / "sim-cell-base-model"  # the Qwen3-VL config, tokenizer an
 
 
 def with_sim_policy(config: AppConfig) -> AppConfig:
-    """`config` with the shipped checkpoint where it names none."""
-    if config.policy.checkpoint is not None:
+    """`config` with the shipped checkpoint where it names neither a checkpoint nor a base
+    model (one named alone is the user's, and kept)."""
+    if config.policy.checkpoint is not None or config.policy.base_model is not None:
         return config
     policy = config.policy.model_copy(update={"checkpoint": CHECKPOINT, "base_model": BASE_MODEL})
     return config.model_copy(update={"policy": policy})

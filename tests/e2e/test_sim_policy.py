@@ -44,6 +44,8 @@ def test_the_simulated_cell_defaults_to_it_and_a_given_checkpoint_or_tiny_wins()
     assert (shipped.policy.checkpoint, shipped.policy.base_model) == (CHECKPOINT, BASE_MODEL)
     given = config.model_copy(update={"policy": config.policy.model_copy(update={"checkpoint": Path("/mine")})})
     assert with_sim_policy(given).policy.checkpoint == Path("/mine")
+    base = config.model_copy(update={"policy": config.policy.model_copy(update={"base_model": Path("/qwen")})})
+    assert (with_sim_policy(base).policy.checkpoint, with_sim_policy(base).policy.base_model) == (None, Path("/qwen"))
     assert without_checkpoint(shipped).policy.checkpoint is None
 
 
