@@ -10,6 +10,7 @@ import uuid
 import can
 import numpy as np
 import pytest
+from can_witness import Witness
 from piper_sdk.piper_msgs.msg_v2 import PiperMessage
 from piper_sdk.protocol.protocol_v2.piper_protocol_v2 import C_PiperParserV2
 
@@ -88,19 +89,6 @@ def test_feedback_unknown_and_malformed_frames_never_make_commands() -> None:
     assert decoder.feed(4, 0x157, j56) is None
     assert decoder.feed(5, 0x159, grip) is None  # 0x155 never arrived intact
     assert decoder.feed(6, 0x155, j12) is not None
-
-
-class Witness:
-    """Every frame on the channel, from its own bus (like candump)."""
-
-    def __init__(self, channel: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.frames: list[can.Message] = []
-        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
-
-    def close(self) -> None:
-        self.notifier.stop()
-        self.bus.shutdown()
 
 
 def test_the_listener_hears_a_leader_stream_through_its_tap_and_sends_nothing() -> None:

@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 import pytest
+from can_witness import Witness
 
 from drivers.base import Arm
 from drivers.piper import codec
@@ -19,25 +20,6 @@ from drivers.piper.sim import SimPiper
 from gta_core.messages import ArmState, CanFrame
 
 Q_START = np.array([0.0, 0.6, -0.6, 0.0, 0.2, 0.0])
-
-
-class Witness:
-    """Records every frame on the channel from its own bus, like `candump`."""
-
-    def __init__(self, channel: str) -> None:
-        self.bus = can.Bus(interface="virtual", channel=channel)
-        self.frames: list[can.Message] = []
-        self.notifier = can.Notifier(self.bus, [self.frames.append], timeout=0.05)
-
-    def close(self) -> None:
-        self.notifier.stop()
-        self.bus.shutdown()
-
-    def sent_by_host(self, since: float = 0.0) -> list[can.Message]:
-        """Host commands seen, optionally only those stamped at or after `since` (time.time())."""
-        host_ids = {codec.MOTION_CTRL_1, codec.MOTION_CTRL_2, *codec.JOINT_TARGET_IDS, codec.GRIPPER_COMMAND,
-                    codec.MOTOR_ENABLE, codec.LEADER_FOLLOWER, 0x474, 0x475, 0x47A, 0x47D}
-        return [m for m in list(self.frames) if m.arbitration_id in host_ids and m.timestamp >= since]
 
 
 @dataclass
