@@ -13,7 +13,7 @@ from gta_app.eval.runner import EpisodeResult, PolicyFactory, run_episode
 from gta_app.eval.scenarios import episode_spec
 from gta_app.policy.checkpoint import CheckpointError
 from gta_app.runtime.session import load_policy
-from gta_app.sim_policy import with_sim_policy
+from gta_app.sim_policy import with_sim_policy, without_checkpoint
 from gta_core.exit_codes import EXIT_INTERRUPTED, EXIT_USAGE
 
 POLICIES = ("checkpoint", "tiny", "expert")
@@ -25,8 +25,7 @@ def load_models(config: AppConfig, policies: Sequence[str], seed: int, say: Call
     for kind in policies:
         if kind == "expert":
             continue
-        setup = config if kind == "checkpoint" else config.model_copy(
-            update={"policy": config.policy.model_copy(update={"checkpoint": None})})
+        setup = config if kind == "checkpoint" else without_checkpoint(config)
         try:
             models[kind] = load_policy(setup, seed, say)
         except (CheckpointError, OSError) as exc:

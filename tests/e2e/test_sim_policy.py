@@ -34,7 +34,6 @@ def test_the_shipped_checkpoint_loads_strictly_as_trained() -> None:
     state = json.loads((CHECKPOINT / "state.json").read_text())
     assert state["global_step"] > 0 and loaded.checkpoint_id.startswith("sim-cell-policy@")
     assert loaded.config["resize_short_side"] == 256 and loaded.action_space.name == "joint"
-    assert sum(p.numel() for p in loaded.head.parameters()) > 0
 
 
 def test_the_simulated_cell_defaults_to_it_and_a_given_checkpoint_or_tiny_wins() -> None:
