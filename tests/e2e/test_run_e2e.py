@@ -228,13 +228,13 @@ def test_console_over_a_pty_steers_the_next_reasoning_cycle(tmp_path):
         read_until("console ready")
         type_line("p 320 240 red cup")
         read_until("with affordance")
-        time.sleep(2.5)  # at least one reasoning cycle on the new epoch
+        read_until("[transition] epoch 1: first chunk arrived")  # so epoch 1 was reasoned on
         type_line("b 10 10 10 50")
         read_until("zero area")
         type_line("clear")
         type_line("t 100 100 300 300")
         read_until("follow the gripper path")
-        time.sleep(2.5)
+        read_until("[transition] epoch 3: first chunk arrived")
         type_line("quit")
         process.wait(timeout=30)
     finally:
