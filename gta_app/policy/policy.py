@@ -5,8 +5,8 @@ The two calls run on their own worker threads and devices. `reason` is the slow 
 combines the latest reasoning with a fresh wrist frame and the arm state into a chunk of
 absolute targets. Model output never raises: a malformed CoT is parsed as far as it goes
 and its problems are listed in `ReasoningState.cot.problems`. With `speculative` on,
-`reason` decodes against the previous CoT of the same prompt and epoch (`speculative.py`):
-the same tokens, in far fewer passes when the scene has not changed much.
+`reason` decodes against the previous CoT (`speculative.py`): the same tokens, in far fewer
+passes when the scene has not changed much, and in fewer after a guidance or task change.
 
 On CUDA (`policy.cuda_graphs`, on by default) each worker captures its steps as CUDA
 graphs during its warm-up, on its own thread (`prepare_reasoner`, `prepare_actor`): the
@@ -315,11 +315,11 @@ class Policy:
         width, height = frame.size
         instruction = build_instruction(task, guidance, (width, height))
         prompt = build_prompt(instruction, self.image_tokens(width, height))
-        draft = self._drafts.draft_for(epoch, prompt) if self.speculative else None
+        draft = self._drafts.latest() if self.speculative else None
         thought = self.reasoner.think(frame.rgb, prompt, feature_budget=self.feature_budget(width, height),
                                       draft=draft)
         if self.speculative:
-            self._drafts.remember(epoch, prompt, thought.token_ids)
+            self._drafts.remember(thought.token_ids)
         cot = parse_cot(thought.text) if self.reasoner.use_cot else CoT()  # no CoT was trained
         if self.reasoner.use_cot and not thought.finished:
             cot = dataclasses.replace(cot, problems=cot.problems + (

@@ -1,8 +1,8 @@
 """Lossless draft decoding of the CoT, the draft being the previous cycle's CoT.
 
 Between two reasoning cycles the scene barely changes, so the new chain of thought is
-usually the previous one with a few coordinates moved. With the previous CoT of the same
-prompt and epoch as the draft, each pass feeds the last accepted token plus the next
+usually the previous one with a few coordinates moved; after a guidance or task change it
+still shares most lines. With the previous CoT as the draft, each pass feeds the last accepted token plus the next
 `span` draft tokens through the KV cache at once (`Reasoner.forward_tokens`), keeps the
 draft tokens that agree with the model's own greedy choice, takes the model's token at the
 first disagreement and crops the cache past it (`Reasoner.rollback`). Acceptance is greedy
@@ -168,21 +168,22 @@ def decode_with_draft(
 
 
 class DraftStore:
-    """The latest CoT, keyed by the exact prompt and the epoch: the next cycle's draft.
+    """The latest CoT: the next cycle's draft, whatever prompt or epoch it was thought for.
 
-    One entry: the reasoner follows one task at a time, and a new instruction, guidance or
-    epoch must never decode against a stale CoT.
+    Verification keeps exactly the tokens of greedy decoding, so a draft can cost passes but
+    never change a thought. After a guidance or task change most of the last CoT still holds
+    (the scene, the plan's steps), which makes the new epoch's first thought, the one the
+    operator and the transition watchdog wait for, a few passes where it would be one per token.
     """
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._key: tuple[int, str] | None = None
-        self._tokens: tuple[int, ...] = ()
+        self._tokens: tuple[int, ...] | None = None
 
-    def draft_for(self, epoch: int, prompt_text: str) -> tuple[int, ...] | None:
+    def latest(self) -> tuple[int, ...] | None:
         with self._lock:
-            return self._tokens if self._key == (epoch, prompt_text) else None
+            return self._tokens
 
-    def remember(self, epoch: int, prompt_text: str, token_ids: Sequence[int]) -> None:
+    def remember(self, token_ids: Sequence[int]) -> None:
         with self._lock:
-            self._key, self._tokens = (epoch, prompt_text), tuple(token_ids)
+            self._tokens = tuple(token_ids)

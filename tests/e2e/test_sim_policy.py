@@ -11,13 +11,23 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+from sim_poses import ArmStub
 from typer.testing import CliRunner
 
+from drivers.piper.kinematics import PiperModel
+from drivers.sim_scene import SimScene
 from gta_app.cli import app
 from gta_app.config import load_config
+from gta_app.guidance import apply, parse_line
 from gta_app.policy.checkpoint import load_checkpoint
+from gta_app.policy.policy import Policy
 from gta_app.recording.reader import open_recording
+from gta_app.runtime.cell import scene_objects
+from gta_app.runtime.devices import camera_models, table_height_m
 from gta_app.sim_policy import BASE_MODEL, CHECKPOINT, with_sim_policy, without_checkpoint
+from gta_core.messages import Frame, Guidance
+from gta_core.names import PRIMARY
 
 APP = [sys.executable, "-m", "gta_app"]
 # A loaded CI machine must not hold the arm for a late CAN frame.
@@ -46,6 +56,27 @@ def test_the_simulated_cell_defaults_to_it_and_a_given_checkpoint_or_tiny_wins()
     base = config.model_copy(update={"policy": config.policy.model_copy(update={"base_model": Path("/qwen")})})
     assert (with_sim_policy(base).policy.checkpoint, with_sim_policy(base).policy.base_model) == (None, Path("/qwen"))
     assert without_checkpoint(shipped).policy.checkpoint is None
+
+
+def test_a_steering_change_s_first_thought_drafts_from_the_last_one_and_thinks_the_same() -> None:
+    """The thought the operator waits for after typing guidance: the shipped checkpoint's CoT
+    keeps most of its lines, so checked against the last CoT it takes a fraction of the passes."""
+    torch.set_num_threads(1)
+    config = load_config()
+    scene = SimScene(scene_objects(config), table_height_m(config), arm_state=ArmStub())
+    model = camera_models(config)[PRIMARY]
+    frame = Frame(PRIMARY, 1, 1, scene.render(model))
+    size = (model.intrinsics.width, model.intrinsics.height)
+    drafted = Policy.load(CHECKPOINT, BASE_MODEL, arm=PiperModel())
+    plain = Policy.load(CHECKPOINT, BASE_MODEL, arm=PiperModel(), speculative=False)
+    drafted.reason(frame, "pick the red cup", Guidance(), version=1, epoch=0)
+    box = apply(parse_line("b 200 150 300 250 red cup", size), Guidance())
+    fast = drafted.reason(frame, "pick the red cup", box, version=2, epoch=1)
+    slow = plain.reason(frame, "pick the red cup", box, version=2, epoch=1)
+    assert fast.cot_text == slow.cot_text
+    torch.testing.assert_close(fast.features, slow.features, rtol=1e-5, atol=1e-4)
+    assert slow.timings["forward_passes"] == slow.timings["tokens"] - 2  # one per token fed
+    assert fast.timings["forward_passes"] < slow.timings["forward_passes"] / 3, fast.timings
 
 
 def test_run_on_the_simulated_cell_records_the_shipped_checkpoint(tmp_path: Path) -> None:

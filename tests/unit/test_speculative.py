@@ -103,14 +103,13 @@ def test_the_stop_token_is_never_proposed():
     assert DraftAligner([0, 1, 2, 99, 3]).propose(8) == [1, 2, 99, 3]
 
 
-def test_the_draft_store_is_keyed_by_epoch_and_exact_prompt():
+def test_the_draft_store_holds_the_latest_cot():
     store = DraftStore()
-    assert store.draft_for(0, "p") is None
-    store.remember(0, "p", [1, 2, 3])
-    assert store.draft_for(0, "p") == (1, 2, 3)
-    assert store.draft_for(1, "p") is None and store.draft_for(0, "p ") is None
-    store.remember(1, "p", [4])
-    assert store.draft_for(0, "p") is None and store.draft_for(1, "p") == (4,)
+    assert store.latest() is None
+    store.remember([1, 2, 3])
+    assert store.latest() == (1, 2, 3)
+    store.remember([4])
+    assert store.latest() == (4,)
 
 
 # ---------------------------------------------------------------- the tiny Qwen3-VL
@@ -326,12 +325,10 @@ def test_reason_drafts_from_the_previous_cycle_of_the_same_epoch(policies):
 
 
 @pytest.mark.parametrize("change", ["epoch", "task", "guidance"])
-def test_a_new_epoch_task_or_guidance_decodes_without_a_stale_draft(policies, change):
+def test_a_new_epoch_task_or_guidance_is_checked_against_the_last_cot_and_thinks_the_same(policies, change):
     speculative, plain = policies
     rgb = image(13)
     speculative.reason(frame(rgb, 1), "open the drawer", Guidance(), version=0, epoch=7)
-    primed = speculative.reason(frame(rgb, 2), "open the drawer", Guidance(), version=1, epoch=7)
-    assert primed.timings["accepted_tokens"] > 0
     task, guidance, epoch = "open the drawer", Guidance(), 7
     if change == "epoch":
         epoch = 8
@@ -339,11 +336,11 @@ def test_a_new_epoch_task_or_guidance_decodes_without_a_stale_draft(policies, ch
         task = "close the drawer"
     else:
         guidance = Guidance(point=Point(100, 80))
-    fresh = speculative.reason(frame(rgb, 3), task, guidance, version=2, epoch=epoch)
+    changed = speculative.reason(frame(rgb, 3), task, guidance, version=2, epoch=epoch)
     expected = plain.reason(frame(rgb, 3), task, guidance, version=2, epoch=epoch)
-    assert fresh.timings["draft_tokens"] == 0 and fresh.timings["forward_passes"] == COT_MAX - 2
-    assert fresh.cot_text == expected.cot_text
-    torch.testing.assert_close(fresh.features, expected.features, rtol=1e-5, atol=1e-4)
+    assert changed.timings["draft_tokens"] > 0  # the last CoT was the draft
+    assert changed.cot_text == expected.cot_text and changed.instruction == expected.instruction
+    torch.testing.assert_close(changed.features, expected.features, rtol=1e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize("enabled", [True, False])
