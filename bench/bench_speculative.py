@@ -7,6 +7,9 @@ Figures are over cycles 2..N (the first has no draft):
 - static: the same primary frame every cycle (tiny random checkpoint, `Policy.reason`);
 - moving: the simulated cell's primary view while a commanded joint trajectory moves the
   arm, one frame per cycle (tiny random checkpoint, `Policy.reason`);
+- steering: the moving arm with a typed console line applied before every cycle after the
+  first (box, point, trace, clear, task), each a new epoch: every cycle is the first thought
+  of its epoch, the one the arm waits for after the operator steers;
 - scripted: a stand-in model that writes a structured CoT (objects, pick, place, gripper
   path) whose gripper coordinates follow the arm and whose boxes jitter by a unit now and
   then, tokenised by the tiny tokenizer (one token per digit, as Qwen's): the alignment on
@@ -29,6 +32,7 @@ import torch
 from drivers.piper.kinematics import PiperModel
 from drivers.sim_scene import SimScene
 from gta_app.config import load_config
+from gta_app.guidance import NewTask, apply, parse_line
 from gta_app.policy.cot import format_cot
 from gta_app.policy.policy import Policy
 from gta_app.policy.reasoner import Decoding, Step
@@ -43,6 +47,10 @@ SIM_TASK = "pick the red cup"  # what the shipped simulated-cell checkpoint was 
 GUIDANCE = Guidance(pick=Box(250, 200, 330, 270, phrase="red cube"))
 Q0 = np.array([0.0, 1.2, -1.0, 0.0, 0.6, 0.0])
 DQ_PER_CYCLE = np.array([0.03, 0.015, -0.01, 0.0, 0.01, 0.02])  # ~0.06 rad/s at 2 Hz reasoning
+STEERING = ("b 200 150 300 250 red cup", "p 320 240 red cup", "t 100 100 300 300 320 240", "clear",
+            "b 350 200 450 300 red cup", "task pick the blue cup")
+
+Cycle = tuple[Frame, str, Guidance, int]  # the frame, task, guidance and epoch of one reasoning cycle
 
 
 def moving_frames(cycles: int) -> list[Frame]:
@@ -58,24 +66,40 @@ def moving_frames(cycles: int) -> list[Frame]:
     return frames
 
 
-def run_cycles(policies: tuple[Policy, ...], frames: list[Frame], task: str,
-               guidance: Guidance) -> list[list[tuple[str, dict[str, float], float]]]:
-    """Per policy, (cot_text, timings, wall ms) of one reasoning cycle per frame, one epoch.
+def one_epoch(frames: list[Frame], task: str, guidance: Guidance) -> list[Cycle]:
+    return [(frame, task, guidance, 0) for frame in frames]
 
-    The policies take turns on each frame, so both see the same load from other processes.
+
+def steering(frames: list[Frame], task: str) -> list[Cycle]:
+    """The first cycle unguided, then each one after the next `STEERING` line, applied as the console does."""
+    cycles, guidance = [], Guidance()
+    for epoch, frame in enumerate(frames):
+        if epoch:
+            command = parse_line(STEERING[(epoch - 1) % len(STEERING)], frame.size)
+            if isinstance(command, NewTask):
+                task, guidance = command.text, Guidance()
+            else:
+                guidance = apply(command, guidance)
+        cycles.append((frame, task, guidance, epoch))
+    return cycles
+
+
+def run_cycles(policies: tuple[Policy, ...], cycles: list[Cycle]) -> list[list[tuple[str, dict[str, float], float]]]:
+    """Per policy, (cot_text, timings, wall ms) of each reasoning cycle.
+
+    The policies take turns on each cycle, so both see the same load from other processes.
     """
     out: list[list[tuple[str, dict[str, float], float]]] = [[] for _ in policies]
-    for version, frame in enumerate(frames):
-        for policy, cycles in zip(policies, out):
+    for version, (frame, task, guidance, epoch) in enumerate(cycles):
+        for policy, results in zip(policies, out):
             start = time.perf_counter()
-            state = policy.reason(frame, task, guidance, version=version, epoch=0)
-            cycles.append((state.cot_text, dict(state.timings), (time.perf_counter() - start) * 1000.0))
+            state = policy.reason(frame, task, guidance, version=version, epoch=epoch)
+            results.append((state.cot_text, dict(state.timings), (time.perf_counter() - start) * 1000.0))
     return out
 
 
-def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, frames: list[Frame], task: str = TASK,
-                       guidance: Guidance = GUIDANCE) -> None:
-    plain, fast = run_cycles((plain_policy, fast_policy), frames, task, guidance)
+def report_model_scene(name: str, plain_policy: Policy, fast_policy: Policy, cycles: list[Cycle]) -> None:
+    plain, fast = run_cycles((plain_policy, fast_policy), cycles)
     same = all(p[0] == f[0] for p, f in zip(plain, fast))
     plain, fast = plain[1:], fast[1:]
     passes = [np.mean([c[1]["forward_passes"] for c in run]) for run in (plain, fast)]
@@ -180,8 +204,9 @@ def main() -> None:
         fast.reasoner.max_span = args.max_span
         print(f"shipped checkpoint {fast.checkpoint_id}, torch {torch.__version__}, {args.threads} thread(s), "
               f"span cap {args.max_span}")
-        report_model_scene("static scene", plain, fast, [frames[0]] * args.cycles, SIM_TASK, Guidance())
-        report_model_scene("moving arm (sim cell)", plain, fast, frames, SIM_TASK, Guidance())
+        report_model_scene("static scene", plain, fast, one_epoch([frames[0]] * args.cycles, SIM_TASK, Guidance()))
+        report_model_scene("moving arm (sim cell)", plain, fast, one_epoch(frames, SIM_TASK, Guidance()))
+        report_model_scene("steering, a new epoch every cycle", plain, fast, steering(frames, SIM_TASK))
         return
     fast = Policy.tiny()
     plain = Policy(fast.loaded, speculative=False)
@@ -190,8 +215,9 @@ def main() -> None:
     fast.reasoner.max_span = args.max_span
     print(f"tiny checkpoint {fast.checkpoint_id}, torch {torch.__version__}, {args.threads} thread(s), "
           f"span cap {args.max_span}")
-    report_model_scene("static scene", plain, fast, [frames[0]] * args.cycles)
-    report_model_scene("moving arm (sim cell)", plain, fast, frames)
+    report_model_scene("static scene", plain, fast, one_epoch([frames[0]] * args.cycles, TASK, GUIDANCE))
+    report_model_scene("moving arm (sim cell)", plain, fast, one_epoch(frames, TASK, GUIDANCE))
+    report_model_scene("steering, a new epoch every cycle", plain, fast, steering(frames, TASK))
     report_scripted(fast, args.cycles * 4)
 
 
