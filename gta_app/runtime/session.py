@@ -424,6 +424,7 @@ class Session:
             num_threads=p.torch_threads,
             device=p.reasoner_device, crash_at_s=crash.get("reasoner-crash"),
             warm_up=lambda: self.policy.prepare_reasoner(self._image_size(), self.options.task),
+            prime_s=FIRST_FRAME_TIMEOUT_S if getattr(self.policy, "speculative", False) else None,
         )
         ik = actor_ik(self.config) if self.policy.action_mode == "ee6d" else None
         self.actor = ActorWorker(

@@ -232,17 +232,35 @@ class ReasonerWorker(Worker):
         crash_at_s: float | None = None,
         stop_event: threading.Event | None = None,
         warm_up: Callable[[], str | None] | None = None,
+        prime_s: float | None = None,
     ) -> None:
         super().__init__(
             on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event,
-            warm_up=warm_up,
+            warm_up=self._prepare,
         )
+        self._prepare_policy = warm_up
+        self._prime_s = prime_s
         self._policy = policy
         self._camera = camera
         self._directives = directives
         self._cache = cache
         self._on_reasoning = on_reasoning
         self._seq = 0
+
+    def _prepare(self) -> str | None:
+        """The policy's warm-up, then, with `prime_s`, one unpublished thought about the first
+        live primary frame (waited for up to `prime_s`). A draft-decoding policy then checks
+        its first published thought against this scene rather than against the warm-up's blank
+        view (42 forward passes instead of about 200 for the simulated cell's checkpoint), so
+        the first cycle the reasoning watchdog times is a steady one."""
+        note = self._prepare_policy() if self._prepare_policy is not None else None
+        if self._prime_s is not None:
+            frame = self._camera.wait_newer(0, self._prime_s)
+            if frame is not None:
+                self._seq = frame.seq  # the first published thought is of a newer frame
+                directive = self._directives.current()
+                self._policy.reason(frame, directive.task, directive.guidance, version=0, epoch=directive.epoch)
+        return note
 
     def _cycle(self) -> None:
         frame = self._camera.wait_newer(self._seq, WAIT_S)

@@ -81,11 +81,14 @@ def test_a_steering_change_s_first_thought_drafts_from_the_last_one_and_thinks_t
 
 def test_run_on_the_simulated_cell_records_the_shipped_checkpoint(tmp_path: Path) -> None:
     path = tmp_path / "episode.mcap"
-    result = run_app("run", "--task", "pick the red cup", "--sim", "--duration", "4", "--record", str(path), *RELAXED)
+    result = run_app("run", "--task", "pick the red cup", "--sim", "--duration", "6", "--record", str(path), *RELAXED)
     assert result.returncode == 0, result.stderr
     assert "MEANINGLESS" not in result.stdout and "[policy] checkpoint sim-cell-policy@" in result.stdout
     with open_recording(path) as recording:
         assert recording.metadata["checkpoint_id"] == load_checkpoint(CHECKPOINT, BASE_MODEL).checkpoint_id
+        first = next(recording.messages("/policy/reasoning")).data["timings"]
+    # Checked against the reasoner's unpublished thought about the first frame, not decoded token by token.
+    assert first["forward_passes"] < first["tokens"] / 3, first
 
 
 def test_tiny_and_a_checkpoint_exclude_each_other(tmp_path: Path) -> None:

@@ -345,6 +345,33 @@ def test_each_worker_warms_up_on_its_own_thread_and_stream_before_its_first_cycl
     assert [(e.kind, e.message) for e in events] == [("policy", "reasoner: captured")]
 
 
+def test_the_reasoner_thinks_once_about_the_first_frame_unpublished_before_it_is_ready():
+    camera, cache, policy = FakeCamera("primary"), ReasoningCache(), FakePolicy()
+    first = camera.push()
+    worker = ReasonerWorker(policy, camera, DirectiveHolder("pick"), cache, prime_s=1.0)
+    worker.start()
+    assert worker.ready.wait(2.0)
+    assert policy.reason_calls == [(first.seq, "pick", Guidance(), 0, 0)] and cache.latest() is None
+    time.sleep(0.05)
+    assert len(policy.reason_calls) == 1  # the primed frame is not thought about again
+    newer = camera.push()
+    assert wait_until(lambda: cache.latest() is not None)
+    worker.stop()
+    assert policy.reason_calls[1][0] == newer.seq and cache.latest().version == 1
+
+
+def test_priming_waits_at_most_prime_s_for_a_frame_and_the_worker_runs_without_it():
+    camera, cache, policy = FakeCamera("primary"), ReasoningCache(), FakePolicy()
+    worker = ReasonerWorker(policy, camera, DirectiveHolder("pick"), cache, prime_s=0.2)
+    began = time.monotonic()
+    worker.start()
+    assert worker.ready.wait(2.0) and time.monotonic() - began < 1.0
+    assert policy.reason_calls == []
+    camera.push()
+    assert wait_until(lambda: cache.latest() is not None)
+    worker.stop()
+
+
 def test_a_failing_warm_up_ends_the_worker_with_a_fault_and_still_sets_ready():
     events = []
 
