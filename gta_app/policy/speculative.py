@@ -2,15 +2,16 @@
 
 Between two reasoning cycles the scene barely changes, so the new chain of thought is
 usually the previous one with a few coordinates moved; after a guidance or task change it
-still shares most lines. With the previous CoT as the draft, each pass feeds the last accepted token plus the next
-`span` draft tokens through the KV cache at once (`Reasoner.forward_tokens`), keeps the
-draft tokens that agree with the model's own greedy choice, takes the model's token at the
-first disagreement and crops the cache past it (`Reasoner.rollback`). Acceptance is greedy
-only, so the tokens are those of plain greedy decoding, and the features kept are the
-verified pass's hidden states of exactly the tokens plain decoding feeds (the last token,
-`<|cot_end|>` or the one at `cot_max_length`, is never fed, nor ever drafted). A pass over
-several tokens rounds differently from single-token steps (fp32 features agree to ~1e-5), so
-a token could differ only where two logits tie to within that rounding.
+still shares most lines. With the previous CoT as the draft, each pass feeds the last
+accepted token plus the next `span` draft tokens through the KV cache at once
+(`Reasoner.forward_tokens`), keeps the draft tokens that agree with the model's own greedy
+choice, takes the model's token at the first disagreement and crops the cache past it
+(`Reasoner.rollback`). Acceptance is greedy only, so the tokens are those of plain greedy
+decoding, and the features kept are the verified pass's hidden states of exactly the
+tokens plain decoding feeds (the last token, `<|cot_end|>` or the one at `cot_max_length`,
+is never fed, nor ever drafted). A pass over several tokens rounds differently from
+single-token steps (fp32 features agree to ~1e-5), so a token could differ only where two
+logits tie to within that rounding.
 
 Alignment. A draft token the model rejects is taken for a substitution (a digit of a
 coordinate changed), so the draft goes on right after it; so are up to `GUESSES` rejections
@@ -173,7 +174,7 @@ class DraftStore:
     Verification keeps exactly the tokens of greedy decoding, so a draft can cost passes but
     never change a thought. After a guidance or task change most of the last CoT still holds
     (the scene, the plan's steps), which makes the new epoch's first thought, the one the
-    operator and the transition watchdog wait for, a few passes where it would be one per token.
+    operator and the transition watchdog wait for, a fraction of one pass per token.
     """
 
     def __init__(self) -> None:

@@ -11,6 +11,7 @@ import can
 import numpy as np
 import pytest
 from can_witness import Witness
+from polling import wait_until
 
 from drivers.base import Arm
 from drivers.piper import codec
@@ -45,16 +46,6 @@ def rig() -> Iterator[Rig]:
     witness.close()
 
 
-def wait_for(predicate, timeout: float = 1.0, poll: float = 0.002):  # type: ignore[no-untyped-def]
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(poll)
-    return predicate()
-
-
 def faults(arm: PiperArm) -> tuple[str, ...]:
     state = arm.state()
     assert state is not None
@@ -63,7 +54,7 @@ def faults(arm: PiperArm) -> tuple[str, ...]:
 
 def test_connect_enables_everything_and_holds_where_it_is(rig: Rig) -> None:
     assert isinstance(rig.arm, Arm)
-    state = wait_for(lambda: (s := rig.arm.state()) is not None and s.all_enabled and s.ctrl_mode == 1
+    state = wait_until(lambda: (s := rig.arm.state()) is not None and s.all_enabled and s.ctrl_mode == 1
                      and not s.faults and s)
     assert isinstance(state, ArmState), rig.arm.state()
     np.testing.assert_allclose(state.q, Q_START, atol=0.02)
@@ -71,7 +62,7 @@ def test_connect_enables_everything_and_holds_where_it_is(rig: Rig) -> None:
     assert set(state.last_seen_ns) >= {0x2A1, 0x2A5, 0x2A8, 0x251, 0x261}
     assert state.flange_pose is not None and state.joint_velocity is not None
     # Bring-up order on the wire: enable all, gripper clear-error, gripper enable, then a hold cycle.
-    assert wait_for(lambda: sum(m.arbitration_id == codec.GRIPPER_COMMAND for m in rig.witness.sent_by_host()) >= 3)
+    assert wait_until(lambda: sum(m.arbitration_id == codec.GRIPPER_COMMAND for m in rig.witness.sent_by_host()) >= 3)
     sent = [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host()]
     assert sent[0] == (codec.MOTOR_ENABLE, codec.encode_motor_enable(7, True))
     codes = [data[6] for can_id, data in sent if can_id == codec.GRIPPER_COMMAND]
@@ -100,7 +91,7 @@ def test_follows_a_trajectory_within_limits(rig: Rig) -> None:
         done = state is not None and np.max(np.abs(state.q - goal)) < 2e-3 and abs(state.gripper_m - 0.03) < 1e-3
         return state if done else None
 
-    assert wait_for(converged, timeout=3.0, poll=period), rig.arm.state()
+    assert wait_until(converged, timeout=3.0, poll=period), rig.arm.state()
     for state in states:
         assert np.all(state.q >= JOINT_LOWER_RAD - 1e-6) and np.all(state.q <= JOINT_UPPER_RAD + 1e-6)
         assert not any(f.startswith("angle_limit") for f in state.faults)
@@ -136,17 +127,17 @@ def test_bus_silence_is_reported_once_feedback_is_50_ms_old(rig: Rig) -> None:
 
 def test_joint_comm_error_is_reported(rig: Rig) -> None:
     rig.sim.inject("comm_error", joint=3)
-    reported = wait_for(lambda: {"joint_comm_error:J3", "arm_status:joint_comm_error", "feedback_stale:0x253"}
+    reported = wait_until(lambda: {"joint_comm_error:J3", "arm_status:joint_comm_error", "feedback_stale:0x253"}
                         <= set(faults(rig.arm)))
     assert reported, faults(rig.arm)
 
 
 def test_quick_stop_and_collision_are_reported(rig: Rig) -> None:
     rig.sim.inject("collision", joint=2)
-    assert wait_for(lambda: {"arm_status:collision", "motor_collision:J2"} <= set(faults(rig.arm)))
+    assert wait_until(lambda: {"arm_status:collision", "motor_collision:J2"} <= set(faults(rig.arm)))
     rig.sim.clear_faults()
     rig.sim.inject("quick_stop")
-    assert wait_for(lambda: "arm_status:emergency_stop" in faults(rig.arm))
+    assert wait_until(lambda: "arm_status:emergency_stop" in faults(rig.arm))
 
 
 def test_tap_sees_tx_and_rx_frames_as_on_the_wire(rig: Rig) -> None:
@@ -157,7 +148,7 @@ def test_tap_sees_tx_and_rx_frames_as_on_the_wire(rig: Rig) -> None:
     tapped = list(rig.tapped)
     tx = [(f.arbitration_id, f.data) for f in tapped if f.direction == "tx"]
     assert [i for i, _ in tx] == [0x151, 0x155, 0x156, 0x157, 0x159]
-    assert wait_for(lambda: [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host(since=t0)] == tx)
+    assert wait_until(lambda: [(m.arbitration_id, bytes(m.data)) for m in rig.witness.sent_by_host(since=t0)] == tx)
     rx = [f for f in tapped if f.direction == "rx"]
     assert {0x2A1, 0x2A5, 0x2A6, 0x2A7, 0x2A8, 0x251} <= {f.arbitration_id for f in rx}
 
@@ -165,7 +156,7 @@ def test_tap_sees_tx_and_rx_frames_as_on_the_wire(rig: Rig) -> None:
         on_wire = {(m.arbitration_id, int(m.timestamp * 1e9)): bytes(m.data) for m in list(rig.witness.frames)}
         return [f for f in rx if on_wire.get((f.arbitration_id, f.stamp_ns)) != f.data]
 
-    assert wait_for(lambda: not unmatched(), timeout=2.0, poll=0.02), unmatched()[:3]
+    assert wait_until(lambda: not unmatched(), timeout=2.0, poll=0.02), unmatched()[:3]
 
 
 def test_a_failing_tap_costs_a_count_not_feedback_or_commands(rig: Rig) -> None:
@@ -175,7 +166,7 @@ def test_a_failing_tap_costs_a_count_not_feedback_or_commands(rig: Rig) -> None:
     rig.arm.tap = broken
     t0 = time.time()
     rig.arm.command(Q_START, 0.01)
-    assert wait_for(lambda: [m.arbitration_id for m in rig.witness.sent_by_host(since=t0)]
+    assert wait_until(lambda: [m.arbitration_id for m in rig.witness.sent_by_host(since=t0)]
                     == [0x151, 0x155, 0x156, 0x157, 0x159])
     before = rig.arm.state()
     time.sleep(0.05)
@@ -221,7 +212,7 @@ def test_bad_and_unknown_frames_never_stop_feedback(rig: Rig) -> None:
     try:
         for data, can_id in ((b"\x01\x02", 0x2A5), (bytes(8), 0x123), (b"", 0x261)):
             intruder.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
-        assert wait_for(lambda: rig.arm.malformed_frames >= 2 and rig.arm.unknown_frames >= 1)
+        assert wait_until(lambda: rig.arm.malformed_frames >= 2 and rig.arm.unknown_frames >= 1)
         before = rig.arm.state()
         time.sleep(0.05)
         after = rig.arm.state()
@@ -236,7 +227,7 @@ def test_socketcan_error_frames_are_reported(rig: Rig, error_class: int, fault: 
     try:
         controller.send(can.Message(arbitration_id=error_class, is_error_frame=True, is_extended_id=False,
                                     data=bytes(8)))
-        assert wait_for(lambda: fault in faults(rig.arm))
+        assert wait_until(lambda: fault in faults(rig.arm))
         assert rig.arm.error_frames == 1
         state = rig.arm.state()
         assert state is not None and error_class not in state.last_seen_ns

@@ -13,6 +13,7 @@ import time
 import numpy as np
 import pyrealsense2 as rs
 import pytest
+from polling import wait_until
 
 from drivers.realsense import CameraError, PipelineSource, RealSenseCamera, connected_serials
 
@@ -65,15 +66,6 @@ class SoftwareSource:
         self.resets += 1
         if self.resets <= self.fail_resets:
             raise CameraError("did not re-enumerate")
-
-
-def wait_until(predicate, timeout=2.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from polling import wait_until
 from runtime_fakes import FakeArm, FakeCamera, arm_limits
 
 from drivers.piper.kinematics import flange_pose, inverse_kinematics
@@ -66,15 +67,6 @@ def feed(camera, stop, period=0.01):
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
     return thread
-
-
-def wait_until(predicate, timeout=3.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def test_reasoner_publishes_versions_with_the_current_epoch_and_respects_its_thread_budget():
