@@ -12,21 +12,16 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from drivers.piper.kinematics import flange_pose
-from drivers.sim.expert import grasp_point, plan_pick
 from drivers.sim.layout import Layout
-from drivers.sim.geometry import FINGER_CENTER_Z_M
-from drivers.sim.scene import SceneObject, SimScene
 from gta_app.config import AppConfig, ConfigError
-from gta_app.guidance import GuidanceError, guidance_from_flags
-from gta_app.scene import camera_models, scene_layout
-from gta_core.messages import Box, Guidance
+from gta_app.scene import scene_layout
+from gta_app.scene_guidance import guidance_on, primary_box
+from gta_core.messages import Guidance
 
 SCENARIOS = ("default", "pick-each", "two-red-cups")
 GUIDANCE_MODES = ("none", "box", "point", "trace", "typed-box")
 RED_CUP = "red cup"
 RED_CUP_TASK = "pick the red cup"
-TRACE_POINTS = 5  # the reference's future gripper path has five points
 
 
 @dataclass(frozen=True)
@@ -66,11 +61,11 @@ def episode_spec(config: AppConfig, scenario: str, seed: int, guidance: str = "n
     spec = EpisodeSpec(seed, layout, task, intended, targets)
     if guidance == "none":
         return spec
-    box = _primary_box(config, layout, intended)
+    box = primary_box(config, layout, intended)
     if guidance == "typed-box":
         line = f"b {box.x1:.0f} {box.y1:.0f} {box.x2:.0f} {box.y2:.0f} {phrase}"
         return replace(spec, typed_line=line)
-    given, flags = _up_front(config, layout, intended, phrase, guidance, box)
+    given, flags = guidance_on(config, layout, intended, phrase, guidance, box)
     return replace(spec, guidance=given, guidance_flags=flags)
 
 
@@ -81,48 +76,3 @@ def _red_cups(config: AppConfig) -> list[str]:
     if red is None:
         raise ConfigError(f"the scenario needs an object named {RED_CUP!r} in the setup's [[scene.objects]]")
     return [name for name, o in objects.items() if (o.shape, tuple(o.color_rgb)) == (red.shape, tuple(red.color_rgb))]
-
-
-def _scene(config: AppConfig, layout: Layout) -> SimScene:
-    start = np.array(layout.start_q_rad)
-    return SimScene(layout.objects, config.scene.table_height_m, arm_state=lambda: (start, 0.0),
-                    appearance=layout.appearance, fk_variant=config.arm.fk_variant)
-
-
-def _primary_box(config: AppConfig, layout: Layout, name: str) -> Box:
-    pixels = _scene(config, layout).project_object(name, camera_models(config)["primary"])
-    if pixels is None:
-        raise ConfigError(f"layout {layout.seed}: {name!r} is outside the primary camera's view; no guidance for it")
-    return Box(*pixels)
-
-
-def _up_front(config: AppConfig, layout: Layout, name: str, phrase: str, mode: str, box: Box) -> tuple[Guidance, str]:
-    """The guidance as `gta-app run` flags, read by the flags' own parser (same rules)."""
-    primary = camera_models(config)["primary"]
-    obj = layout.named(name)
-    if mode == "box":
-        flags = {"box": f"{box.x1:.0f},{box.y1:.0f},{box.x2:.0f},{box.y2:.0f}", "object_phrase": phrase}
-    elif mode == "point":
-        u, v = primary.project(grasp_point(obj, config.scene.table_height_m)[None])[0]
-        flags = {"point": f"{u:.0f},{v:.0f}", "object_phrase": phrase}
-    else:
-        flags = {"trace": ";".join(f"{u:.0f},{v:.0f}" for u, v in primary.project(_tcp_path(config, layout, obj)))}
-    size = (config.cameras["primary"].width, config.cameras["primary"].height)
-    try:
-        guidance = guidance_from_flags(size, **flags)
-    except GuidanceError as exc:
-        raise ConfigError(f"layout {layout.seed}: guidance on {name!r}: {exc}") from None
-    typed = " ".join(f"--{key.replace('_phrase', '')} {value}" for key, value in flags.items())
-    return guidance, typed
-
-
-def _tcp_path(config: AppConfig, layout: Layout, obj: SceneObject) -> np.ndarray:
-    """Where the scripted pick takes the grasp centre, from the start pose to the grasp:
-    TRACE_POINTS points evenly in time, in the base frame."""
-    plan = plan_pick(obj, config.scene.table_height_m, np.array(layout.start_q_rad), config.arm.fk_variant)
-    grasp_s = plan.segments[1].end_s  # the end of the descent onto the object
-    points = []
-    for t in np.linspace(0.0, grasp_s, TRACE_POINTS):
-        q, _ = plan.at(float(t))
-        points.append((flange_pose(q, config.arm.fk_variant) @ np.array([0.0, 0.0, FINGER_CENTER_Z_M, 1.0]))[:3])
-    return np.array(points)
