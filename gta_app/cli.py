@@ -25,6 +25,7 @@ from gta_core.exit_codes import EXIT_FAILED, EXIT_HARDWARE, EXIT_INTERRUPTED, EX
 from gta_core.names import CELL_FAULTS, PRIMARY
 
 if TYPE_CHECKING:
+    from gta_app.config import AppConfig
     from gta_app.runtime.web.listener import WebListener
 
 class OneLineErrors(TyperGroup):
@@ -504,8 +505,10 @@ def _export_lerobot(recordings: list[Path], output: Path, *, include_rollouts: b
 
 @app.command()
 def train(
-    data: list[Path] = typer.Argument(..., help="`gta-app export` directories (or their piper_joint_meta.json) or local "
+    data: list[Path] = typer.Argument(None, help="`gta-app export` directories (or their piper_joint_meta.json) or local "
                                     "LeRobot v3 dataset directories to train on."),
+    layouts: int | None = typer.Option(None, "--layouts", help="Instead of DATA: pretrain the reasoner alone (CoT only) on N "
+                                       "layouts of the simulated cell, rendered offline with guidance and look-alikes."),
     output: Path = typer.Option(..., "--output", "-o", help="Run directory: base-model/, ckpt-<step>/ and train.json."),
     steps: int = typer.Option(3000, "--steps", help="Optimizer steps in all (with --resume: up to this many)."),
     batch_size: int = typer.Option(4, "--batch-size", help="Samples per step."),
@@ -516,6 +519,8 @@ def train(
         None, "--resize-short-side", help="Train on views resized to NxN (bilinear; recorded in the checkpoint). "
         "Default: the export meta's resize_short_side."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in DIR from its newest checkpoint."),
+    init: Path | None = typer.Option(None, "--init", help="Start from the weights of another run's checkpoint (RUN/ckpt-N, "
+                                     "e.g. of --layouts pretraining); the config and statistics stay this run's."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
     threads: int | None = typer.Option(None, "--threads", help="CPU threads for torch (default: torch's; 1 is "
                                         "fastest on a machine shared with other work)."),
@@ -523,6 +528,7 @@ def train(
                                           "primary=FEATURE, wrist=FEATURE (the cameras), state=FEATURE (6 joints and "
                                           "the gripper), units=JOINT,GRIPPER (rad|deg,m|mm; default: the feature's "
                                           "units, else rad,m). Defaults: `export --format lerobot`'s names."),
+    config: Path | None = CONFIG_OPTION,
 ) -> None:
     """Train the policy on exported demonstrations: CoT cross-entropy plus flow matching, as the reference does.
     Under `torchrun --nproc-per-node N -m gta_app train ...` it trains data-parallel (--batch-size is the global batch)."""
@@ -532,6 +538,7 @@ def train(
     from gta_app.policy.checkpoint import CheckpointError
     from gta_app.training.data import DataError, TrainingData
     from gta_app.training.distributed import LaunchError, from_environment
+    from gta_app.training.layouts import LayoutData
     from gta_app.training.lerobot_data import LeRobotKeys
     from gta_app.training.loop import NUM_ACTIONS, RUN_FILE, TrainError, TrainSettings, check_run_dir, train as train_run
 
@@ -548,8 +555,10 @@ def train(
         time.sleep(QUIET_RANK_EXIT_DELAY_S)
         raise typer.Exit(EXIT_USAGE)
 
-    if min(steps, batch_size, save_every) < 1 or not lr > 0:
-        usage("--steps, --batch-size, --save-every and --lr must be positive")
+    if bool(data) == (layouts is not None):
+        usage("give DATA (exports or LeRobot datasets) or --layouts N, one of the two")
+    if min(steps, batch_size, save_every, 1 if layouts is None else layouts) < 1 or not lr > 0:
+        usage("--steps, --batch-size, --save-every, --layouts and --lr must be positive")
     if output.exists() and (output / RUN_FILE).is_file() != resume:
         usage(f"{output} holds a run: pass --resume to continue it, or choose another -o" if not resume
                else f"{output} holds no run to resume")
@@ -564,15 +573,22 @@ def train(
     except LaunchError as exc:
         _usage(f"rank {ranks.rank}: {exc}")  # this rank's own device: every rank says it
     try:
-        dataset = TrainingData(data, num_actions=NUM_ACTIONS, lerobot_keys=LeRobotKeys.parse(lerobot_map))
-        settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, save_every=save_every, seed=seed)
+        dataset: TrainingData | LayoutData
+        if layouts is not None:
+            dataset = LayoutData(load_setup(config, {}), layouts, NUM_ACTIONS)
+        else:
+            dataset = TrainingData(data, num_actions=NUM_ACTIONS, lerobot_keys=LeRobotKeys.parse(lerobot_map))
+        settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, save_every=save_every, seed=seed,
+                                 init=None if init is None else str(init.resolve()))
         side = resize_short_side if resize_short_side is not None else dataset.resize_short_side
         ranks.check_batch(batch_size, len(dataset))
         check_run_dir(output, dataset, settings, side)
         processes = f" on {ranks.world} processes" if ranks.world > 1 else ""
         cot = "" if dataset.has_cot else " (no chains of thought: actions only, use_cot_training off)"
+        what = (f"{len(dataset)} rendered layouts (the reasoner alone, CoT only)" if isinstance(dataset, LayoutData)
+                else f"{len(dataset)} samples of {len(dataset.episodes)} episode(s){cot}")
         if ranks.writer:
-            typer.echo(f"training on {len(dataset)} samples of {len(dataset.episodes)} episode(s){cot}, {device}{processes}")
+            typer.echo(f"training on {what}, {device}{processes}")
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("loss {task.fields[loss]} (cot {task.fields[cot]}, action {task.fields[action]})"),
                    TextColumn("{task.fields[rate]} steps/s"), TimeRemainingColumn())
@@ -621,6 +637,7 @@ def eval_command(
     timing: str = typer.Option("simulated", "--timing", help="simulated (the same answer on any machine, models paced by --latency) | real (the whole app on the wall clock)."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="On simulated time: episodes run side by side, each in a process of its own (e.g. the number of cores)."),
     latency: list[str] = typer.Option([], "--latency", help="On simulated time: when each model's result appears, reasoner=S,actor=S, paper (0.5 and 0.1 s, the default) or measured:RECORDING (a real run's medians); repeat it for a row each."),
+    offline: bool = typer.Option(False, "--offline", help="No session: one thought per layout's rendered primary view, its pick box scored against the truth, unguided and with each guidance kind on a twin (the checkpoint row only; --scenario, --guidance and the timing options do not apply)."),
     json_path: Path | None = typer.Option(None, "--json", help="Write the results here (default: OUTPUT_DIR/eval.json)."),
     output_dir: Path | None = typer.Option(None, "--output-dir", "-o", help="Recordings, logs, contact sheets (default: recording.directory/eval-<time>-<scenario>)."),
     config: Path | None = CONFIG_OPTION,
@@ -649,6 +666,11 @@ def eval_command(
         _usage(str(exc))
     values |= {k: str(v) for k, v in (("policy.checkpoint", checkpoint), ("policy.base_model", base_model)) if v is not None}
     setup = load_setup(config, values)
+    if offline:
+        if policies != ["checkpoint"]:
+            _usage("--offline scores a checkpoint's thoughts: leave out --policy")
+        _offline_eval(setup, episodes, seed, json_path or (output_dir / "eval.json" if output_dir else None))
+        return
     folder = output_dir or setup.recording.directory / f"eval-{time.strftime('%Y%m%d-%H%M%S')}-{scenario}"
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
         _usage(f"--output-dir {folder} is not an empty folder; the episodes' recordings need one")
@@ -671,6 +693,30 @@ def eval_command(
     typer.echo(f"recordings and contact sheets in {folder}; results in {target}")
     if interrupted:
         raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _offline_eval(setup: AppConfig, episodes: int, seed: int, json_path: Path | None) -> None:
+    """`eval --offline`: the grounding check, its figures printed and written as JSON."""
+    from rich.console import Console
+
+    from gta_app.config import ConfigError
+    from gta_app.eval.evaluation import load_models
+    from gta_app.eval.offline import offline_check, offline_summary, offline_table
+    from gta_app.eval.report import write_json
+    from gta_app.sim_policy import with_sim_policy
+
+    setup = with_sim_policy(setup)
+    try:
+        policy = load_models(setup, ["checkpoint"], seed, typer.echo)["checkpoint"]
+        thoughts = offline_check(setup, policy, episodes=episodes, seed=seed, say=typer.echo)
+    except ConfigError as exc:
+        _usage(str(exc))
+    summary = offline_summary(thoughts)
+    Console().print(offline_table(summary, checkpoint=str(setup.policy.checkpoint)))
+    target = json_path or setup.recording.directory / f"eval-{time.strftime('%Y%m%d-%H%M%S')}-offline.json"
+    write_json(target, {"seed": seed, "episodes": episodes, "checkpoint": str(setup.policy.checkpoint),
+                        "offline": summary, "thoughts": [t.as_json() for t in thoughts]})
+    typer.echo(f"results in {target}")
 
 
 def entry() -> None:

@@ -17,10 +17,11 @@ from __future__ import annotations
 
 import json
 import math
+import random
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import h5py
 import numpy as np
@@ -30,6 +31,7 @@ from gta_app.export import (CAMERA_KEYS, DATASET_NAME, DEG_PER_RAD, GRIPPER_2D, 
 from gta_app.policy.action_space import ACTION_DIMS, JointSpace
 from gta_app.policy.cot import format_cot
 from gta_app.sim_cot import frame_cot
+from gta_app.training.augment import augment
 from gta_core.names import CAMERA_ROLES
 
 if TYPE_CHECKING:
@@ -71,9 +73,25 @@ class Sample:
     task: str
     cot_text: str
     primary: np.ndarray  # [H, W, 3] uint8
-    wrist: np.ndarray
+    wrist: np.ndarray | None  # None: a CoT-only sample, which trains no action
     proprio: np.ndarray  # [dim_action] float32, normalised
     action: np.ndarray  # [num_actions, dim_action] float32, normalised
+
+
+class Samples(Protocol):
+    """What the training loop draws from: demonstrations, or the CoT-only layouts."""
+
+    has_cot: bool
+    joint_norm_stats: dict
+
+    @property
+    def source(self) -> list[str]: ...
+
+    def __len__(self) -> int: ...
+
+    def instruction(self, i: int, rng: random.Random) -> str: ...
+
+    def sample(self, i: int) -> Sample: ...
 
 
 def meta_path(path: Path) -> Path:
@@ -185,8 +203,21 @@ class TrainingData:
         out[:, self.space.joint_indices] = left
         return out
 
+    @property
+    def source(self) -> list[str]:
+        """What the run trains on, as its record names it."""
+        return [str(p.resolve()) for p in self.metas]
+
     def __len__(self) -> int:
         return len(self.index)
+
+    def instruction(self, i: int, rng: random.Random) -> str:
+        """Sample i's instruction, with the interaction augmentation where it has an annotation to draw from."""
+        e, frame = self.index[i]
+        episode = self.episodes[e]
+        if not episode.annotation:
+            return episode.task(frame)
+        return augment(episode.task(frame), episode.annotation, frame, episode.gripper_2d, rng)
 
     def sample(self, i: int) -> Sample:
         e, frame = self.index[i]

@@ -25,8 +25,7 @@ from transformers import Qwen3VLConfig
 
 from gta_app.policy.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
 from gta_app.policy.tiny import tiny_gtavla_config, tiny_vlm_config, write_tiny_checkpoint
-from gta_app.training.augment import augment
-from gta_app.training.data import TrainingData
+from gta_app.training.data import Samples
 from gta_app.training.distributed import Ranks
 from gta_app.training.history import HISTORY_FILE, LossHistory
 from gta_app.training.objective import Objective, encode
@@ -35,7 +34,8 @@ RUN_FILE = "train.json"
 RUN_FORMAT = "gta-app-train/1"
 STATE_FILE = "training_state.pt"
 BASE_MODEL = "base-model"
-NUM_ACTIONS = tiny_gtavla_config()["num_actions"]  # actions per chunk, over the chunk's 3.33 s
+NUM_ACTIONS = tiny_gtavla_config()["num_actions"]
+POSITION_SCALE = 0.3  # about a patch embedding's own spread at the 0.02 initialisation  # actions per chunk, over the chunk's 3.33 s
 
 
 class TrainError(ValueError):
@@ -52,6 +52,7 @@ class TrainSettings:
     grad_clip: float = 1.0
     save_every: int = 500
     seed: int = 0
+    init: str | None = None  # a checkpoint of another run whose weights this run starts from
 
 
 @dataclass
@@ -74,7 +75,7 @@ def small_vlm_config() -> Qwen3VLConfig:
     return config
 
 
-def small_gtavla_config(data: TrainingData, resize_short_side: int | None) -> dict:
+def small_gtavla_config(data: Samples, resize_short_side: int | None) -> dict:
     """The checkpoint's config.json: the tiny head at width 128, a context long enough for
     the instruction with guidance, a CoT budget for the byte tokenizer's whole CoT, and the
     data's normalisation and view geometry."""
@@ -104,12 +105,12 @@ def checkpoints(out_dir: Path) -> list[Path]:
     return sorted(found, key=lambda p: int(p.name[5:]))
 
 
-def _run_record(data: TrainingData, settings: TrainSettings, resize_short_side: int | None) -> dict:
-    return {"format": RUN_FORMAT, "data": [str(p.resolve()) for p in data.metas], "settings": asdict(settings),
+def _run_record(data: Samples, settings: TrainSettings, resize_short_side: int | None) -> dict:
+    return {"format": RUN_FORMAT, "data": data.source, "settings": asdict(settings),
             "resize_short_side": resize_short_side}
 
 
-def check_run_dir(out_dir: Path, data: TrainingData, settings: TrainSettings,
+def check_run_dir(out_dir: Path, data: Samples, settings: TrainSettings,
                   resize_short_side: int | None) -> Path | None:
     """The newest checkpoint of the run `out_dir` holds (None: a new run), refusing a
     directory that holds something else or a run of other data or settings."""
@@ -138,7 +139,7 @@ def check_run_dir(out_dir: Path, data: TrainingData, settings: TrainSettings,
     return found[-1]
 
 
-def _start(out_dir: Path, data: TrainingData, settings: TrainSettings, resize_short_side: int | None,
+def _start(out_dir: Path, data: Samples, settings: TrainSettings, resize_short_side: int | None,
            device: str, ranks: Ranks) -> tuple[LoadedCheckpoint, int, dict | None]:
     """The model to train, the step it is at and the training state to restore (None: fresh).
     Only rank 0 writes; the others build the seeded initial model in a directory of their own."""
@@ -152,6 +153,8 @@ def _start(out_dir: Path, data: TrainingData, settings: TrainSettings, resize_sh
         if ranks.writer:
             run_file.write_text(json.dumps(record, indent=2) + "\n")  # a longer --steps continues the same run
         return loaded, int(state["step"]), state
+    init = None if settings.init is None else _init_checkpoint(Path(settings.init))
+    created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
     staging = out_dir / ".init" if ranks.writer else Path(tempfile.mkdtemp(prefix="gta-train-init-"))
     config = small_gtavla_config(data, resize_short_side)
@@ -160,10 +163,63 @@ def _start(out_dir: Path, data: TrainingData, settings: TrainSettings, resize_sh
         shutil.move(str(base), str(out_dir / BASE_MODEL))
         base = out_dir / BASE_MODEL
     loaded = load_checkpoint(checkpoint, base, reasoner_device=device, actor_device=device)
+    sine_position_table(loaded.vlm.model.visual.pos_embed.weight)
+    try:
+        if init is not None:
+            _start_from(loaded, init, base)
+    except TrainError:
+        shutil.rmtree(staging)
+        if ranks.writer:  # a refused start leaves DIR as it found it
+            shutil.rmtree(base)
+            if created:
+                out_dir.rmdir()
+        raise
     shutil.rmtree(staging)
     if ranks.writer:
         run_file.write_text(json.dumps(record, indent=2) + "\n")
     return loaded, 0, None
+
+
+def sine_position_table(table: torch.Tensor, scale: float = POSITION_SCALE) -> None:
+    """Start the vision tower's learned position table ([side * side, width]) as a 2D cosine
+    map: half the channels cos(pi k (row + 1/2) / side), half the same of the column, k = 1 ..
+    width / 4, and the sines beside them. A random table at the usual 0.02 leaves a token's
+    column nearly unreadable from its features (a linear probe's error was 1.4 tokens after
+    2,500 steps of layout pretraining), and without it the reasoner cannot say where in the
+    image the object it attends to is."""
+    cells, width = table.shape
+    side = math.isqrt(cells)
+    if side * side != cells or width % 4:
+        raise TrainError(f"the vision tower's position table is {cells}x{width}: not a square grid of 4k channels")
+    k = torch.arange(1, width // 4 + 1, dtype=torch.float64)
+    centres = (torch.arange(side, dtype=torch.float64) + 0.5) * math.pi / side
+    angles = centres[:, None] * k[None]  # [side, width / 4]
+    axis = torch.cat([angles.cos(), angles.sin()], dim=1)  # [side, width / 2]
+    rows, cols = axis[:, None, :].expand(side, side, -1), axis[None, :, :].expand(side, side, -1)
+    with torch.no_grad():
+        table.copy_((torch.cat([rows, cols], dim=2).reshape(cells, width) * scale).to(table.dtype))
+
+
+def _init_checkpoint(init: Path) -> Path:
+    """`--init`'s checkpoint, refused unless it is one of a `gta-app train` run."""
+    if not (init / "model.safetensors").is_file() or not (init.parent / BASE_MODEL).is_dir():
+        raise TrainError(f"--init {init}: not a checkpoint of a `gta-app train` run (DIR/ckpt-N beside DIR/{BASE_MODEL})")
+    return init
+
+
+def _start_from(loaded: LoadedCheckpoint, init: Path, base: Path) -> None:
+    """Put the weights of `init` (a checkpoint of another `gta-app train` run, e.g. the CoT-only
+    layout stage) into the new run's model; the config stays this run's (its data's statistics)."""
+    init_base = init.parent / BASE_MODEL
+    if any((init_base / name).read_bytes() != (base / name).read_bytes() for name in ("config.json", "tokenizer.json")):
+        raise TrainError(f"--init {init}: its run's base model differs from this run's ({init_base})")
+    source = load_checkpoint(init, init_base, reasoner_device=next(loaded.head.parameters()).device.type,
+                             actor_device=next(loaded.head.parameters()).device.type)
+    try:
+        loaded.vlm.load_state_dict(source.vlm.state_dict())
+        loaded.head.load_state_dict(source.head.state_dict())
+    except RuntimeError as exc:
+        raise TrainError(f"--init {init}: its weights do not fit this run's model ({str(exc).splitlines()[0]})") from None
 
 
 def _save(out_dir: Path, loaded: LoadedCheckpoint, step: int, optimizer: torch.optim.Optimizer,
@@ -176,16 +232,7 @@ def _save(out_dir: Path, loaded: LoadedCheckpoint, step: int, optimizer: torch.o
     return path
 
 
-def _instruction(data: TrainingData, i: int, rng: random.Random) -> str:
-    """Sample i's instruction, with the interaction augmentation where it has an annotation to draw from."""
-    e, frame = data.index[i]
-    episode = data.episodes[e]
-    if not episode.annotation:
-        return episode.task(frame)
-    return augment(episode.task(frame), episode.annotation, frame, episode.gripper_2d, rng)
-
-
-def train(data: TrainingData, out_dir: Path, settings: TrainSettings, *, resize_short_side: int | None,
+def train(data: Samples, out_dir: Path, settings: TrainSettings, *, resize_short_side: int | None,
           device: str = "cpu", on_step: Callable[[Progress], None] = lambda progress: None,
           ranks: Ranks = Ranks()) -> Path:
     """Train (or resume) the run in `out_dir` up to `settings.steps`; returns the last checkpoint.
@@ -210,7 +257,7 @@ def train(data: TrainingData, out_dir: Path, settings: TrainSettings, *, resize_
     history = LossHistory(out_dir / HISTORY_FILE, step) if ranks.writer else None
     while step < settings.steps:
         drawn = rng.sample(range(len(data)), min(settings.batch_size, len(data)))
-        instructions = [_instruction(data, i, rng) for i in drawn]  # every rank the whole batch's: one rng stream
+        instructions = [data.instruction(i, rng) for i in drawn]  # every rank the whole batch's: one rng stream
         batch = [encode(loaded, data.sample(i), text) for i, text in ranks.shard(list(zip(drawn, instructions)))]
         for group in optimizer.param_groups:
             group["lr"] = lr_at(step, settings)

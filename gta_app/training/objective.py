@@ -11,6 +11,9 @@
 - The head reads the mean of the selected decoder layers over the whole sequence
   (prompt, image and CoT; truncated to its token budget) and the wrist view's merged
   vision-tower tokens, as on the reference's CoT training path.
+- A CoT-only sample (the layout pretraining, `training.layouts`) has no wrist view and
+  no action: it adds its CoT term and nothing to the flow-matching term, as the
+  reference's `cot_only_pretrain` stage trains the reasoner alone.
 - Data without chains of thought (`use_cot_training` off) has no labelled token: the CoT
   term is zero and the head reads the prompt and image alone, as the reference trains then.
 - Each sample's noise and dropout come from its own seed, drawn from the batch's generator,
@@ -54,14 +57,15 @@ class Encoded:
     input_ids: torch.Tensor  # [1, L]
     labels: torch.Tensor  # [1, L], IGNORE outside the CoT
     primary: Patches
-    wrist: Patches
+    wrist: Patches | None  # None: a CoT-only sample (no action term)
     proprio: torch.Tensor  # [dim_action]
     action: torch.Tensor  # [num_actions, dim_action]
 
 
 def encode(loaded: LoadedCheckpoint, sample: Sample, instruction: str) -> Encoded:
     """Tokenise prompt + CoT (labels from `<|cot_start|>` on) and preprocess both views."""
-    primary, wrist = loaded.image_preprocessor(sample.primary), loaded.image_preprocessor(sample.wrist)
+    primary = loaded.image_preprocessor(sample.primary)
+    wrist = None if sample.wrist is None else loaded.image_preprocessor(sample.wrist)
     prompt = build_prompt(instruction, loaded.image_preprocessor.num_tokens(primary))
     ids = loaded.tokenizer(prompt + sample.cot_text, add_special_tokens=False)["input_ids"]
     start = ids.index(loaded.tokenizer.convert_tokens_to_ids(COT_START)) if sample.cot_text else len(ids)
@@ -86,16 +90,20 @@ class Objective:
         self.image_token_id = self.vlm.config.image_token_id
         self.device = next(self.head.parameters()).device
 
-    def _vlm(self, encoded: Encoded) -> tuple[torch.Tensor, torch.Tensor]:
-        """(logits [L, V], head features [L, D]) of one teacher-forced sequence."""
+    def _vlm(self, encoded: Encoded) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(logits [L, V], head features [L, D]; None for a CoT-only sample) of one
+        teacher-forced sequence."""
         input_ids = encoded.input_ids.to(self.device)
         grid = encoded.primary.grid_thw
         image = self.vlm.model.get_image_features(encoded.primary.pixel_values.to(self.device), grid,
                                                   return_dict=True, **self.grid_inputs(grid))
         token_types = (input_ids == self.image_token_id).to(torch.int32)
         positions, _ = self.vlm.model.get_rope_index(input_ids, token_types, image_grid_thw=grid.to(self.device))
+        acts = encoded.wrist is not None
         out = self.vlm(input_ids=input_ids, position_ids=positions, mm_encoder_outputs={"image": image},
-                       output_hidden_states=True, use_cache=False)
+                       output_hidden_states=acts, use_cache=False)
+        if not acts:
+            return out.logits[0], None
         features = torch.stack([out.hidden_states[i] for i in self.layers]).mean(dim=0)[0]
         return out.logits[0], features
 
@@ -127,6 +135,8 @@ class Objective:
             logits, features = self._vlm(encoded)
             labels = encoded.labels[0, 1:].to(self.device)
             ce_sum = ce_sum + F.cross_entropy(logits[:-1], labels, ignore_index=IGNORE, reduction="sum")
+            if features is None or encoded.wrist is None:
+                continue
             action = encoded.action.to(self.device)[None]
             noise = torch.randn(action.shape, generator=torch.Generator().manual_seed(seeds[b])).to(self.device)
             tb = t[b : b + 1].to(self.device)
