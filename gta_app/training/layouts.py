@@ -13,12 +13,9 @@ seeds evaluations use) at its start, one object to pick and, often, guidance on 
   `GUIDED_TWIN` of the samples (box, point and trace in equal shares); unguided, the
   target is the look-alike furthest left in the primary view, a rule the image can tell.
   Other targets carry guidance on `GUIDED_OTHER` of the samples.
-- The chain of thought is what the image shows and the head needs: every object in view
-  with its box (look-alikes under their shared name, left to right, as the reference's
-  builder lists them), the pick box and the grasp's affordance point; the task, subtask
-  and path parts are absent, which the grammar allows. Every object's box gives the
-  reasoner a grounding target per object, not one per image. The guidance and the CoT
-  agree on the target.
+- The chain of thought is the part the head needs and the image supports: the pick box
+  and the grasp's affordance point (every other part of the grammar is absent, which the
+  grammar allows). The guidance and the CoT agree on the target.
 """
 
 from __future__ import annotations
@@ -43,8 +40,8 @@ from gta_core.messages import CoT, Guidance
 from gta_core.names import PRIMARY
 
 LAYOUT_SEED_BASE = 1_000_000
-GUIDED_TWIN = 0.7
-GUIDED_OTHER = 0.15
+GUIDED_TWIN = 0.9
+GUIDED_OTHER = 0.3
 TWIN_TARGET = 0.6  # the share of layouts with look-alikes whose target is one of them
 MAX_REDRAWS = 20
 
@@ -123,10 +120,7 @@ class LayoutData:
         elif len(look_alikes) > 1:
             target = min(look_alikes, key=lambda n: boxes[n].x1 + boxes[n].x2)
         task = f"pick the {phrase}"
-        names = list(dict.fromkeys(words[n] for n in layout.names))  # the setup's order, look-alikes once
-        seen = sorted(layout.names, key=lambda n: (names.index(words[n]), boxes[n].x1))  # each name's boxes left to right
-        cot = CoT(objects=tuple((words[n], to_model_box(boxes[n], self.image_size)) for n in seen),
-                  pick=(phrase, to_model_box(boxes[target], self.image_size)),
+        cot = CoT(pick=(phrase, to_model_box(boxes[target], self.image_size)),
                   affordance=to_model_point(*grasp_pixel(self.config, layout.named(target)), self.image_size))
         return LayoutDraw(layout, target, task, guidance, build_instruction(task, guidance, self.image_size), cot)
 

@@ -1,6 +1,5 @@
 """`gta-app train --layouts N`: rendered layouts as CoT-only samples whose guidance and chain
-of thought agree on the target, every object named by what the image shows; the reasoner
-alone trains."""
+of thought agree on the target, named by what the image shows; the reasoner alone trains."""
 
 from __future__ import annotations
 
@@ -47,14 +46,9 @@ def test_guidance_and_the_chain_of_thought_agree_on_the_target(data: LayoutData)
         drawn = data.draw(i)
         layout, target = drawn.layout, drawn.target
         cot = parse_cot(data.sample(i).cot_text) if i < 40 else drawn.cot
-        # Every object, the pick box and the affordance point; each named as the image shows it.
-        assert cot == CoT(objects=cot.objects, pick=cot.pick, affordance=cot.affordance) and cot.pick and cot.affordance
+        # Only the pick box and the affordance point; the pick named as the image shows it.
+        assert cot == CoT(pick=cot.pick, affordance=cot.affordance) and cot.pick and cot.affordance
         assert cot.pick[0] == look_alike_name(layout, target) and "second" not in drawn.task + cot.pick[0]
-        listed = {(name, box) for name, box in cot.objects}
-        assert listed == {(look_alike_name(layout, n), to_model_box(primary_box(CONFIG, layout, n), SIZE))
-                          for n in layout.names} and len(cot.objects) == len(layout.names)
-        for (name, box), (next_name, next_box) in zip(cot.objects, cot.objects[1:]):
-            assert name != next_name or box[0] <= next_box[0]  # look-alikes left to right
         truth = primary_box(CONFIG, layout, target)
         assert cot.pick[1] == to_model_box(truth, SIZE)
         assert _inside(model_to_pixels(cot.affordance, SIZE), truth)
