@@ -17,7 +17,7 @@ from typer.testing import CliRunner
 from gta_app.cli import app
 from gta_app.config import load_config
 from gta_app.policy.checkpoint import load_checkpoint
-from gta_app.policy.cot import model_box_to_pixels, model_to_pixels, parse_cot
+from gta_app.policy.cot import model_to_pixels, parse_cot
 from gta_app.policy.prompt import to_model_box
 from gta_app.scene_guidance import primary_box
 from gta_app.training.layouts import GUIDED_TWIN, LayoutData, look_alike_name
