@@ -90,7 +90,7 @@ class Objective:
         self.image_token_id = self.vlm.config.image_token_id
         self.device = next(self.head.parameters()).device
 
-    def _vlm(self, encoded: Encoded) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def teacher_forced(self, encoded: Encoded) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(logits [L, V], head features [L, D]; None for a CoT-only sample) of one
         teacher-forced sequence."""
         input_ids = encoded.input_ids.to(self.device)
@@ -132,7 +132,7 @@ class Objective:
         ce_sum, action_loss = torch.zeros((), device=self.device), torch.zeros((), device=self.device)
         for b, encoded in enumerate(batch, start=shard.offset):
             torch.manual_seed(seeds[b])  # this sample's dropout
-            logits, features = self._vlm(encoded)
+            logits, features = self.teacher_forced(encoded)
             labels = encoded.labels[0, 1:].to(self.device)
             ce_sum = ce_sum + F.cross_entropy(logits[:-1], labels, ignore_index=IGNORE, reduction="sum")
             if features is None or encoded.wrist is None:
