@@ -76,6 +76,7 @@ class LayoutData:
             raise ValueError("--layouts must be at least 1")
         self.config, self.count, self.num_actions = config, count, num_actions
         self.resize_short_side = resize_short_side
+        self._cached_draw = functools.lru_cache(maxsize=4096)(self._first_fitting)  # instruction and sample share a draw
         primary = config.cameras[PRIMARY]
         self.image_size = (primary.width, primary.height)
         # No demonstrations yet: the head's normalisation spans the arm's whole range until
@@ -91,10 +92,12 @@ class LayoutData:
     def __len__(self) -> int:
         return self.count
 
-    @functools.lru_cache(maxsize=4096)
     def draw(self, i: int) -> LayoutDraw:
         """Sample i: the layout of seed LAYOUT_SEED_BASE + i, or, where that seed's objects do not
         fit the area or one stands outside the primary view, of the next seed i + k * count."""
+        return self._cached_draw(i)
+
+    def _first_fitting(self, i: int) -> LayoutDraw:
         for k in range(MAX_REDRAWS):
             try:
                 return self._draw(i, LAYOUT_SEED_BASE + i + k * self.count)

@@ -135,7 +135,7 @@ class Objective:
             logits, features = self.teacher_forced(encoded)
             labels = encoded.labels[0, 1:].to(self.device)
             ce_sum = ce_sum + F.cross_entropy(logits[:-1], labels, ignore_index=IGNORE, reduction="sum")
-            if features is None or encoded.wrist is None:
+            if features is None:  # a CoT-only sample
                 continue
             action = encoded.action.to(self.device)[None]
             noise = torch.randn(action.shape, generator=torch.Generator().manual_seed(seeds[b])).to(self.device)
