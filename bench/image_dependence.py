@@ -40,7 +40,7 @@ def main() -> None:
             sample = encode(loaded, data.sample(i), data.instruction(i))
             wrong_view = encode(loaded, data.sample(i + 1), data.instruction(i + 1)).primary
             for primary, losses in ((sample.primary, own), (wrong_view, other)):
-                logits, _ = objective.teacher_forced(replace(sample, primary=primary))
+                logits = objective.teacher_forced(replace(sample, primary=primary)).logits
                 losses.append(F.cross_entropy(logits[:-1], sample.labels[0, 1:], ignore_index=IGNORE).item())
     print(f"{args.checkpoint}: CoT cross-entropy over {args.samples} samples, own view {statistics.mean(own):.6f}, "
           f"another sample's view {statistics.mean(other):.6f} (x{statistics.mean(other) / statistics.mean(own):.4f})")

@@ -36,6 +36,7 @@ from gta_core.names import CAMERA_ROLES
 
 if TYPE_CHECKING:
     from gta_app.training.lerobot_data import LeRobotKeys
+    from gta_app.training.patch_truth import Region
 
 STATIC_EPS = 1e-5  # the handler's "skip static segments" threshold
 
@@ -76,6 +77,8 @@ class Sample:
     wrist: np.ndarray | None  # None: a CoT-only sample, which trains no action
     proprio: np.ndarray  # [dim_action] float32, normalised
     action: np.ndarray  # [num_actions, dim_action] float32, normalised
+    regions: tuple[Region, ...] = ()  # what the primary view shows where, where the truth is known
+    picked: int | None = None  # which of `regions` the chain of thought picks
 
 
 class Samples(Protocol):
@@ -83,6 +86,7 @@ class Samples(Protocol):
 
     has_cot: bool
     joint_norm_stats: dict
+    kinds: tuple[str, ...]  # the kinds of object the samples' regions name; () where they have none
 
     @property
     def source(self) -> list[str]: ...
@@ -143,6 +147,8 @@ def _read_episode(path: Path, annotation_dir: Path, meta: Path) -> Episode:
 
 class TrainingData:
     """The episodes of one or more exports, as (episode, frame) samples."""
+
+    kinds: tuple[str, ...] = ()  # recorded views carry no truth of where things stand
 
     def __init__(self, exports: list[Path], num_actions: int, chunk_seconds: float = JointSpace.chunk_seconds,
                  lerobot_keys: LeRobotKeys | None = None) -> None:

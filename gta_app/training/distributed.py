@@ -112,7 +112,7 @@ class _Trained(torch.nn.Module):
 
     def __init__(self, objective: Objective, loaded: LoadedCheckpoint) -> None:
         super().__init__()
-        self.vlm, self.head = loaded.vlm, loaded.head
+        self.vlm, self.head, self.truth = loaded.vlm, loaded.head, objective.truth
         self._objective = objective
 
     def forward(self, batch: Sequence[Encoded], generator: torch.Generator, shard: BatchShard) -> dict[str, torch.Tensor]:

@@ -16,13 +16,18 @@ seeds evaluations use) at its start, one object to pick and, often, guidance on 
 - The chain of thought is the part the head needs and the image supports: the pick box
   and the grasp's affordance point (every other part of the grammar is absent, which the
   grammar allows). The guidance and the CoT agree on the target.
+- Each sample also carries every object's kind and box in the primary view
+  (`patch_truth`), the dense target that keeps the vision tower's tokens saying what
+  stands where.
 """
 
 from __future__ import annotations
 
 import functools
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -36,6 +41,7 @@ from gta_app.policy.prompt import build_instruction, to_model_box, to_model_poin
 from gta_app.scene import scene_layout
 from gta_app.scene_guidance import GUIDANCE_KINDS, grasp_pixel, guidance_on, primary_box, primary_view
 from gta_app.training.data import Sample
+from gta_app.training.patch_truth import Region
 from gta_core.messages import CoT, Guidance
 from gta_core.names import PRIMARY
 
@@ -44,6 +50,15 @@ GUIDED_TWIN = 0.9
 GUIDED_OTHER = 0.3
 TWIN_TARGET = 0.6  # the share of layouts with look-alikes whose target is one of them
 MAX_REDRAWS = 20
+
+
+class Looks(Protocol):
+    """What an object looks like: a setup's scene object or a drawn layout's."""
+
+    name: str
+    shape: str
+    color_rgb: tuple[int, int, int]
+    size_m: tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -56,14 +71,18 @@ class LayoutDraw:
     guidance: Guidance
     instruction: str
     cot: CoT
+    regions: tuple[Region, ...]  # every object's kind and box in the primary view
+    picked: int  # the target's place in `regions`
 
 
-def look_alike_name(layout: Layout, name: str) -> str:
-    """The words for `name` that the image supports: the shortest name of the objects of the
-    layout that look just like it."""
-    obj = layout.named(name)
-    same = [o.name for o in layout.objects if (o.shape, o.color_rgb, o.size_m) == (obj.shape, obj.color_rgb, obj.size_m)]
-    return min(same, key=len)
+def look_alike_name(objects: Sequence[Looks], name: str) -> str:
+    """The words for `name` that the image supports: the shortest name of the objects that
+    look just like it."""
+    def looks(o: Looks) -> tuple:
+        return o.shape, tuple(o.color_rgb), tuple(o.size_m)
+
+    obj = next(o for o in objects if o.name == name)
+    return min((o.name for o in objects if looks(o) == looks(obj)), key=len)
 
 
 class LayoutData:
@@ -79,6 +98,9 @@ class LayoutData:
         self._cached_draw = functools.lru_cache(maxsize=4096)(self._first_fitting)  # instruction and sample share a draw
         primary = config.cameras[PRIMARY]
         self.image_size = (primary.width, primary.height)
+        objects = config.scene.objects if config.scene else ()
+        self.words = {o.name: look_alike_name(objects, o.name) for o in objects}
+        self.kinds = tuple(sorted(set(self.words.values())))  # what the regions' kinds index
         # No demonstrations yet: the head's normalisation spans the arm's whole range until
         # the demonstrations' own statistics replace it.
         self.joint_norm_stats = {"q01": [*JOINT_LOWER_RAD.tolist(), 0.0], "q99": [*JOINT_UPPER_RAD.tolist(), GRIPPER_MAX_M],
@@ -108,13 +130,12 @@ class LayoutData:
     def _draw(self, i: int, seed: int) -> LayoutDraw:
         rng = np.random.default_rng([LAYOUT_SEED_BASE, i])
         layout = scene_layout(self.config, seed)
-        words = {o.name: look_alike_name(layout, o.name) for o in layout.objects}
-        twins = [n for n in layout.names if sum(w == words[n] for w in words.values()) > 1]
+        twins = [n for n in layout.names if sum(self.words[m] == self.words[n] for m in layout.names) > 1]
         pool = twins if twins and rng.random() < TWIN_TARGET else list(layout.names)
         target = pool[int(rng.integers(len(pool)))]
-        look_alikes = [n for n in layout.names if words[n] == words[target]]
+        look_alikes = [n for n in layout.names if self.words[n] == self.words[target]]
         boxes = {n: primary_box(self.config, layout, n) for n in layout.names}  # every object in view
-        phrase = words[target]
+        phrase = self.words[target]
         guided = rng.random() < (GUIDED_TWIN if len(look_alikes) > 1 else GUIDED_OTHER)
         guidance = Guidance()
         if guided:
@@ -125,7 +146,9 @@ class LayoutData:
         task = f"pick the {phrase}"
         cot = CoT(pick=(phrase, to_model_box(boxes[target], self.image_size)),
                   affordance=to_model_point(*grasp_pixel(self.config, layout.named(target)), self.image_size))
-        return LayoutDraw(layout, target, task, guidance, build_instruction(task, guidance, self.image_size), cot)
+        regions = tuple((self.kinds.index(self.words[n]), to_model_box(boxes[n], self.image_size)) for n in layout.names)
+        return LayoutDraw(layout, target, task, guidance, build_instruction(task, guidance, self.image_size), cot,
+                          regions, layout.names.index(target))
 
     def instruction(self, i: int, rng: random.Random | None = None) -> str:
         """Sample i's instruction, guidance written in (drawn with the sample, not by `rng`)."""
@@ -135,4 +158,5 @@ class LayoutData:
         drawn = self.draw(i)
         dims = ACTION_DIMS["joint"]
         return Sample(i, 0, drawn.task, format_cot(drawn.cot), primary_view(self.config, drawn.layout), None,
-                      np.zeros(dims, np.float32), np.zeros((self.num_actions, dims), np.float32))
+                      np.zeros(dims, np.float32), np.zeros((self.num_actions, dims), np.float32), drawn.regions,
+                      drawn.picked)

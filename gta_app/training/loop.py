@@ -29,13 +29,15 @@ from gta_app.training.data import Samples
 from gta_app.training.distributed import Ranks
 from gta_app.training.history import HISTORY_FILE, LossHistory
 from gta_app.training.objective import Objective, encode
+from gta_app.training.patch_truth import PatchTruth
 
 RUN_FILE = "train.json"
 RUN_FORMAT = "gta-app-train/1"
 STATE_FILE = "training_state.pt"
+PATCH_TRUTH_STATE = "patch_truth"  # the probe's weights in the training state (not the checkpoint)
 BASE_MODEL = "base-model"
-NUM_ACTIONS = tiny_gtavla_config()["num_actions"]
-POSITION_SCALE = 0.3  # about a patch embedding's own spread at the 0.02 initialisation  # actions per chunk, over the chunk's 3.33 s
+NUM_ACTIONS = tiny_gtavla_config()["num_actions"]  # actions per chunk, over the chunk's 3.33 s
+POSITION_SCALE = 0.3  # about a patch embedding's own spread at the 0.02 initialisation
 
 
 class TrainError(ValueError):
@@ -222,12 +224,30 @@ def _start_from(loaded: LoadedCheckpoint, init: Path, base: Path) -> None:
         raise TrainError(f"--init {init}: its weights do not fit this run's model ({str(exc).splitlines()[0]})") from None
 
 
+def _patch_truth(loaded: LoadedCheckpoint, data: Samples, state: dict | None) -> PatchTruth | None:
+    """The probe of `patch_truth` where the data knows what stands where (None: it does not),
+    seeded with the run, or as the resumed run left it."""
+    if not data.kinds:
+        return None
+    vision = loaded.vlm.config.vision_config
+    truth = PatchTruth(vision.out_hidden_size, len(data.kinds), vision.spatial_merge_size)
+    truth.to(next(loaded.head.parameters()).device)
+    if state is not None:
+        if PATCH_TRUTH_STATE not in state:
+            raise TrainError("the run's newest checkpoint has no patch-truth probe to resume; it was trained by "
+                             "another version: start a new run")
+        truth.load_state_dict(state[PATCH_TRUTH_STATE])
+    return truth
+
+
 def _save(out_dir: Path, loaded: LoadedCheckpoint, step: int, optimizer: torch.optim.Optimizer,
-          rng: random.Random, generator: torch.Generator) -> Path:
+          rng: random.Random, generator: torch.Generator, truth: PatchTruth | None) -> Path:
     """Write ckpt-<step> (the state file last, so a checkpoint with one is complete)."""
     path = save_checkpoint(out_dir / f"ckpt-{step}", loaded.config, loaded.vlm, loaded.head, step=step)
     state = {"step": step, "optimizer": optimizer.state_dict(), "python_rng": rng.getstate(),
              "torch_rng": torch.get_rng_state(), "noise_rng": generator.get_state()}
+    if truth is not None:
+        state[PATCH_TRUTH_STATE] = truth.state_dict()
     torch.save(state, path / STATE_FILE)
     return path
 
@@ -240,7 +260,8 @@ def train(data: Samples, out_dir: Path, settings: TrainSettings, *, resize_short
     out_dir = Path(out_dir)
     torch.manual_seed(settings.seed)
     loaded, step, state = _start(out_dir, data, settings, resize_short_side, device, ranks)
-    parameters = [p for module in (loaded.vlm, loaded.head) for p in module.parameters()]
+    truth = _patch_truth(loaded, data, state)
+    parameters = [p for module in (loaded.vlm, loaded.head, truth) if module is not None for p in module.parameters()]
     unique = list({id(p): p for p in parameters}.values())  # the tied embedding once
     optimizer = torch.optim.AdamW(unique, lr=settings.lr, weight_decay=settings.weight_decay)
     rng = random.Random(settings.seed)
@@ -250,7 +271,7 @@ def train(data: Samples, out_dir: Path, settings: TrainSettings, *, resize_short
         rng.setstate(state["python_rng"])
         torch.set_rng_state(state["torch_rng"])
         generator.set_state(state["noise_rng"])
-    objective = ranks.objective(Objective(loaded), loaded)
+    objective = ranks.objective(Objective(loaded, truth=truth), loaded)
     loaded.vlm.train()
     loaded.head.train()
     last = out_dir / f"ckpt-{step}"
@@ -272,5 +293,6 @@ def train(data: Samples, out_dir: Path, settings: TrainSettings, *, resize_short
         if history is not None:
             history.add(step, progress.losses, optimizer.param_groups[0]["lr"])
         if step % settings.save_every == 0 or step == settings.steps:
-            last = _save(out_dir, loaded, step, optimizer, rng, generator) if ranks.writer else out_dir / f"ckpt-{step}"
+            last = (_save(out_dir, loaded, step, optimizer, rng, generator, truth) if ranks.writer
+                    else out_dir / f"ckpt-{step}")
     return last

@@ -14,6 +14,11 @@
 - A CoT-only sample (the layout pretraining, `training.layouts`) has no wrist view and
   no action: it adds its CoT term and nothing to the flow-matching term, as the
   reference's `cot_only_pretrain` stage trains the reasoner alone.
+- Samples that carry the simulator's truth of what stands where (`Encoded.regions`) add
+  `patch_truth`'s dense term on the primary view's merged vision tokens, where the run
+  trains a probe for it, and, where the CoT picks one of them (`Encoded.picked`), its
+  grounding term on the decoder's attention (each a mean over the batch, weights
+  `PATCH_LOSS_WEIGHT` and `GROUNDING_LOSS_WEIGHT`; neither is in the reference).
 - Data without chains of thought (`use_cot_training` off) has no labelled token: the CoT
   term is zero and the head reads the prompt and image alone, as the reference trains then.
 - Each sample's noise and dropout come from its own seed, drawn from the batch's generator,
@@ -28,12 +33,15 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from transformers.models.qwen3_vl.modeling_qwen3_vl import BaseModelOutputWithDeepstackFeatures
 
 from gta_app.policy.checkpoint import LoadedCheckpoint
-from gta_app.policy.cot import COT_START
+from gta_app.policy.cot import BOX_START, COT_END, COT_START
 from gta_app.policy.prompt import build_prompt
 from gta_app.policy.vision import GridInputs, Patches
 from gta_app.training.data import Sample
+from gta_app.training.patch_truth import (GROUNDING_LOSS_WEIGHT, PATCH_LOSS_WEIGHT, PatchTruth, Region,
+                                         grounding_loss)
 
 IGNORE = -100
 ACTION_LOSS_SCALE = 500.0  # the joint action space's ACTION_SCALE
@@ -60,6 +68,17 @@ class Encoded:
     wrist: Patches | None  # None: a CoT-only sample (no action term)
     proprio: torch.Tensor  # [dim_action]
     action: torch.Tensor  # [num_actions, dim_action]
+    regions: tuple[Region, ...] = ()  # the primary view's truth, where known (`patch_truth`)
+    picked: int | None = None  # which of `regions` the CoT picks
+
+
+@dataclass(frozen=True)
+class TeacherForced:
+    """What one teacher-forced pass gives."""
+
+    logits: torch.Tensor  # [L, V]
+    features: torch.Tensor | None  # [L, D], what the head reads; None for a CoT-only sample
+    attentions: tuple[torch.Tensor, ...] | None  # per decoder layer [1, heads, L, L], where asked for
 
 
 def encode(loaded: LoadedCheckpoint, sample: Sample, instruction: str) -> Encoded:
@@ -71,7 +90,7 @@ def encode(loaded: LoadedCheckpoint, sample: Sample, instruction: str) -> Encode
     start = ids.index(loaded.tokenizer.convert_tokens_to_ids(COT_START)) if sample.cot_text else len(ids)
     labels = [IGNORE] * start + ids[start:]
     return Encoded(torch.tensor([ids]), torch.tensor([labels]), primary, wrist,
-                   torch.from_numpy(sample.proprio), torch.from_numpy(sample.action))
+                   torch.from_numpy(sample.proprio), torch.from_numpy(sample.action), sample.regions, sample.picked)
 
 
 def labelled_tokens(encoded: Encoded) -> int:
@@ -82,30 +101,38 @@ def labelled_tokens(encoded: Encoded) -> int:
 class Objective:
     """CoT cross-entropy plus flow matching, on one loaded checkpoint's modules."""
 
-    def __init__(self, loaded: LoadedCheckpoint, cot_loss_weight: float = 1.0) -> None:
+    def __init__(self, loaded: LoadedCheckpoint, cot_loss_weight: float = 1.0, truth: PatchTruth | None = None) -> None:
         self.vlm, self.head, self.space = loaded.vlm, loaded.head, loaded.action_space
         self.layers = loaded.feature_layers
         self.cot_loss_weight = cot_loss_weight
+        self.truth = truth
+        if truth is not None:  # the grounding term reads attention weights, which only eager attention returns
+            self.vlm.set_attn_implementation({"text_config": "eager"})
+        self.box_start_id, self.cot_end_id = loaded.tokenizer.convert_tokens_to_ids([BOX_START, COT_END])
         self.grid_inputs = GridInputs(self.vlm.model.visual)
         self.image_token_id = self.vlm.config.image_token_id
         self.device = next(self.head.parameters()).device
 
-    def teacher_forced(self, encoded: Encoded) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(logits [L, V], head features [L, D]; None for a CoT-only sample) of one
-        teacher-forced sequence."""
+    def primary_features(self, patches: Patches) -> BaseModelOutputWithDeepstackFeatures:
+        """The vision tower's output for the primary view, as the decoder takes it."""
+        grid = patches.grid_thw
+        return self.vlm.model.get_image_features(patches.pixel_values.to(self.device), grid, return_dict=True,
+                                                 **self.grid_inputs(grid))
+
+    def teacher_forced(self, encoded: Encoded, image: BaseModelOutputWithDeepstackFeatures | None = None,
+                       attentions: bool = False) -> TeacherForced:
+        """One teacher-forced sequence; `image`: its primary view's features, if already computed;
+        `attentions`: with every decoder layer's attention weights (eager attention only)."""
         input_ids = encoded.input_ids.to(self.device)
         grid = encoded.primary.grid_thw
-        image = self.vlm.model.get_image_features(encoded.primary.pixel_values.to(self.device), grid,
-                                                  return_dict=True, **self.grid_inputs(grid))
+        image = image if image is not None else self.primary_features(encoded.primary)
         token_types = (input_ids == self.image_token_id).to(torch.int32)
         positions, _ = self.vlm.model.get_rope_index(input_ids, token_types, image_grid_thw=grid.to(self.device))
         acts = encoded.wrist is not None
         out = self.vlm(input_ids=input_ids, position_ids=positions, mm_encoder_outputs={"image": image},
-                       output_hidden_states=acts, use_cache=False)
-        if not acts:
-            return out.logits[0], None
-        features = torch.stack([out.hidden_states[i] for i in self.layers]).mean(dim=0)[0]
-        return out.logits[0], features
+                       output_hidden_states=acts, output_attentions=attentions, use_cache=False)
+        features = torch.stack([out.hidden_states[i] for i in self.layers]).mean(dim=0)[0] if acts else None
+        return TeacherForced(out.logits[0], features, out.attentions if attentions else None)
 
     def _wrist(self, patches: Patches) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The wrist view's tokens, zeros for views no camera gives, and the mask hiding them."""
@@ -130,11 +157,23 @@ class Objective:
         seeds = torch.randint(2**62, (size,), generator=generator).tolist()
         zeroed = list(self.space.zeroed_channels)
         ce_sum, action_loss = torch.zeros((), device=self.device), torch.zeros((), device=self.device)
+        patch_loss, grounding = torch.zeros((), device=self.device), torch.zeros((), device=self.device)
         for b, encoded in enumerate(batch, start=shard.offset):
             torch.manual_seed(seeds[b])  # this sample's dropout
-            logits, features = self.teacher_forced(encoded)
+            image = self.primary_features(encoded.primary)
+            truth = self.truth
+            forced = self.teacher_forced(encoded, image, attentions=truth is not None and encoded.picked is not None)
+            logits, features = forced.logits, forced.features
             labels = encoded.labels[0, 1:].to(self.device)
             ce_sum = ce_sum + F.cross_entropy(logits[:-1], labels, ignore_index=IGNORE, reduction="sum")
+            if truth is not None and encoded.regions:
+                truth_loss = truth(image.pooler_output[0], encoded.regions, encoded.primary.grid_thw)
+                patch_loss = patch_loss + PATCH_LOSS_WEIGHT * truth_loss / size
+            if truth is not None and encoded.picked is not None and forced.attentions is not None:
+                target = truth.cells(encoded.regions[encoded.picked], encoded.primary.grid_thw)
+                looks = grounding_loss(forced.attentions, self._coordinate_positions(encoded),
+                                       encoded.input_ids[0] == self.image_token_id, target)
+                grounding = grounding + GROUNDING_LOSS_WEIGHT * looks / size
             if features is None:  # a CoT-only sample
                 continue
             action = encoded.action.to(self.device)[None]
@@ -147,4 +186,14 @@ class Objective:
             predicted = self.head(features[None], aux[None], noisy, proprio, tb, aux_token_mask=aux_mask)
             action_loss = action_loss + F.mse_loss(predicted, action) * ACTION_LOSS_SCALE / size
         cot_loss = self.cot_loss_weight * ce_sum / max(shard.labelled, 1)
-        return {"cot_loss": cot_loss, "action_loss": action_loss, "loss": cot_loss + action_loss}
+        if self.truth is None:
+            return {"cot_loss": cot_loss, "action_loss": action_loss, "loss": cot_loss + action_loss}
+        return {"cot_loss": cot_loss, "action_loss": action_loss, "patch_loss": patch_loss,
+                "grounding_loss": grounding, "loss": cot_loss + action_loss + patch_loss + grounding}
+
+    def _coordinate_positions(self, encoded: Encoded) -> torch.Tensor:
+        """The positions whose logits write the CoT's coordinates: from its first box on (the
+        pick's, in a layout sample's CoT of pick box and affordance point) to its end."""
+        ids = encoded.input_ids[0]
+        first_box = int((ids == self.box_start_id).nonzero()[0])
+        return torch.arange(first_box, int((ids == self.cot_end_id).nonzero()[-1]))

@@ -22,8 +22,10 @@ from gta_app.policy.prompt import to_model_box
 from gta_app.scene_guidance import primary_box
 from gta_app.training.layouts import GUIDED_TWIN, LayoutData, look_alike_name
 from gta_app.training.data import TrainingData
-from gta_app.training.loop import NUM_ACTIONS, TrainError, TrainSettings, sine_position_table, train
+from gta_app.training.loop import (NUM_ACTIONS, PATCH_TRUTH_STATE, STATE_FILE, TrainError, TrainSettings,
+                                   sine_position_table, train)
 from gta_app.training.objective import Objective, encode
+from gta_app.training.patch_truth import PatchTruth
 from gta_core.messages import CoT
 
 CONFIG = load_config()
@@ -48,11 +50,11 @@ def test_guidance_and_the_chain_of_thought_agree_on_the_target(data: LayoutData)
         cot = parse_cot(data.sample(i).cot_text) if i < 40 else drawn.cot
         # Only the pick box and the affordance point; the pick named as the image shows it.
         assert cot == CoT(pick=cot.pick, affordance=cot.affordance) and cot.pick and cot.affordance
-        assert cot.pick[0] == look_alike_name(layout, target) and "second" not in drawn.task + cot.pick[0]
+        assert cot.pick[0] == look_alike_name(CONFIG.scene.objects, target) and "second" not in drawn.task + cot.pick[0]
         truth = primary_box(CONFIG, layout, target)
         assert cot.pick[1] == to_model_box(truth, SIZE)
         assert _inside(model_to_pixels(cot.affordance, SIZE), truth)
-        twins = [n for n in layout.names if look_alike_name(layout, n) == cot.pick[0]]
+        twins = [n for n in layout.names if look_alike_name(CONFIG.scene.objects, n) == cot.pick[0]]
         g = drawn.guidance
         if len(twins) > 1:
             twin_targets += 1
@@ -67,6 +69,61 @@ def test_guidance_and_the_chain_of_thought_agree_on_the_target(data: LayoutData)
             assert _inside(g.trace.points[-1], truth)  # the path ends on the object it goes for
     assert twin_targets > DRAWS / 5
     assert abs(guided_twins / twin_targets - GUIDED_TWIN) < 0.1
+
+
+def test_every_sample_carries_where_each_kind_of_object_stands(data: LayoutData) -> None:
+    assert data.kinds == ("blue cup", "green block", "red cup", "yellow block")  # the setup's, by look
+    for i in range(12):
+        drawn, sample = data.draw(i), data.sample(i)
+        expected = {(data.kinds.index(look_alike_name(CONFIG.scene.objects, n)),
+                     to_model_box(primary_box(CONFIG, drawn.layout, n), SIZE)) for n in drawn.layout.names}
+        assert set(sample.regions) == expected and len(sample.regions) == len(drawn.layout.names)
+        assert sample.regions[sample.picked][1] == parse_cot(sample.cot_text).pick[1]  # the CoT's pick
+
+
+def test_the_patch_truth_term_trains_the_vision_tower_and_resumes_with_the_run(data: LayoutData, tmp_path: Path) -> None:
+    settings = TrainSettings(steps=4, batch_size=2, save_every=2, seed=3)
+    whole = train(data, tmp_path / "whole", settings, resize_short_side=128)
+    history = [json.loads(line) for line in (tmp_path / "whole" / "losses.jsonl").read_text().splitlines()]
+    assert all(0 < h["patch_loss"] < 1 and 0 < h["grounding_loss"] for h in history)
+    assert all(h["loss"] == pytest.approx(h["cot_loss"] + h["patch_loss"] + h["grounding_loss"]) for h in history)
+
+    def crash(progress) -> None:
+        if progress.step == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(data, tmp_path / "cut", settings, resize_short_side=128, on_step=crash)
+    cut = train(data, tmp_path / "cut", settings, resize_short_side=128)
+    weights = [load_file(str(path / "model.safetensors")) for path in (whole, cut)]
+    assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    probes = [torch.load(path / STATE_FILE, weights_only=False)[PATCH_TRUTH_STATE] for path in (whole, cut)]
+    assert all(torch.equal(probes[0][k], probes[1][k]) for k in probes[0])
+    assert not any(k.startswith("truth") or "probe" in k for k in weights[0])  # the policy never runs it
+
+
+def test_the_probe_and_the_grounding_term_train_only_where_the_sample_knows_the_truth(data: LayoutData,
+                                                                                   tiny_checkpoint) -> None:
+    loaded = load_checkpoint(*tiny_checkpoint)
+    vision = loaded.vlm.config.vision_config
+    truth = PatchTruth(vision.out_hidden_size, len(data.kinds), vision.spatial_merge_size)
+    batch = [encode(loaded, data.sample(i), data.instruction(i)) for i in range(2)]
+    plain = Objective(loaded)(batch, torch.Generator().manual_seed(0))
+    assert "patch_loss" not in plain and "grounding_loss" not in plain
+    losses = Objective(loaded, truth=truth)(batch, torch.Generator().manual_seed(0))
+    assert torch.allclose(losses["cot_loss"], plain["cot_loss"], atol=1e-6)  # eager attention, the same model
+    assert losses["patch_loss"] > 0 and losses["grounding_loss"] > 0
+    assert losses["loss"] == losses["cot_loss"] + losses["patch_loss"] + losses["grounding_loss"]
+    losses["patch_loss"].backward(retain_graph=True)
+    assert truth.probe.weight.grad.abs().sum() > 0
+    assert loaded.vlm.model.visual.patch_embed.proj.weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in loaded.vlm.model.language_model.parameters())  # the probe's term is the tower's
+    losses["grounding_loss"].backward()
+    layers = loaded.vlm.model.language_model.layers
+    assert all(layer.self_attn.q_proj.weight.grad.abs().sum() > 0 for layer in layers[1:])
+    unknown = [replace(e, regions=(), picked=None) for e in batch]
+    none = Objective(loaded, truth=truth)(unknown, torch.Generator().manual_seed(0))
+    assert none["patch_loss"] == 0 and none["grounding_loss"] == 0
 
 
 def test_samples_are_the_same_on_every_draw(data: LayoutData) -> None:

@@ -181,7 +181,7 @@ def test_teacher_forced_features_are_the_reasoners_on_the_prompt(data: TrainingD
     prompt = policy.reasoner.encode(sample.primary, text)
     _, step = policy.reasoner.prefill(prompt)
     with torch.no_grad():
-        _, features = Objective(loaded).teacher_forced(encoded)
+        features = Objective(loaded).teacher_forced(encoded).features
     length = prompt.input_ids.shape[1]
     assert torch.equal(encoded.input_ids[0, :length], prompt.input_ids[0].cpu())
     assert torch.allclose(features[:length], step.features, rtol=1e-4, atol=1e-3)
