@@ -100,6 +100,11 @@ def test_the_patch_truth_term_trains_the_vision_tower_and_resumes_with_the_run(d
     probes = [torch.load(path / STATE_FILE, weights_only=False)[PATCH_TRUTH_STATE] for path in (whole, cut)]
     assert all(torch.equal(probes[0][k], probes[1][k]) for k in probes[0])
     assert not any(k.startswith("truth") or "probe" in k for k in weights[0])  # the policy never runs it
+    state = torch.load(whole / STATE_FILE, weights_only=False)  # a checkpoint of a run without the probe
+    del state[PATCH_TRUTH_STATE]
+    torch.save(state, whole / STATE_FILE)
+    with pytest.raises(TrainError, match="has no patch-truth probe to resume"):
+        train(data, tmp_path / "whole", replace(settings, steps=6), resize_short_side=128)
 
 
 def test_the_probe_and_the_grounding_term_train_only_where_the_sample_knows_the_truth(data: LayoutData,
