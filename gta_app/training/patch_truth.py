@@ -8,7 +8,8 @@ another layout's image equalled the loss with its own to five digits. A linear p
 every merged token, predicting how much of the token's cell each kind of object covers,
 keeps what stands where in the tokens the decoder reads. It reads each token divided by its
 root mean square, as the decoder's first norm does, so what it needs must stand out against
-the part every token shares (that part had grown to 99 % of a token's norm).
+the part every token shares (with the probe on raw tokens that part had grown to 99 % of
+a token's norm by step 500).
 
 Tokens that say what stands where are not yet read: the decoder can still write its
 coordinates from the prompt alone. So one head of every decoder layer after the first
