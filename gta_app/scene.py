@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Sequence
+from typing import Protocol
 
 from drivers.camera_model import CameraModel, camera_model_from_table
 from drivers.sim.layout import Layout, LayoutSpec, ObjectChoice, fixed_layout, sample_layout
@@ -81,3 +82,22 @@ def target_object(task: str, names: Sequence[str]) -> str:
     if not found:
         raise ValueError(f"task {task!r} names no object of the simulated scene; objects: {', '.join(names)}")
     return max(found, key=len)
+
+
+class Looks(Protocol):
+    """What an object looks like: a setup's scene object or a drawn layout's."""
+
+    name: str
+    shape: str
+    color_rgb: tuple[int, int, int]
+    size_m: tuple[float, float]
+
+
+def look_alike_name(objects: Sequence[Looks], name: str) -> str:
+    """The words for `name` that the image supports: the shortest name of the objects that
+    look just like it."""
+    def looks(o: Looks) -> tuple:
+        return o.shape, tuple(o.color_rgb), tuple(o.size_m)
+
+    obj = next(o for o in objects if o.name == name)
+    return min((o.name for o in objects if looks(o) == looks(obj)), key=len)

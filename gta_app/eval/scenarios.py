@@ -14,7 +14,7 @@ import numpy as np
 
 from drivers.sim.layout import Layout
 from gta_app.config import AppConfig, ConfigError
-from gta_app.scene import scene_layout
+from gta_app.scene import look_alike_name, scene_layout
 from gta_app.scene_guidance import guidance_on, primary_box
 from gta_core.messages import Guidance
 
@@ -45,7 +45,8 @@ def episode_spec(config: AppConfig, scenario: str, seed: int, guidance: str = "n
     if scenario == "pick-each":
         layout = scene_layout(config, seed)
         intended = layout.names[int(np.random.default_rng([seed, 1]).integers(len(layout.names)))]
-        task, phrase, targets = f"pick the {intended}", intended, frozenset((intended,))
+        phrase = look_alike_name(config.scene.objects, intended)  # the words the image supports
+        task, targets = f"pick the {phrase}", frozenset(n for n in layout.names if n in _look_alikes(config, intended))
     else:
         twins = _red_cups(config)
         if scenario == "two-red-cups" and len(twins) < 2:
@@ -69,10 +70,15 @@ def episode_spec(config: AppConfig, scenario: str, seed: int, guidance: str = "n
     return replace(spec, guidance=given, guidance_flags=flags)
 
 
+def _look_alikes(config: AppConfig, name: str) -> list[str]:
+    """Object `name` of the setup and every object that looks just like it, in the setup's order."""
+    objects = config.scene.objects if config.scene else ()
+    words = look_alike_name(objects, name)
+    return [o.name for o in objects if look_alike_name(objects, o.name) == words]
+
+
 def _red_cups(config: AppConfig) -> list[str]:
     """The setup's red cup and every object that looks just like it, the red cup first."""
-    objects = {o.name: o for o in (config.scene.objects if config.scene else ())}
-    red = objects.get(RED_CUP)
-    if red is None:
+    if not any(o.name == RED_CUP for o in (config.scene.objects if config.scene else ())):
         raise ConfigError(f"the scenario needs an object named {RED_CUP!r} in the setup's [[scene.objects]]")
-    return [name for name, o in objects.items() if (o.shape, tuple(o.color_rgb)) == (red.shape, tuple(red.color_rgb))]
+    return _look_alikes(config, RED_CUP)

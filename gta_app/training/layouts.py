@@ -25,9 +25,7 @@ from __future__ import annotations
 
 import functools
 import random
-from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
@@ -38,7 +36,7 @@ from gta_app.export import COLUMNS, STATS_UNITS
 from gta_app.policy.action_space import ACTION_DIMS
 from gta_app.policy.cot import format_cot
 from gta_app.policy.prompt import build_instruction, to_model_box, to_model_point
-from gta_app.scene import scene_layout
+from gta_app.scene import look_alike_name, scene_layout
 from gta_app.scene_guidance import GUIDANCE_KINDS, grasp_pixel, guidance_on, primary_box, primary_view
 from gta_app.training.data import Sample
 from gta_app.training.patch_truth import Region
@@ -50,15 +48,6 @@ GUIDED_TWIN = 0.9
 GUIDED_OTHER = 0.3
 TWIN_TARGET = 0.6  # the share of layouts with look-alikes whose target is one of them
 MAX_REDRAWS = 20
-
-
-class Looks(Protocol):
-    """What an object looks like: a setup's scene object or a drawn layout's."""
-
-    name: str
-    shape: str
-    color_rgb: tuple[int, int, int]
-    size_m: tuple[float, float]
 
 
 @dataclass(frozen=True)
@@ -75,25 +64,16 @@ class LayoutDraw:
     picked: int  # the target's place in `regions`
 
 
-def look_alike_name(objects: Sequence[Looks], name: str) -> str:
-    """The words for `name` that the image supports: the shortest name of the objects that
-    look just like it."""
-    def looks(o: Looks) -> tuple:
-        return o.shape, tuple(o.color_rgb), tuple(o.size_m)
-
-    obj = next(o for o in objects if o.name == name)
-    return min((o.name for o in objects if looks(o) == looks(obj)), key=len)
-
-
 class LayoutData:
     """`count` rendered layouts of the simulated cell as CoT-only samples."""
 
     has_cot = True
 
-    def __init__(self, config: AppConfig, count: int, num_actions: int, resize_short_side: int | None = 256) -> None:
+    def __init__(self, config: AppConfig, count: int, num_actions: int, resize_short_side: int | None = 256,
+                 seed_base: int = LAYOUT_SEED_BASE) -> None:
         if count < 1:
             raise ValueError("--layouts must be at least 1")
-        self.config, self.count, self.num_actions = config, count, num_actions
+        self.config, self.count, self.num_actions, self.seed_base = config, count, num_actions, seed_base
         self.resize_short_side = resize_short_side
         self._cached_draw = functools.lru_cache(maxsize=4096)(self._first_fitting)  # instruction and sample share a draw
         primary = config.cameras[PRIMARY]
@@ -109,26 +89,26 @@ class LayoutData:
 
     @property
     def source(self) -> list[str]:
-        return [f"layouts of the simulated cell: {self.count} from seed {LAYOUT_SEED_BASE}"]
+        return [f"layouts of the simulated cell: {self.count} from seed {self.seed_base}"]
 
     def __len__(self) -> int:
         return self.count
 
     def draw(self, i: int) -> LayoutDraw:
-        """Sample i: the layout of seed LAYOUT_SEED_BASE + i, or, where that seed's objects do not
+        """Sample i: the layout of seed `seed_base` + i, or, where that seed's objects do not
         fit the area or one stands outside the primary view, of the next seed i + k * count."""
         return self._cached_draw(i)
 
     def _first_fitting(self, i: int) -> LayoutDraw:
         for k in range(MAX_REDRAWS):
             try:
-                return self._draw(i, LAYOUT_SEED_BASE + i + k * self.count)
+                return self._draw(i, self.seed_base + i + k * self.count)
             except ConfigError:
                 continue
         raise ConfigError(f"layout sample {i}: no seed of {MAX_REDRAWS} tried gave a layout with every object in view")
 
     def _draw(self, i: int, seed: int) -> LayoutDraw:
-        rng = np.random.default_rng([LAYOUT_SEED_BASE, i])
+        rng = np.random.default_rng([self.seed_base, i])
         layout = scene_layout(self.config, seed)
         twins = [n for n in layout.names if sum(self.words[m] == self.words[n] for m in layout.names) > 1]
         pool = twins if twins and rng.random() < TWIN_TARGET else list(layout.names)

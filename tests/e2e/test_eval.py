@@ -81,14 +81,20 @@ def test_the_default_scenario_counts_every_red_cup_of_the_layout() -> None:
         assert spec.targets == red and "red cup" in red
 
 
-def test_pick_each_names_one_present_object_and_only_it_counts() -> None:
-    intended = set()
-    for seed in range(20):
+def test_pick_each_names_one_present_object_by_its_looks_and_only_it_or_its_look_alike_counts() -> None:
+    intended, named = set(), set()
+    for seed in range(30):
         spec = episode_spec(CONFIG, "pick-each", seed)
-        assert spec.intended in spec.layout.names and spec.task == f"pick the {spec.intended}"
-        assert spec.targets == {spec.intended}
+        assert spec.intended in spec.layout.names
+        if spec.intended == "second red cup":  # no image tells it from the red cup: named and counted alike
+            assert spec.task == "pick the red cup" and spec.targets == {"red cup", "second red cup"}
+        else:
+            assert spec.task == f"pick the {spec.intended}"
+            look_alikes = {"red cup", "second red cup"} if spec.intended == "red cup" else {spec.intended}
+            assert spec.targets == look_alikes & set(spec.layout.names)
         intended.add(spec.intended)
-    assert len(intended) >= 3
+        named.add(spec.task)
+    assert len(intended) >= 4 and "second red cup" in intended and not any("second" in task for task in named)
 
 
 def test_two_red_cups_guidance_goes_on_the_intended_cup() -> None:
