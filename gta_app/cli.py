@@ -509,6 +509,9 @@ def train(
                                     "LeRobot v3 dataset directories to train on."),
     layouts: int | None = typer.Option(None, "--layouts", help="Instead of DATA: pretrain the reasoner alone (CoT only) on N "
                                        "layouts of the simulated cell, rendered offline with guidance and look-alikes."),
+    sim_demos: int | None = typer.Option(None, "--sim-demos", help="Instead of DATA: train on N demonstrations of the "
+                                         "simulated cell's scripted expert, planned and rendered offline (look-alikes, "
+                                         "guidance, corrections part-way)."),
     output: Path = typer.Option(..., "--output", "-o", help="Run directory: base-model/, ckpt-<step>/ and train.json."),
     steps: int = typer.Option(3000, "--steps", help="Optimizer steps in all (with --resume: up to this many)."),
     batch_size: int = typer.Option(4, "--batch-size", help="Samples per step."),
@@ -519,6 +522,9 @@ def train(
         None, "--resize-short-side", help="Train on views resized to NxN (bilinear; recorded in the checkpoint). "
         "Default: the export meta's resize_short_side."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in DIR from its newest checkpoint."),
+    decoded_cot: float = typer.Option(0.0, "--decoded-cot", min=0.0, max=1.0, help="Scheduled sampling: on this share "
+                                      "of the action samples the head reads the reasoner's own greedy CoT, as at run "
+                                      "time, instead of the true one."),
     init: Path | None = typer.Option(None, "--init", help="Start from the weights of another run's checkpoint (RUN/ckpt-N, "
                                      "e.g. of --layouts pretraining); the config and statistics stay this run's."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present), cpu or cuda."),
@@ -541,6 +547,7 @@ def train(
     from gta_app.training.layouts import LayoutData
     from gta_app.training.lerobot_data import LeRobotKeys
     from gta_app.training.loop import NUM_ACTIONS, RUN_FILE, TrainError, TrainSettings, check_run_dir, train as train_run
+    from gta_app.training.sim_demos import SimDemoData
 
     try:
         ranks = from_environment()
@@ -555,10 +562,10 @@ def train(
         time.sleep(QUIET_RANK_EXIT_DELAY_S)
         raise typer.Exit(EXIT_USAGE)
 
-    if bool(data) == (layouts is not None):
-        usage("give DATA (exports or LeRobot datasets) or --layouts N, one of the two")
-    if min(steps, batch_size, save_every, 1 if layouts is None else layouts) < 1 or not lr > 0:
-        usage("--steps, --batch-size, --save-every, --layouts and --lr must be positive")
+    if [bool(data), layouts is not None, sim_demos is not None].count(True) != 1:
+        usage("give DATA (exports or LeRobot datasets), --layouts N or --sim-demos N, one of the three")
+    if min(steps, batch_size, save_every, *(n for n in (layouts, sim_demos) if n is not None)) < 1 or not lr > 0:
+        usage("--steps, --batch-size, --save-every, --layouts, --sim-demos and --lr must be positive")
     if output.exists() and (output / RUN_FILE).is_file() != resume:
         usage(f"{output} holds a run: pass --resume to continue it, or choose another -o" if not resume
                else f"{output} holds no run to resume")
@@ -573,12 +580,15 @@ def train(
     except LaunchError as exc:
         _usage(f"rank {ranks.rank}: {exc}")  # this rank's own device: every rank says it
     try:
-        dataset: TrainingData | LayoutData
+        dataset: TrainingData | LayoutData | SimDemoData
         if layouts is not None:
             dataset = LayoutData(load_setup(config, {}), layouts, NUM_ACTIONS)
+        elif sim_demos is not None:
+            dataset = SimDemoData(load_setup(config, {}), sim_demos, NUM_ACTIONS)
         else:
             dataset = TrainingData(data, num_actions=NUM_ACTIONS, lerobot_keys=LeRobotKeys.parse(lerobot_map))
         settings = TrainSettings(steps=steps, batch_size=batch_size, lr=lr, save_every=save_every, seed=seed,
+                                 decoded_cot=decoded_cot,
                                  init=None if init is None else str(init.resolve()))
         side = resize_short_side if resize_short_side is not None else dataset.resize_short_side
         ranks.check_batch(batch_size, len(dataset))

@@ -57,7 +57,8 @@ _STATUS_ENABLED, _STATUS_COLLISION = 0x40, 0x10
 _ARM_NORMAL, _ARM_ESTOP, _ARM_OVER_LIMIT, _ARM_COMM_ERROR, _ARM_COLLISION = 0, 1, 4, 5, 7
 _DROP_SAG_RAD_S = 1.0  # unpowered joints 2 and 3 fall
 _DAMPED_SAG_RAD_S = 0.05  # quick stop: damping, the arm sinks slowly
-_GRIPPER_SPEED_M_S = 0.1
+GRIPPER_SPEED_M_S = 0.1  # the follower gripper's fastest travel
+LAG_S = 0.03  # the joints' first-order lag behind their targets
 _REACHED_TOL_RAD = 0.002
 FRAME_WIRE_S = 130e-6  # one 8-byte standard frame with stuffing at 1 Mbit/s
 
@@ -84,7 +85,7 @@ class SimPiper(BusNode):
         gripper0_m: float = 0.0,
         rate_hz: float = codec.FEEDBACK_RATE_HZ,
         low_rate_divider: int = 5,
-        lag_s: float = 0.03,
+        lag_s: float = LAG_S,
         seed: int = 0,
     ) -> None:
         super().__init__(channel, interface)
@@ -319,7 +320,7 @@ class SimPiper(BusNode):
         self._qd = qd
         self._q = np.clip(self._q + qd * dt, JOINT_LOWER_RAD, JOINT_UPPER_RAD)
         if self._gripper_enabled:
-            step = np.clip(self._gripper_target - self._gripper, -_GRIPPER_SPEED_M_S * dt, _GRIPPER_SPEED_M_S * dt)
+            step = np.clip(self._gripper_target - self._gripper, -GRIPPER_SPEED_M_S * dt, GRIPPER_SPEED_M_S * dt)
             stall = self.gripper_stall_m() if self.gripper_stall_m is not None and step < 0 else None
             self._gripper = float(self._gripper + step) if stall is None else max(self._gripper + step, min(self._gripper, stall))
 

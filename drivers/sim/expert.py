@@ -125,10 +125,12 @@ class PickPlan:
 
 
 def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_variant: str = "2deg", *,
-              place_at: tuple[float, float] | None = None) -> PickPlan:
+              place_at: tuple[float, float] | None = None,
+              approach_speed_rad_s: float = APPROACH_SPEED_RAD_S) -> PickPlan:
     """A pick of `obj` from the joints `q_now` and, given `place_at` (x, y on the table), its
     place there: carried over the spot, lowered onto the table, let go, the gripper raised.
-    ValueError names an object or a spot out of reach."""
+    The moves between places take the largest joint's travel at `approach_speed_rad_s` on
+    average (1.5 times that at their peak). ValueError names an object or a spot out of reach."""
     x, y, grasp_z = (float(c) for c in grasp_point(obj, table_height_m))
     seed = REACH_SEED.copy()
     seed[0] = math.atan2(y, x)
@@ -151,7 +153,7 @@ def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_var
     above = ik((x, y), yaw, grasp_z + ABOVE_M, seed)
     descent = line((x, y), yaw, grasp_z + ABOVE_M, grasp_z, above)
     lift = line((x, y), yaw, grasp_z, grasp_z + LIFT_M, descent[-1])
-    approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / APPROACH_SPEED_RAD_S)
+    approach_s = max(MIN_APPROACH_S, float(np.abs(above - q_now).max()) / approach_speed_rad_s)
     t = 0.0
     # Open at once: the fingers must be wide before they reach the object.
     segments = [_Segment(t, approach_s, np.stack([q_now, above]), (GRIPPER_MAX_M, GRIPPER_MAX_M))]
@@ -176,7 +178,7 @@ def plan_pick(obj: SceneObject, table_height_m: float, q_now: np.ndarray, fk_var
         carry_seed[0] = math.atan2(spot[1], spot[0])
         over = ik(spot, heading, grasp_z + LIFT_M, carry_seed)
         lower = line(spot, heading, grasp_z + LIFT_M, grasp_z + PLACE_CLEARANCE_M, over)
-        carry_s = max(MIN_APPROACH_S, float(np.abs(over - lift[-1]).max()) / APPROACH_SPEED_RAD_S)
+        carry_s = max(MIN_APPROACH_S, float(np.abs(over - lift[-1]).max()) / approach_speed_rad_s)
         segments.append(_Segment(t, carry_s, np.stack([lift[-1], over]), (0.0, 0.0)))
         t += carry_s
         segments.append(_Segment(t, DESCEND_S, lower, (0.0, 0.0)))

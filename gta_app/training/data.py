@@ -145,49 +145,21 @@ def _read_episode(path: Path, annotation_dir: Path, meta: Path) -> Episode:
     return Episode(path, instruction, states, annotation, gripper_2d)
 
 
-class TrainingData:
-    """The episodes of one or more exports, as (episode, frame) samples."""
+class EpisodeSamples:
+    """Whole episodes as (episode, frame) samples: the handler's candidate frames, chunks and views."""
 
     kinds: tuple[str, ...] = ()  # recorded views carry no truth of where things stand
+    resize_short_side: int | None = None
 
-    def __init__(self, exports: list[Path], num_actions: int, chunk_seconds: float = JointSpace.chunk_seconds,
-                 lerobot_keys: LeRobotKeys | None = None) -> None:
-        if not exports:
-            raise DataError("no training data given")
-        # lazy: lerobot_data imports this module (DataError, Episode)
-        from gta_app.training.lerobot_data import LeRobotKeys, is_lerobot_dataset, read_lerobot
-
-        self.num_actions, self.chunk_seconds = num_actions, chunk_seconds
-        lerobot = [Path(p) for p in exports if is_lerobot_dataset(Path(p))]
-        self.metas = [Path(p) if Path(p) in lerobot else meta_path(p) for p in exports]
-        self.episodes: list[Episode] = []
-        for root in lerobot:
-            self.episodes += read_lerobot(root, lerobot_keys or LeRobotKeys())
-        stats = None
-        if lerobot:  # one normalisation over all of them, as ensure_norm_stats computes it
-            stats = joint_norm_stats([np.column_stack([e.states[:, :6] * DEG_PER_RAD, e.states[:, 6]])
-                                      for e in self.episodes])
-        meta: dict = {}
-        for path in (p for p in self.metas if p not in lerobot):
-            meta = _read_meta(path)
-            if stats is not None and any(meta["joint_norm_stats"][k] != stats[k] for k in ("q01", "q99")):
-                raise DataError(f"{path}: its joint_norm_stats differ from {self.metas[0]}'s; export all recordings "
-                                "together so one normalisation covers them (a gta-app export and a LeRobot "
-                                "dataset never share one)")
-            stats = meta["joint_norm_stats"]
-            for episode in meta["datalist"]:
-                self.episodes.append(_read_episode(Path(episode), Path(meta["annotation_dir"]), path))
-        self.joint_norm_stats: dict = stats  # type: ignore[assignment]
-        self.resize_short_side: int | None = meta.get("resize_short_side")
+    def __init__(self, episodes: list[Episode], stats: dict, num_actions: int, chunk_seconds: float,
+                 has_cot: bool, where: str) -> None:
+        self.episodes, self.num_actions, self.chunk_seconds = episodes, num_actions, chunk_seconds
+        self.joint_norm_stats = stats
         self.space = JointSpace.from_stats(stats)
-        with_cot = [bool(e.annotation) for e in self.episodes]
-        if any(with_cot) and not all(with_cot):
-            raise DataError(f"{', '.join(map(str, self.metas))}: some episodes have chains of thought and some do not; "
-                            "train them separately (training the CoT, the reference skips every sample without one)")
-        self.has_cot = all(with_cot)
+        self.has_cot = has_cot
         self.index = [(e, k) for e, episode in enumerate(self.episodes) for k in self._frames(episode)]
         if not self.index:
-            raise DataError(f"{', '.join(map(str, self.metas))}: no episode is longer than {TRAINING_HORIZON} frames "
+            raise DataError(f"{where}: no episode is longer than {TRAINING_HORIZON} frames "
                             f"({TRAINING_HORIZON / RATE_HZ:.1f} s) with motion, so there is nothing to train on")
 
     def _frames(self, episode: Episode) -> list[int]:
@@ -205,14 +177,9 @@ class TrainingData:
         at = np.linspace(now, min(now + self.chunk_seconds, times[-1]), self.num_actions + 1)
         left = np.column_stack([np.interp(at, times, column) for column in self.space.normalize(episode.states).T])
         left[:, -1] = np.clip(left[:, -1], -1.0, 1.0)
-        out = np.zeros((len(at), ACTION_DIMS["joint"]), np.float32)
+        out: np.ndarray = np.zeros((len(at), ACTION_DIMS["joint"]), np.float32)
         out[:, self.space.joint_indices] = left
         return out
-
-    @property
-    def source(self) -> list[str]:
-        """What the run trains on, as its record names it."""
-        return [str(p.resolve()) for p in self.metas]
 
     def __len__(self) -> int:
         return len(self.index)
@@ -239,3 +206,46 @@ class TrainingData:
                                        gripper_2d_valid=episode.gripper_2d is not None))
         trajectory = self.trajectory(episode, frame)
         return Sample(e, frame, episode.task(frame), cot, primary, wrist, trajectory[0], trajectory[1:])
+
+
+class TrainingData(EpisodeSamples):
+    """The episodes of one or more exports, as (episode, frame) samples."""
+
+    def __init__(self, exports: list[Path], num_actions: int, chunk_seconds: float = JointSpace.chunk_seconds,
+                 lerobot_keys: LeRobotKeys | None = None) -> None:
+        if not exports:
+            raise DataError("no training data given")
+        # lazy: lerobot_data imports this module (DataError, Episode)
+        from gta_app.training.lerobot_data import LeRobotKeys, is_lerobot_dataset, read_lerobot
+
+        lerobot = [Path(p) for p in exports if is_lerobot_dataset(Path(p))]
+        self.metas = [Path(p) if Path(p) in lerobot else meta_path(p) for p in exports]
+        episodes: list[Episode] = []
+        for root in lerobot:
+            episodes += read_lerobot(root, lerobot_keys or LeRobotKeys())
+        stats = None
+        if lerobot:  # one normalisation over all of them, as ensure_norm_stats computes it
+            stats = joint_norm_stats([np.column_stack([e.states[:, :6] * DEG_PER_RAD, e.states[:, 6]])
+                                      for e in episodes])
+        meta: dict = {}
+        for path in (p for p in self.metas if p not in lerobot):
+            meta = _read_meta(path)
+            if stats is not None and any(meta["joint_norm_stats"][k] != stats[k] for k in ("q01", "q99")):
+                raise DataError(f"{path}: its joint_norm_stats differ from {self.metas[0]}'s; export all recordings "
+                                "together so one normalisation covers them (a gta-app export and a LeRobot "
+                                "dataset never share one)")
+            stats = meta["joint_norm_stats"]
+            for episode in meta["datalist"]:
+                episodes.append(_read_episode(Path(episode), Path(meta["annotation_dir"]), path))
+        self.resize_short_side = meta.get("resize_short_side")
+        where = ", ".join(map(str, self.metas))
+        with_cot = [bool(e.annotation) for e in episodes]
+        if any(with_cot) and not all(with_cot):
+            raise DataError(f"{where}: some episodes have chains of thought and some do not; "
+                            "train them separately (training the CoT, the reference skips every sample without one)")
+        super().__init__(episodes, stats, num_actions, chunk_seconds, all(with_cot), where)  # type: ignore[arg-type]
+
+    @property
+    def source(self) -> list[str]:
+        """What the run trains on, as its record names it."""
+        return [str(p.resolve()) for p in self.metas]

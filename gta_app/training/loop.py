@@ -55,6 +55,7 @@ class TrainSettings:
     save_every: int = 500
     seed: int = 0
     init: str | None = None  # a checkpoint of another run whose weights this run starts from
+    decoded_cot: float = 0.0  # the share of action samples whose head reads the reasoner's own CoT
 
 
 @dataclass
@@ -130,8 +131,8 @@ def check_run_dir(out_dir: Path, data: Samples, settings: TrainSettings,
         raise TrainError(f"{out_dir} is not a `gta-app train` directory ({run_file} is something else)")
     changed = [name for key, name in (("data", "DATA"), ("resize_short_side", "--resize-short-side"))
                if previous.get(key) != record[key]]
-    changed += [f"--{k.replace('_', '-')}" for k, v in previous["settings"].items()
-                if k != "steps" and record["settings"][k] != v]
+    before = asdict(TrainSettings()) | previous["settings"]  # a setting newer than the run: its default then
+    changed += [f"--{k.replace('_', '-')}" for k, v in record["settings"].items() if k != "steps" and before.get(k) != v]
     if changed:
         raise TrainError(f"{out_dir} holds a run with other {', '.join(changed)}; resume it as it was or "
                          "choose another -o")
@@ -224,9 +225,10 @@ def _start_from(loaded: LoadedCheckpoint, init: Path, base: Path) -> None:
         raise TrainError(f"--init {init}: its weights do not fit this run's model ({str(exc).splitlines()[0]})") from None
 
 
-def _patch_truth(loaded: LoadedCheckpoint, data: Samples, state: dict | None) -> PatchTruth | None:
-    """The probe of `patch_truth` where the data knows what stands where (None: it does not),
-    seeded with the run, or as the resumed run left it."""
+def _patch_truth(loaded: LoadedCheckpoint, data: Samples, state: dict | None, init: str | None) -> PatchTruth | None:
+    """The probe of `patch_truth` where the data knows what stands where (None: it does not):
+    as the resumed run left it, else `--init`'s run's probe where it trained one for the same
+    kinds of object (so the tower's tokens keep the meaning it gave them), else seeded with the run."""
     if not data.kinds:
         return None
     vision = loaded.vlm.config.vision_config
@@ -237,6 +239,10 @@ def _patch_truth(loaded: LoadedCheckpoint, data: Samples, state: dict | None) ->
             raise TrainError("the run's newest checkpoint has no patch-truth probe to resume; it was trained by "
                              "another version: start a new run")
         truth.load_state_dict(state[PATCH_TRUTH_STATE])
+    elif init is not None and (Path(init) / STATE_FILE).is_file():
+        probe = torch.load(Path(init) / STATE_FILE, weights_only=False).get(PATCH_TRUTH_STATE)
+        if probe is not None and all(probe[k].shape == v.shape for k, v in truth.state_dict().items()):
+            truth.load_state_dict(probe)
     return truth
 
 
@@ -260,7 +266,7 @@ def train(data: Samples, out_dir: Path, settings: TrainSettings, *, resize_short
     out_dir = Path(out_dir)
     torch.manual_seed(settings.seed)
     loaded, step, state = _start(out_dir, data, settings, resize_short_side, device, ranks)
-    truth = _patch_truth(loaded, data, state)
+    truth = _patch_truth(loaded, data, state, settings.init)
     parameters = [p for module in (loaded.vlm, loaded.head, truth) if module is not None for p in module.parameters()]
     unique = list({id(p): p for p in parameters}.values())  # the tied embedding once
     optimizer = torch.optim.AdamW(unique, lr=settings.lr, weight_decay=settings.weight_decay)
@@ -271,7 +277,7 @@ def train(data: Samples, out_dir: Path, settings: TrainSettings, *, resize_short
         rng.setstate(state["python_rng"])
         torch.set_rng_state(state["torch_rng"])
         generator.set_state(state["noise_rng"])
-    objective = ranks.objective(Objective(loaded, truth=truth), loaded)
+    objective = ranks.objective(Objective(loaded, truth=truth, decoded_share=settings.decoded_cot), loaded)
     loaded.vlm.train()
     loaded.head.train()
     last = out_dir / f"ckpt-{step}"

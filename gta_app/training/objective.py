@@ -21,6 +21,10 @@
   `PATCH_LOSS_WEIGHT` and `GROUNDING_LOSS_WEIGHT`; neither is in the reference).
 - Data without chains of thought (`use_cot_training` off) has no labelled token: the CoT
   term is zero and the head reads the prompt and image alone, as the reference trains then.
+- Scheduled sampling (`decoded_share`, not in the reference): on that share of the action
+  samples the head reads the reasoner's own greedy chain of thought (decoded without a
+  gradient from the sample's prompt, then run teacher-forced), as it will at run time, while
+  the CoT term still learns the true one. Which samples is drawn from each sample's seed.
 - Each sample's noise and dropout come from its own seed, drawn from the batch's generator,
   so a data-parallel rank computing part of a global batch (`BatchShard`) gets exactly the
   terms one device gets for those samples.
@@ -28,11 +32,13 @@
 
 from __future__ import annotations
 
+import random
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
+from transformers import DynamicCache
 from transformers.models.qwen3_vl.modeling_qwen3_vl import BaseModelOutputWithDeepstackFeatures
 
 from gta_app.policy.checkpoint import LoadedCheckpoint
@@ -101,14 +107,17 @@ def labelled_tokens(encoded: Encoded) -> int:
 class Objective:
     """CoT cross-entropy plus flow matching, on one loaded checkpoint's modules."""
 
-    def __init__(self, loaded: LoadedCheckpoint, cot_loss_weight: float = 1.0, truth: PatchTruth | None = None) -> None:
+    def __init__(self, loaded: LoadedCheckpoint, cot_loss_weight: float = 1.0, truth: PatchTruth | None = None,
+                 decoded_share: float = 0.0) -> None:
         self.vlm, self.head, self.space = loaded.vlm, loaded.head, loaded.action_space
         self.layers = loaded.feature_layers
         self.cot_loss_weight = cot_loss_weight
         self.truth = truth
+        self.decoded_share = decoded_share
         if truth is not None:  # the grounding term reads attention weights, which only eager attention returns
             self.vlm.set_attn_implementation({"text_config": "eager"})
         self.box_start_id, self.cot_end_id = loaded.tokenizer.convert_tokens_to_ids([BOX_START, COT_END])
+        self.cot_max_length = loaded.cot_max_length
         self.grid_inputs = GridInputs(self.vlm.model.visual)
         self.image_token_id = self.vlm.config.image_token_id
         self.device = next(self.head.parameters()).device
@@ -133,6 +142,29 @@ class Objective:
                        output_hidden_states=acts, output_attentions=attentions, use_cache=False)
         features = torch.stack([out.hidden_states[i] for i in self.layers]).mean(dim=0)[0] if acts else None
         return TeacherForced(out.logits[0], features, out.attentions if attentions else None)
+
+    @torch.no_grad()
+    def decoded(self, encoded: Encoded, image: BaseModelOutputWithDeepstackFeatures) -> Encoded:
+        """The sample as the head meets it at run time: its prompt and the reasoner's own greedy
+        chain of thought up to `<|cot_end|>`, with no CoT labels and no truth."""
+        start = int((encoded.labels[0] != IGNORE).nonzero()[0])  # <|cot_start|>, the prompt's last token
+        prompt = encoded.input_ids[:, : start + 1].to(self.device)
+        token_types = (prompt == self.image_token_id).to(torch.int32)
+        positions, delta = self.vlm.model.get_rope_index(prompt, token_types,
+                                                         image_grid_thw=encoded.primary.grid_thw.to(self.device))
+        cache = DynamicCache(config=self.vlm.config.text_config)
+        out = self.vlm(input_ids=prompt, position_ids=positions, mm_encoder_outputs={"image": image}, cache=cache,
+                       use_cache=True, logits_to_keep=1)
+        tokens: list[int] = []
+        while len(tokens) < self.cot_max_length:
+            tokens.append(int(out.logits[0, -1].argmax()))
+            if tokens[-1] == self.cot_end_id:
+                break
+            at = torch.full((3, 1, 1), prompt.shape[1] + len(tokens) - 1 + int(delta[0, 0]), device=self.device)
+            out = self.vlm(input_ids=torch.tensor([[tokens[-1]]], device=self.device), position_ids=at, cache=cache,
+                           use_cache=True)
+        ids = torch.cat([encoded.input_ids[:, : start + 1], torch.tensor([tokens])], dim=1)
+        return replace(encoded, input_ids=ids, labels=torch.full_like(ids, IGNORE), regions=(), picked=None)
 
     def _wrist(self, patches: Patches) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The wrist view's tokens, zeros for views no camera gives, and the mask hiding them."""
@@ -176,6 +208,8 @@ class Objective:
                 grounding = grounding + GROUNDING_LOSS_WEIGHT * looks / size
             if features is None:  # a CoT-only sample
                 continue
+            if self.decoded_share and labelled_tokens(encoded) and random.Random(seeds[b]).random() < self.decoded_share:
+                features = self.teacher_forced(self.decoded(encoded, image), image).features
             action = encoded.action.to(self.device)[None]
             noise = torch.randn(action.shape, generator=torch.Generator().manual_seed(seeds[b])).to(self.device)
             tb = t[b : b + 1].to(self.device)

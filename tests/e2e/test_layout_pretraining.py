@@ -19,8 +19,9 @@ from gta_app.config import load_config
 from gta_app.policy.checkpoint import load_checkpoint
 from gta_app.policy.cot import model_to_pixels, parse_cot
 from gta_app.policy.prompt import to_model_box
+from gta_app.scene import look_alike_name
 from gta_app.scene_guidance import primary_box
-from gta_app.training.layouts import GUIDED_TWIN, LayoutData, look_alike_name
+from gta_app.training.layouts import GUIDED_TWIN, LayoutData
 from gta_app.training.data import TrainingData
 from gta_app.training.loop import (NUM_ACTIONS, PATCH_TRUTH_STATE, STATE_FILE, TrainError, TrainSettings,
                                    sine_position_table, train)
@@ -167,7 +168,7 @@ def test_the_command_pretrains_and_refuses_mixed_data(tmp_path: Path) -> None:
     load_checkpoint(out / "ckpt-2", out / "base-model")  # strictly, as run and eval load it
     for args in (["train", "-o", str(tmp_path / "none")], ["train", str(tmp_path), "--layouts", "5", "-o", str(tmp_path / "both")]):
         refused = runner.invoke(app, args)
-        assert refused.exit_code == 2 and "give DATA (exports or LeRobot datasets) or --layouts N" in refused.output
+        assert refused.exit_code == 2 and "give DATA (exports or LeRobot datasets), --layouts N or --sim-demos N" in refused.output
     refused = runner.invoke(app, ["train", "--layouts", "0", "-o", str(tmp_path / "zero")])
     assert refused.exit_code == 2 and "--layouts" in refused.output
     assert not any((tmp_path / name).exists() for name in ("none", "both", "zero"))
