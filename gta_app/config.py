@@ -84,6 +84,12 @@ class ControlConfig(Section):
     rate_hz: Annotated[float, Field(ge=10.0, le=1000.0)] = 200.0
     blend_s: Annotated[float, Field(ge=0.0, le=2.0)] = 0.25
     ease_in_s: Annotated[float, Field(ge=0.0, le=10.0)] = 2.0
+    # How long a chunk is executed before a newer one replaces it (a new epoch's at once): its
+    # execution horizon. 0: every chunk as soon as it arrives.
+    execute_s: Annotated[float, Field(ge=0.0, le=3.0)] = 0.0
+    # Over how long each chunk's start is pulled onto the arm state it was planned from
+    # (runtime/anchoring.py). 0: chunks run as the policy wrote them.
+    anchor_s: Annotated[float, Field(ge=0.0, le=3.0)] = 0.0
     gil_switch_interval_s: Annotated[float, Field(gt=0.0, le=0.005)] = 0.0005
     # SCHED_FIFO priority of the control thread (needs CAP_SYS_NICE or an rtprio limit; when
     # refused, the loop says so and runs at normal priority). 0: never ask.

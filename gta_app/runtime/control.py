@@ -4,8 +4,12 @@ Every tick (on the absolute deadlines of its `LoopClock`, `runtime/tick_clock.py
 also holds the timing knobs and records each wake-up's lateness) the loop samples the
 trajectory being executed at wall-clock "now", passes it through the safety filter and sends
 it. A submitted chunk replaces the pending one (latest wins) and is started at the next tick
-by blending from what is being executed over `blend_s`; on start and after resume the first
-chunk eases in from the measured pose over `ease_in_s` instead. With nothing valid to
+by blending from what is being executed over `blend_s`, once the chunk being executed has
+run for `execute_s` (its execution horizon, as LeRobot's `n_action_steps` and real-time
+chunking's; 0: at once); on start and after resume the first chunk eases in from the
+measured pose over `ease_in_s` instead. A chunk's first steps are planned from a state its
+policy saw, and a policy whose chunks start a little behind the arm undoes, chunk after
+chunk, what the last one did: executed for its horizon, each chunk makes its progress. With nothing valid to
 execute (no chunk, chunk exhausted, hold requested, watchdog tripped) the loop keeps
 commanding the held pose: it never stops sending and never disables the motors.
 
@@ -127,6 +131,7 @@ class ControlLoop:
         rate_hz: float = 200.0,
         blend_s: float = 0.2,
         ease_in_s: float = 1.0,
+        execute_s: float = 0.0,
         spin_s: float = 0.0005,
         realtime_priority: int | None = None,
         gil_switch_interval_s: float | None = None,
@@ -136,13 +141,13 @@ class ControlLoop:
         on_command: Callable[[JointCommand], None] | None = None,
         on_event: Callable[[Event], None] | None = None,
     ) -> None:
-        if rate_hz <= 0 or blend_s < 0 or ease_in_s < 0 or spin_s < 0:
+        if rate_hz <= 0 or min(blend_s, ease_in_s, execute_s, spin_s) < 0:
             raise ValueError(
-                f"rate_hz must be > 0 and blend_s, ease_in_s, spin_s >= 0 "
-                f"(got {rate_hz}, {blend_s}, {ease_in_s}, {spin_s})"
+                f"rate_hz must be > 0 and blend_s, ease_in_s, execute_s, spin_s >= 0 "
+                f"(got {rate_hz}, {blend_s}, {ease_in_s}, {execute_s}, {spin_s})"
             )
         self._arm, self._safety = arm, safety
-        self.blend_s, self.ease_in_s = blend_s, ease_in_s
+        self.blend_s, self.ease_in_s, self.execute_s = blend_s, ease_in_s, execute_s
         self._clock = LoopClock(rate_hz, spin_s=spin_s, realtime_priority=realtime_priority,
                                 gil_switch_interval_s=gil_switch_interval_s)
         self._counts = LoopCounts()
@@ -268,7 +273,7 @@ class ControlLoop:
                 self._enter_hold()
         else:
             self._holding = False
-            if self._inbox.pending is not None:
+            if self._inbox.pending is not None and self._horizon_done(now_ns):
                 pending = self._inbox.take()
                 if pending is not None:
                     self._consider(pending, now_ns)
@@ -330,6 +335,11 @@ class ControlLoop:
         self._counts.holds += 1
         self._chunk = None
         self._active = HoldTrajectory(self._previous)
+
+    def _horizon_done(self, now_ns: int) -> bool:
+        """Whether a pending chunk may start: nothing is executed from a chunk (before the first,
+        after a hold, an exhausted chunk or a new epoch), or the one executed has run `execute_s`."""
+        return self._chunk is None or now_ns - self._chunk_started_ns >= self.execute_s * 1e9
 
     def _consider(self, chunk: ActionChunk, now_ns: int) -> None:
         """Start `chunk` now if it is of the current epoch and still has future actions."""

@@ -329,7 +329,7 @@ class Session:
         control = self.config.control
         return ControlLoop(
             self.cell.arm, safety_filter(self.config),
-            rate_hz=control.rate_hz, blend_s=control.blend_s, ease_in_s=control.ease_in_s,
+            rate_hz=control.rate_hz, blend_s=control.blend_s, ease_in_s=control.ease_in_s, execute_s=control.execute_s,
             realtime_priority=control.realtime_priority or None,
             gil_switch_interval_s=control.gil_switch_interval_s,
             cameras=list(self.cell.cameras.values()), reasoning=self.cache,
@@ -507,6 +507,7 @@ class Session:
             num_threads=p.torch_threads, device=p.actor_device, crash_at_s=crash.get("actor-crash"),
             primary_camera=self.cell.cameras["primary"] if self.policy.needs_primary_frame else None,
             warm_up=lambda: self.policy.prepare_actor(self._image_size(), steps=p.flow_steps),
+            anchor_s=self.config.control.anchor_s,
         )
         self.policy.on_note = functools.partial(self.event, "policy")  # recompiles or fallbacks mid-run
         return self.reasoner, self.actor

@@ -20,6 +20,7 @@ import torch
 from drivers.base import Arm, Camera
 from gta_app.policy.action_space import ee6d_to_poses
 from gta_app.policy.contract import Acts, Reasons
+from gta_app.runtime.anchoring import anchored
 from gta_app.runtime.control import ControlLoop
 from gta_core.clock import wall_ns
 from gta_core.messages import ActionChunk, ArmState, Event, Frame, ReasoningState, frozen_array
@@ -311,7 +312,8 @@ class ActorWorker(Worker):
     With `ik` set the policy emits ee6d chunks (N x 10), converted here to joint targets
     seeded from the measured joints (IK is too slow for the control tick); the control
     loop's safety filter then treats them like any joint chunk. With `primary_camera` set
-    (dual-frequency checkpoints) the newest primary frame is passed too.
+    (dual-frequency checkpoints) the newest primary frame is passed too. With `anchor_s` each
+    joint chunk's start is pulled onto the arm state it was planned from (`anchoring.py`).
     """
 
     name = "actor"
@@ -336,12 +338,14 @@ class ActorWorker(Worker):
         stop_event: threading.Event | None = None,
         primary_camera: Camera | None = None,
         warm_up: Callable[[], str | None] | None = None,
+        anchor_s: float = 0.0,
     ) -> None:
         super().__init__(
             on_event=on_event, num_threads=num_threads, device=device, crash_at_s=crash_at_s, stop_event=stop_event,
             warm_up=warm_up,
         )
         self._policy = policy
+        self._anchor_s = anchor_s
         self._camera = wrist_camera
         self._primary = primary_camera
         self._arm = arm
@@ -376,7 +380,10 @@ class ActorWorker(Worker):
             chunk = self._policy.act(frame, arm_state, reasoning, steps=self._steps)
         else:
             chunk = self._policy.act(frame, arm_state, reasoning, steps=self._steps, primary_frame=primary)
-        return chunk if self._ik is None else self._to_joints(chunk, arm_state)
+        joints = chunk if self._ik is None else self._to_joints(chunk, arm_state)
+        if joints is None or not self._anchor_s:
+            return joints
+        return anchored(joints, np.append(arm_state.q, arm_state.gripper_m), self._anchor_s)
 
     def _deliver(self, chunk: ActionChunk) -> None:
         self._control.submit(chunk)

@@ -79,6 +79,30 @@ def test_hand_over_blends_without_a_jump_and_ends_on_the_new_chunk():
     assert loop.stats().active_chunk.reasoning_version == 2 and not loop.stats().blending
 
 
+def test_a_chunk_runs_its_execution_horizon_before_a_newer_one_replaces_it_but_a_new_epoch_at_once():
+    arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
+    epoch = [0]
+    loop = make_loop(arm, execute_s=0.5, epoch=lambda: epoch[0])
+    t = 1_000_000_000_000
+    started = []  # (tick, version) of each chunk the loop started
+    for i in range(300):  # a chunk every 0.1 s (20 ticks) for 1.5 s
+        if i % 20 == 0:
+            loop.submit(ramp(t, version=i // 20 + 1, epoch=epoch[0]))
+        if i == 250:
+            epoch[0] = 1  # the operator's guidance: its first chunk arrives at tick 260
+        loop.step(t)
+        version = loop.stats().active_chunk.reasoning_version if loop.stats().active_chunk else None
+        if version is not None and (not started or started[-1][1] != version):
+            started.append((i, version))
+        t += TICK_NS
+    # Started at once, then the newest pending chunk each time the running one has run 0.5 s;
+    # the new epoch's first chunk as soon as it arrives.
+    assert started == [(0, 1), (100, 6), (200, 11), (260, 14)]
+    assert loop.stats().chunks_started == 4
+    with pytest.raises(ValueError, match="execute_s"):
+        make_loop(arm, execute_s=-0.1)
+
+
 def test_chunks_of_an_older_epoch_or_entirely_past_are_not_started():
     arm = FakeArm(q=HOME[:6], gripper_m=HOME[6])
     epoch = [2]

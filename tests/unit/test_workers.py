@@ -519,3 +519,21 @@ def test_on_simulated_time_an_injected_crash_ends_the_worker_at_its_simulated_mo
     # cycle boundary (the first tick is 5 ms in; thoughts at 0.505, 1.005 and 1.505 s).
     assert [e.kind for e in events] == ["fault"] and events[0].stamp_ns == sim.origin_ns + 1_505_000_000
     assert cache.latest().version == 3
+
+
+def test_the_actor_anchors_each_chunk_on_the_arm_state_it_planned_from():
+    wrist, cache, arm = FakeCamera("wrist"), ReasoningCache(), FakeArm()
+    cache.publish(ReasoningState(1, 0, wall_ns(), "", "", None, None))
+    policy, loop = FakePolicy(), Submissions()
+    arm.q = arm.q + 0.2
+    worker = ActorWorker(policy, wrist, arm, cache, loop, anchor_s=0.5)
+    wrist.push()
+    worker.start()
+    assert wait_until(lambda: len(loop.chunks) >= 2)
+    worker.stop()
+    state = np.append(arm.q, arm.gripper_m)
+    for chunk in loop.chunks:
+        a = np.asarray(chunk.actions)
+        # The fake's chunk would put the arm one step behind the state at its observation; anchored, on it.
+        assert np.allclose(2 * a[0] - a[1], state) and not np.allclose(a[0], state)
+
