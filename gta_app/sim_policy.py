@@ -1,7 +1,7 @@
 """The simulated cell's trained policy, shipped in `gta_app/assets/`: what `run` and `eval`
 use on the simulated cell when no checkpoint is given, so the quick start's episode goes
-for the red cup. `bench/README.md` has the commands that recorded, exported, trained and
-evaluated it, and its figures."""
+for the red cup. `bench/README.md` has the commands that trained it (layouts, then
+demonstrations, both rendered offline) and evaluated it, and its figures."""
 
 from __future__ import annotations
 
