@@ -15,10 +15,13 @@ pick box and the affordance point. What a layout sample lacks, an episode adds:
   never saw), and its states are the follower's (`follow`: the firmware's lag, those speed
   limits, the gripper's travel, the fingers stopping on the object), 30 rows a second, held
   for a chunk's span after the lift so every moving frame has a whole chunk after it.
-- The fingers close `SQUEEZE_M` past the object's width. The head's gripper target is the
-  opening it learnt, and an opening of exactly the object's width, reached a little late,
-  leaves the fingers beside it as the arm lifts; a target past it closes them on it (the
-  firmware stops them at its width).
+- The fingers are told to close `SQUEEZE_M` past the object's width, and stop at it. The
+  head's gripper target is the opening it learnt, and an opening of exactly the object's
+  width, reached a little late, leaves the fingers beside it as the arm lifts; a target past
+  it closes them on it. So the chunks (`DemoEpisode.targets`) carry the squeeze, and the
+  arm state and the views (`DemoEpisode.states`) the fingers stopped on the object, as the
+  firmware reports them: taught that the lift starts once the fingers read 5 mm past the
+  width, a head that sees them stopped at it asks for "a little more, then lift" forever.
 - The expert's pauses are cut out (the settling before the fingers close, the fingers
   stopped on the object before the lift). The head's chunks are the states to come, and a
   state that stands still says nothing of how long it has stood: taught "wait 0.2 s, then
@@ -33,6 +36,7 @@ pick box and the affordance point. What a layout sample lacks, an episode adds:
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import random
 from dataclasses import dataclass
@@ -66,36 +70,40 @@ STEPS_PER_ROW = 7  # the follower's control cycle, 210 Hz: the firmware's 200 Hz
 
 @dataclass(frozen=True)
 class DemoEpisode:
-    """Episode i: its drawn layout and target, and the follower's states over the pick."""
+    """Episode i: its drawn layout and target, and the follower over the pick."""
 
     draw: LayoutDraw
-    states: np.ndarray  # [T, 7] rad x6, gripper m, at RATE_HZ
+    states: np.ndarray  # [T, 7] rad x6, gripper m, at RATE_HZ: as the follower reports them
+    targets: np.ndarray  # [T, 7] the same with the gripper as it was told to close: the chunks' rows
 
 
 def follow(plan: PickPlan, q0: np.ndarray, gripper0_m: float, width_m: float, seconds: float,
-           max_velocity_rad_s: np.ndarray | float = MAX_JOINT_SPEED_RAD_S) -> np.ndarray:
-    """[T, 7] states at RATE_HZ of the follower tracking `plan` from (q0, gripper0_m) for
-    `seconds`: first-order lag and the speed cap on the joints (the firmware's, or the app's
-    lower one), the gripper at its fastest travel, and its fingers stopped by the object
-    (`width_m`) once the descent is done.
-    Before the plan's end a row that has not moved `PAUSE_EPS` from the last one kept is
-    left out: the pauses are cut."""
+           max_velocity_rad_s: np.ndarray | float = MAX_JOINT_SPEED_RAD_S) -> tuple[np.ndarray, np.ndarray]:
+    """(states, targets), each [T, 7] at RATE_HZ, of the follower tracking `plan` from
+    (q0, gripper0_m) for `seconds`: first-order lag and the speed cap on the joints (the
+    firmware's, or the app's lower one), the gripper at its fastest travel. Once the descent
+    is done the fingers stop on the object (`width_m`) in `states`, and go on to
+    `SQUEEZE_M` past it in `targets`. Before the plan's end a row that has not moved
+    `PAUSE_EPS` from the last one kept is left out: the pauses are cut."""
     dt = 1.0 / (RATE_HZ * STEPS_PER_ROW)
     grasp_s = plan.segments[1].end_s
     q, gripper = np.array(q0, dtype=np.float64), float(gripper0_m)
     vmax = np.minimum(max_velocity_rad_s, MAX_JOINT_SPEED_RAD_S)
-    rows: list[list[float]] = []
+    states: list[list[float]] = []
+    targets: list[list[float]] = []
     for n in range(round(seconds * RATE_HZ) * STEPS_PER_ROW):
         t = n * dt
-        row = [*q, gripper]
-        if n % STEPS_PER_ROW == 0 and (not rows or t >= plan.duration_s or np.abs(np.subtract(row, rows[-1])).max() > PAUSE_EPS):
-            rows.append(row)
+        target = [*q, gripper]
+        if n % STEPS_PER_ROW == 0 and (not targets or t >= plan.duration_s
+                                       or np.abs(np.subtract(target, targets[-1])).max() > PAUSE_EPS):
+            targets.append(target)
+            states.append([*q, max(gripper, width_m) if t >= grasp_s else gripper])
         target_q, target_gripper = plan.at(t)
         q = q + np.clip((target_q - q) / LAG_S, -vmax, vmax) * dt
         step = float(np.clip(target_gripper - gripper, -GRIPPER_SPEED_M_S * dt, GRIPPER_SPEED_M_S * dt))
         floor = width_m - SQUEEZE_M if t >= grasp_s else 0.0
         gripper = max(gripper + step, min(gripper, floor))
-    return np.array(rows)
+    return np.array(states), np.array(targets)
 
 
 class SimDemoData(EpisodeSamples):
@@ -110,8 +118,8 @@ class SimDemoData(EpisodeSamples):
         self.kinds, self.resize_short_side = self.layouts.kinds, self.layouts.resize_short_side
         self.cameras = camera_models(config)
         self.demos = [self._demo(i) for i in range(count)]
-        episodes = [Episode(Path(f"demo-{i}"), d.draw.task, d.states, {}, None) for i, d in enumerate(self.demos)]
-        stats = joint_norm_stats([np.column_stack([d.states[:, :6] * DEG_PER_RAD, d.states[:, 6]]) for d in self.demos])
+        episodes = [Episode(Path(f"demo-{i}"), d.draw.task, d.targets, {}, None) for i, d in enumerate(self.demos)]
+        stats = joint_norm_stats([np.column_stack([d.targets[:, :6] * DEG_PER_RAD, d.targets[:, 6]]) for d in self.demos])
         self._views = functools.lru_cache(maxsize=8)(self._render)
         super().__init__(episodes, stats, num_actions, chunk_seconds, True, self.source[0])
 
@@ -127,7 +135,7 @@ class SimDemoData(EpisodeSamples):
         limits = np.array(self.config.limits.max_velocity_rad_s)
         speed = float(limits.min()) / SMOOTHSTEP_PEAK * SPEED_MARGIN  # every move's peak under the app's limit
 
-        def pick(obj: SceneObject, q: np.ndarray, gripper: float, seconds_after: float | None) -> np.ndarray:
+        def pick(obj: SceneObject, q: np.ndarray, gripper: float, seconds_after: float | None) -> tuple[np.ndarray, np.ndarray]:
             plan = plan_pick(obj, table, q, variant, approach_speed_rad_s=speed)
             until = plan.segments[0].end_s if seconds_after is None else plan.duration_s + seconds_after
             return follow(plan, q, gripper, obj.width_m, until, limits)
@@ -135,10 +143,10 @@ class SimDemoData(EpisodeSamples):
         q0, gripper0 = np.array(layout.start_q_rad), 0.0
         others = [n for n in layout.names if n != draw.target]
         if others and rng.random() < CORRECTION:  # part-way to another object when the episode starts
-            rows = pick(layout.named(others[int(rng.integers(len(others)))]), q0, gripper0, None)  # its approach
+            rows, _ = pick(layout.named(others[int(rng.integers(len(others)))]), q0, gripper0, None)  # its approach
             start = rows[int(rng.integers(len(rows) // 4, len(rows)))]
             q0, gripper0 = start[:6], float(start[6])
-        return DemoEpisode(draw, pick(layout.named(draw.target), q0, gripper0, JointSpace.chunk_seconds))
+        return DemoEpisode(draw, *pick(layout.named(draw.target), q0, gripper0, JointSpace.chunk_seconds))
 
     def _render(self, e: int, frame: int) -> tuple[np.ndarray, np.ndarray, CoT, tuple, int | None]:
         """Frame `frame` of episode e: both views, its CoT, and every object's region in the
@@ -168,6 +176,7 @@ class SimDemoData(EpisodeSamples):
     def sample(self, i: int) -> Sample:
         e, frame = self.index[i]
         primary, wrist, cot, regions, picked = self._views(e, frame)
-        trajectory = self.trajectory(self.episodes[e], frame)
-        return Sample(e, frame, self.demos[e].draw.task, format_cot(cot), primary, wrist, trajectory[0],
-                      trajectory[1:], regions, picked)
+        episode = self.episodes[e]
+        chunk = self.trajectory(episode, frame)[1:]
+        proprio = self.trajectory(dataclasses.replace(episode, states=self.demos[e].states), frame)[0]
+        return Sample(e, frame, self.demos[e].draw.task, format_cot(cot), primary, wrist, proprio, chunk, regions, picked)

@@ -47,21 +47,29 @@ def test_the_follower_moves_no_faster_than_the_arm_stops_on_the_object_and_never
     obj = layout.objects[0]
     q0 = np.array(layout.start_q_rad)
     plan = plan_pick(obj, TABLE, q0, CONFIG.arm.fk_variant)
-    unlimited = np.abs(np.diff(follow(plan, q0, 0.0, obj.width_m, 2.0), axis=0))[:, :6].max(axis=0)
+    unlimited = np.abs(np.diff(follow(plan, q0, 0.0, obj.width_m, 2.0)[0], axis=0))[:, :6].max(axis=0)
     assert (unlimited > LIMITS / RATE_HZ).any()  # the recorded expert's approach is faster than the app moves
-    rows = follow(plan, q0, 0.0, obj.width_m, plan.duration_s + 1.0, LIMITS)  # as fast as the app lets the arm move
+    rows, targets = follow(plan, q0, 0.0, obj.width_m, plan.duration_s + 1.0, LIMITS)  # as fast as the app lets the arm move
+    assert rows.shape == targets.shape and np.array_equal(rows[:, :6], targets[:, :6])
     assert np.allclose(rows[0], [*q0, 0.0])
     step = np.abs(np.diff(rows, axis=0))
+    opened = int(np.argmax(targets[:, 6]))
+    closed = opened + np.flatnonzero(np.isclose(targets[opened:, 6], obj.width_m - SQUEEZE_M))  # told to squeeze it
     assert (step[:, :6].max(axis=0) <= LIMITS / RATE_HZ + PAUSE_EPS).all()
     assert step[:, :6].max() <= MAX_JOINT_SPEED_RAD_S / RATE_HZ
     assert step[:, 6].max() <= GRIPPER_SPEED_M_S / RATE_HZ + PAUSE_EPS
     hold = round(RATE_HZ)  # the second after the plan's end
-    assert step[: -hold].max(axis=1).min() > PAUSE_EPS  # every row before it moves
+    moving = np.abs(np.diff(targets, axis=0))[: -hold].max(axis=1) > PAUSE_EPS
+    assert moving.all()  # every row before it moves toward the next
+    standing = np.flatnonzero(step[: -hold].max(axis=1) <= PAUSE_EPS)  # the state stands only while the fingers squeeze
+    stopped = opened + int(np.flatnonzero(np.isclose(rows[opened:, 6], obj.width_m))[0])
+    assert len(standing) and set(standing) <= set(range(stopped, closed[0]))
     assert step[-hold // 2 :].max() < PAUSE_EPS  # then it comes to rest and holds
     # The expert settles 0.2 s before closing and 0.2 s before lifting, and its fingers stand on the object a while.
     assert len(rows) - hold < (plan.duration_s - 0.5) * RATE_HZ
-    closed = np.flatnonzero(np.isclose(rows[:, 6], obj.width_m - SQUEEZE_M))
-    assert len(closed) and rows[closed[0] :, 6].min() == pytest.approx(obj.width_m - SQUEEZE_M)  # squeezing it
+    assert len(closed) and targets[closed[0] :, 6].min() == pytest.approx(obj.width_m - SQUEEZE_M)
+    assert np.allclose(rows[stopped:, 6], obj.width_m)  # stopped on it
+    assert np.array_equal(rows[:stopped, 6], targets[:stopped, 6])  # the same until the fingers meet it
     assert np.abs(rows[-1, :6] - plan.at(plan.duration_s)[0]).max() < 1e-3  # settled where the plan ends
 
 
@@ -99,7 +107,9 @@ def test_each_frame_names_its_target_by_what_the_image_shows_and_boxes_it_where_
         assert sample.wrist is not None and sample.wrist.shape == sample.primary.shape == (SIZE[1], SIZE[0], 3)
         state = data.space.normalize(demo.states[frame : frame + 1])[0]
         state[6] = np.clip(state[6], -1.0, 1.0)  # the gripper channel, as the handler clips it
-        assert np.allclose(sample.proprio[:7], state, atol=1e-5)
+        assert np.allclose(sample.proprio[:7], state, atol=1e-5)  # the fingers as they stopped on the object
+        chunk = data.trajectory(data.episodes[e], frame)[1:]
+        assert np.array_equal(sample.action, chunk) and np.array_equal(data.episodes[e].states, demo.targets)
         guidance = demo.draw.guidance
         if guidance.pick is not None:  # the box the operator drew is the target's, at the start
             start = primary_box(CONFIG, layout, target)
