@@ -39,6 +39,8 @@ from typing import Any
 
 from can import BusABC, CanOperationError, Message
 
+from gta_core.realtime import request_fifo
+
 INTERFACE = "gta_ipc"
 FRAME = struct.Struct("<qIB3x8s")  # wire time (ns), can_id with flags, dlc, data
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
@@ -100,9 +102,13 @@ def unpack(packet: bytes, channel: str) -> Message:
 class CanHub:
     """The bus: relays each node's frames to every other node, on a thread of its own."""
 
-    def __init__(self, channel: str | None = None, *, node_buffer_bytes: int = NODE_BUFFER_BYTES) -> None:
+    def __init__(self, channel: str | None = None, *, node_buffer_bytes: int = NODE_BUFFER_BYTES,
+                 realtime_priority: int | None = None) -> None:
+        """`realtime_priority`: the relaying thread's SCHED_FIFO priority (`gta_core.realtime`),
+        so a frame crosses when it is sent, not when the process's other threads let it."""
         self.channel = channel or unique_channel()
         self._node_buffer_bytes = node_buffer_bytes
+        self._realtime_priority = realtime_priority
         self.frames = 0
         self.overruns = 0
         self._listener = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
@@ -144,6 +150,7 @@ class CanHub:
         self._nodes.clear()
 
     def _run(self) -> None:
+        request_fifo(self._realtime_priority)  # refused: it relays at normal priority (the app says why)
         selector = selectors.DefaultSelector()
         selector.register(self._listener, selectors.EVENT_READ)
         selector.register(self._wake_r, selectors.EVENT_READ)

@@ -91,8 +91,9 @@ class ControlConfig(Section):
     # (runtime/anchoring.py). 0: chunks run as the policy wrote them.
     anchor_s: Annotated[float, Field(ge=0.0, le=3.0)] = 0.0
     gil_switch_interval_s: Annotated[float, Field(gt=0.0, le=0.005)] = 0.0005
-    # SCHED_FIFO priority of the control thread (needs CAP_SYS_NICE or an rtprio limit; when
-    # refused, the loop says so and runs at normal priority). 0: never ask.
+    # SCHED_FIFO priority of the control thread and of the arm's feedback reader, and on the
+    # simulated cell of its firmware and bus (needs CAP_SYS_NICE or an rtprio limit; when
+    # refused, the loop says so and they run at normal priority). 0: never ask.
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
 
 

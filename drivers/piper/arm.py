@@ -87,7 +87,8 @@ class PiperArm(BusClient):
     `tap` sees every frame sent (from the commanding thread) and received (from the RX
     thread), so it must be thread-safe and quick, e.g. a bounded queue's put_nowait.
     Joint targets are clipped to the joint limits and the gripper to 0..GRIPPER_MAX_M;
-    step and velocity limits belong to the runtime's safety filter.
+    step and velocity limits belong to the runtime's safety filter. `realtime_priority`: the
+    RX thread's SCHED_FIFO priority (see `BusClient`).
     """
 
     def __init__(
@@ -101,12 +102,13 @@ class PiperArm(BusClient):
         bitrate: int | None = None,
         feedback_timeout_s: float = 0.05,
         polled: bool = False,
+        realtime_priority: int | None = None,
     ) -> None:
         codec.encode_motion_ctrl_2(speed_percent)  # validates the speed percent
         codec.encode_gripper_command(0.0, gripper_effort_nm)  # validates the effort
         if feedback_timeout_s <= 0:
             raise ValueError(f"feedback_timeout_s must be positive, got {feedback_timeout_s}")
-        super().__init__(interface, channel, bitrate, polled=polled)
+        super().__init__(interface, channel, bitrate, polled=polled, realtime_priority=realtime_priority)
         self.speed_percent = speed_percent
         self.gripper_effort_nm = gripper_effort_nm
         self.tap = tap

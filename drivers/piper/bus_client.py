@@ -4,6 +4,11 @@
 (`wait_until`), and differ only in what they do with the frames (and, for the arm, what it
 sends), the way `BusNode` is the shared lifecycle of the simulated devices. On simulated time there is no Notifier thread (`polled`): the episode's
 one thread hands the frames over with `poll()`, in the order they arrived.
+
+With `realtime_priority` the Notifier thread asks for SCHED_FIFO as it hands over its first
+frame (`gta_core.realtime`): a feedback frame the models keep waiting on the interpreter for
+reads as a stale arm. A refusal is not said here; the control loop asks for the same and says
+why it was refused.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from collections.abc import Callable
 import can
 
 from gta_core import clock
+from gta_core.realtime import request_fifo
 
 NOTIFIER_TIMEOUT_S = 0.05  # how long the Notifier thread waits per receive: bounds how late it stops
 NOTIFIER_STOP_S = 1.0
@@ -37,11 +43,14 @@ class BusClient:
     """Subclasses implement `_on_frame` (the Notifier thread's callback, which must not raise)
     and `_open_error` (the exception that says what to check), and may extend `_on_bus_open`."""
 
-    def __init__(self, interface: str, channel: str, bitrate: int | None, *, polled: bool = False) -> None:
+    def __init__(self, interface: str, channel: str, bitrate: int | None, *, polled: bool = False,
+                 realtime_priority: int | None = None) -> None:
         self.interface = interface
         self.channel = channel
         self.bitrate = bitrate
         self.polled = polled
+        self.realtime_priority = realtime_priority
+        self._priority_asked = realtime_priority is None
         self._bus: can.BusABC | None = None
         self._notifier: can.Notifier | None = None
 
@@ -59,7 +68,14 @@ class BusClient:
             raise self._open_error(f"cannot open CAN bus {self.where}: {exc}") from exc
         self._on_bus_open()
         if not self.polled:
-            self._notifier = can.Notifier(self._bus, [self._on_frame], timeout=NOTIFIER_TIMEOUT_S)
+            self._notifier = can.Notifier(self._bus, [self._deliver], timeout=NOTIFIER_TIMEOUT_S)
+
+    def _deliver(self, msg: can.Message) -> None:
+        """The Notifier's listener: the first frame asks for the thread's priority, then each goes to `_on_frame`."""
+        if not self._priority_asked:
+            self._priority_asked = True
+            request_fifo(self.realtime_priority)
+        self._on_frame(msg)
 
     def poll(self, now_ns: int = 0) -> None:
         """Hand every frame that arrived to `_on_frame` (a polled client; a ticker's signature)."""

@@ -3,6 +3,8 @@
 The simulated Piper firmware and the scripted leader arm are both such devices; this is
 their shared lifecycle (open the bus, run, stop, release), so each keeps only its behaviour.
 On simulated time a device is only opened (`open`) and stepped by the episode's one thread.
+With `realtime_priority` the device's thread runs at SCHED_FIFO (`gta_core.realtime`), as a
+real device's firmware keeps its cycle whatever the host's other programs do.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import Self
 import can
 
 from gta_core import clock
+from gta_core.realtime import request_fifo
 
 
 class BusNode:
@@ -20,9 +23,10 @@ class BusNode:
 
     thread_name = "bus-node"
 
-    def __init__(self, channel: str, interface: str) -> None:
+    def __init__(self, channel: str, interface: str, realtime_priority: int | None = None) -> None:
         self.channel = channel
         self.interface = interface
+        self.realtime_priority = realtime_priority
         self.frames_sent = 0
         self._bus: can.BusABC | None = None
         self._thread: threading.Thread | None = None
@@ -41,7 +45,7 @@ class BusNode:
         """Open the bus, then start the device's thread."""
         self.open()
         self._running.set()
-        self._thread = threading.Thread(target=self._run, name=f"{self.thread_name}-{self.channel}", daemon=True)
+        self._thread = threading.Thread(target=self._serve, name=f"{self.thread_name}-{self.channel}", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
@@ -63,6 +67,10 @@ class BusNode:
 
     def _on_open(self) -> None:
         """Runs once the bus is open, before the thread starts."""
+
+    def _serve(self) -> None:
+        request_fifo(self.realtime_priority)  # refused: it runs on at normal priority (the app says why)
+        self._run()
 
     def _run(self) -> None:
         raise NotImplementedError

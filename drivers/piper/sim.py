@@ -87,8 +87,9 @@ class SimPiper(BusNode):
         low_rate_divider: int = 5,
         lag_s: float = LAG_S,
         seed: int = 0,
+        realtime_priority: int | None = None,
     ) -> None:
-        super().__init__(channel, interface)
+        super().__init__(channel, interface, realtime_priority)
         self.rate_hz = rate_hz
         self.low_rate_divider = low_rate_divider
         self.lag_s = lag_s

@@ -94,10 +94,12 @@ class SimCell:
         q0: np.ndarray | None = None,
         fk_variant: str = "2deg",
         appearance: Appearance = Appearance(),
+        realtime_priority: int | None = None,
     ) -> None:
         self.channel = channel or unique_channel()
         self.interface = interface
-        self.firmware = SimPiper(self.channel, interface=interface, q0=q0, seed=seed)
+        self.firmware = SimPiper(self.channel, interface=interface, q0=q0, seed=seed,
+                                 realtime_priority=realtime_priority)
         self.scene = SimScene(
             objects, table_height_m, arm_state=self.firmware.true_state, on_event=on_event, fk_variant=fk_variant,
             appearance=appearance,

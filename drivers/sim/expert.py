@@ -205,10 +205,11 @@ class SimExpert(BusNode):
         speed_percent: int = 100,
         gripper_effort_nm: float = 1.0,
         fk_variant: str = "2deg",
+        realtime_priority: int | None = None,
     ) -> None:
         self._motion_ctrl = codec.encode_motion_ctrl_2(speed_percent)
         codec.encode_gripper_command(0.0, gripper_effort_nm)  # validates the effort
-        super().__init__(channel, interface)
+        super().__init__(channel, interface, realtime_priority)
         self.scene = scene
         self.gripper_effort_nm = gripper_effort_nm
         self.fk_variant = fk_variant

@@ -78,6 +78,7 @@ class HardwareSpec:
     fk_variant: str
     cameras: tuple[CameraSpec, ...]
     expert: ExpertSpec | None = None
+    realtime_priority: int | None = None  # of the firmware's, the leader's and the bus's threads
 
 
 class SimHardware:
@@ -320,10 +321,10 @@ def _serve(conn: Connection) -> None:
             except OSError:
                 pass  # the app is gone: the main loop sees the end and stops
 
-    hub = CanHub(channel)
+    hub = CanHub(channel, realtime_priority=spec.realtime_priority)
     cell = SimCell(spec.objects, table_height_m=spec.table_height_m, channel=channel, interface=INTERFACE,
                    on_event=lambda event: send(("event", event)), seed=spec.seed, q0=spec.q0,
-                   fk_variant=spec.fk_variant, appearance=spec.appearance)
+                   fk_variant=spec.fk_variant, appearance=spec.appearance, realtime_priority=spec.realtime_priority)
     for overlay, layer in overlays:
         cell.scene.add_overlay(overlay, layer=layer)
     cameras = {}
@@ -336,7 +337,7 @@ def _serve(conn: Connection) -> None:
     if spec.expert is not None:
         expert = SimExpert(channel, cell.scene, cell.firmware.true_state, interface=INTERFACE,
                            speed_percent=spec.expert.speed_percent, gripper_effort_nm=spec.expert.gripper_effort_nm,
-                           fk_variant=spec.fk_variant)
+                           fk_variant=spec.fk_variant, realtime_priority=spec.realtime_priority)
     started: list[Callable[[], None]] = []
     try:
         for begin, end in ((cell.start, cell.stop), *(((expert.start, expert.stop),) if expert else ()),

@@ -41,7 +41,7 @@ def build_sim(config: AppConfig, layout: Layout, models: dict[str, CameraModel],
               expert: bool = False) -> SimHardware:
     """The simulated hardware (firmware, scene, the cameras `cameras` at `fps` or the setup's,
     and with `expert` the scripted expert as the leader arm) set out as `layout`, in a process
-    of its own."""
+    of its own; its firmware, leader and bus threads at the control loop's real-time priority."""
     from drivers.sim.process import CameraSpec, ExpertSpec, HardwareSpec, SimHardware
 
     spec = HardwareSpec(
@@ -49,6 +49,7 @@ def build_sim(config: AppConfig, layout: Layout, models: dict[str, CameraModel],
         config.arm.fk_variant,
         tuple(CameraSpec(name, models[name], float(config.cameras[name].fps) if fps is None else fps) for name in cameras),
         ExpertSpec(config.arm.speed_percent, config.arm.gripper_effort_nm) if expert else None,
+        realtime_priority=config.control.realtime_priority or None,
     )
     return SimHardware(spec, on_event=on_event)
 
@@ -77,8 +78,9 @@ def bus_name(config: AppConfig, sim: SimulatedHardware | None = None) -> str:
 def build_arm(config: AppConfig, *, sim: SimulatedHardware | None = None, tap: FrameTap | None = None,
               speed_percent: int | None = None, polled: bool = False) -> PiperArm:
     """The follower Piper on the setup's bus (or the simulated hardware's): the setup's speed
-    (unless a command limits it further), gripper effort and feedback timeout. `polled`: read
-    by the episode's thread on simulated time instead of a Notifier thread."""
+    (unless a command limits it further), gripper effort, feedback timeout and the control
+    loop's real-time priority for its feedback reader. `polled`: read by the episode's thread
+    on simulated time instead of a Notifier thread."""
     from drivers.piper.arm import PiperArm
 
     interface, channel = _bus(config, sim)
@@ -90,6 +92,7 @@ def build_arm(config: AppConfig, *, sim: SimulatedHardware | None = None, tap: F
         tap=tap,
         feedback_timeout_s=config.watchdog.feedback_s,
         polled=polled,
+        realtime_priority=None if polled else config.control.realtime_priority or None,
     )
 
 

@@ -7,20 +7,20 @@ wake-up goes into a fixed 10 us-bin histogram and a running worst, so recording 
 allocates nothing.
 
 Two process-level knobs tighten the timing when model threads share the cores: a SCHED_FIFO
-priority for the loop thread (`realtime_priority`, needs CAP_SYS_NICE or an rtprio limit)
+priority for the loop thread (`realtime_priority`, `gta_core.realtime`)
 and a shorter GIL switch interval (`gil_switch_interval_s`, process-wide while the loop runs),
 which bounds how long a model thread can keep the loop waiting for the interpreter.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
 
 from gta_core.clock import monotonic_ns, wall_ns
+from gta_core.realtime import request_fifo
 
 HISTOGRAM_BIN_US = 10
 HISTOGRAM_BINS = 2000  # 0..20 ms in 10 us bins, then one overflow bin
@@ -80,14 +80,7 @@ class LoopClock:
 
     def raise_priority(self) -> str | None:
         """Ask for SCHED_FIFO on the calling thread (if set); why it was refused, or None."""
-        if self.realtime_priority is None:
-            return None
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-        except OSError as error:
-            return (f"real-time priority {self.realtime_priority} refused ({error.strerror}); running at normal "
-                    "priority (grant it with CAP_SYS_NICE or an rtprio limit in /etc/security/limits.conf)")
-        return None
+        return request_fifo(self.realtime_priority)
 
     def run(self, tick: Callable[[int], None], stop: threading.Event) -> None:
         """Call `tick(wall_ns())` at every deadline, the first one period from now, until `stop` is set."""

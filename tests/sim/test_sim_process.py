@@ -1,5 +1,6 @@
 """The simulated hardware's own process: it stops with the app on every exit path, a SIGKILL
-of the app included, and an app whose hardware died hears a silent bus and says why."""
+of the app included, an app whose hardware died hears a silent bus and says why, and the
+threads that keep the arm's deadlines run at the control loop's real-time priority."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import psutil
@@ -17,6 +19,7 @@ from drivers.sim.layout import fixed_layout
 from gta_app.config import load_config
 from gta_app.runtime.cell import sim_cell
 from gta_app.scene import scene_objects
+from gta_core.realtime import request_fifo
 
 CONFIG = load_config()
 
@@ -65,3 +68,38 @@ def test_hardware_that_dies_is_a_silent_bus_and_the_cell_says_why() -> None:
             cell.sim.update()
     finally:
         cell.stop()
+
+
+def fifo_priority(tid: int) -> int | None:
+    """The SCHED_FIFO priority of thread `tid`, or None when it runs at another policy."""
+    try:
+        if os.sched_getscheduler(tid) != os.SCHED_FIFO:
+            return None
+        return os.sched_getparam(tid).sched_priority
+    except (ProcessLookupError, PermissionError):  # a thread that ended meanwhile
+        return None
+
+
+def test_the_firmware_the_bus_and_the_arms_reader_run_at_the_loops_real_time_priority() -> None:
+    """Only the threads that keep the arm's deadlines: the renderers and the app's other threads stay as they were."""
+    granted: list[str | None] = []
+    probe = threading.Thread(target=lambda: granted.append(request_fifo(1)))
+    probe.start()
+    probe.join()
+    if granted[0] is not None:
+        pytest.skip(granted[0])
+    priority = CONFIG.control.realtime_priority
+    cell = sim_cell(CONFIG, seed=0, layout=fixed_layout(scene_objects(CONFIG)))
+    cell.start()
+    try:
+        assert wait_until(lambda: cell.arm.state() is not None)
+        assert cell.sim is not None and cell.sim.pid is not None
+        child = {int(tid): fifo_priority(int(tid)) for tid in os.listdir(f"/proc/{cell.sim.pid}/task")}
+        ours = {t.name: fifo_priority(t.native_id) for t in threading.enumerate() if t.native_id is not None}
+    finally:
+        cell.stop()
+    assert sorted(p for p in child.values() if p is not None) == [priority, priority]  # the firmware and the bus
+    assert len(child) > 2 + len(CONFIG.cameras)  # the cameras' renderers (and the rest) are not among them
+    readers = [name for name in ours if name.startswith("Notifier")]
+    assert len(readers) == 1 and ours[readers[0]] == priority
+    assert [name for name, p in ours.items() if p is not None] == readers
