@@ -4,7 +4,10 @@ It runs inside the whole app like any checkpoint: the reasoner worker asks it to
 (it writes no chain of thought, it knows the scene), the actor worker asks for chunks, and
 the control loop, its safety filter and the watchdogs execute them. Its chunks follow the
 scripted pick of the episode's intended object (`drivers.sim.expert.plan_pick`), planned
-from the arm's measured joints at its first action and then read along the wall clock.
+from the arm's measured joints at its first action of each epoch and then read along the
+wall clock. A new epoch (typed guidance) plans anew from where the arm was held: the old
+plan went on along the clock while the arm waited for the epoch's first chunk and eased into
+it, and would have closed the fingers before the arm was down at the cup.
 """
 
 from __future__ import annotations
@@ -51,7 +54,7 @@ class ExpertPolicy:
         self.target = target
         self._fk_variant = fk_variant
         self._lock = threading.Lock()
-        self._plan: tuple[PickPlan, int] | None = None  # the plan and its wall-clock start
+        self._plan: tuple[PickPlan, int, int] | None = None  # the plan, its wall-clock start and its epoch
         self._pace = {"reason": _Pace(REASON_PERIOD_S if paced else 0.0), "act": _Pace(ACT_PERIOD_S if paced else 0.0)}
 
     def check_image_size(self, width: int, height: int) -> None:
@@ -84,17 +87,18 @@ class ExpertPolicy:
         if scene is None:  # the app's warm-up, before the cell exists: hold where the arm is
             actions = np.tile(current, (NUM_ACTIONS, 1))
         else:
-            plan, start_ns = self._planned(scene, arm_state, now)
+            plan, start_ns = self._planned(scene, arm_state, now, reasoning.epoch)
             t0 = (now - start_ns) / 1e9
             actions = np.array([np.append(*plan.at(t0 + (k + 1) * DT_S)) for k in range(NUM_ACTIONS)])
         return ActionChunk(now, reasoning.version, reasoning.epoch, DT_S, frozen_array(actions))
 
-    def _planned(self, scene: SceneTruth, arm_state: ArmState, now_ns: int) -> tuple[PickPlan, int]:
+    def _planned(self, scene: SceneTruth, arm_state: ArmState, now_ns: int, epoch: int) -> tuple[PickPlan, int]:
         with self._lock:
-            if self._plan is None:
+            if self._plan is None or self._plan[2] != epoch:
                 obj = scene.objects[self.target]
-                self._plan = (plan_pick(obj, scene.table_height_m, np.asarray(arm_state.q), self._fk_variant), now_ns)
-            return self._plan
+                plan = plan_pick(obj, scene.table_height_m, np.asarray(arm_state.q), self._fk_variant)
+                self._plan = (plan, now_ns, epoch)
+            return self._plan[0], self._plan[1]
 
 
 class _Pace:
