@@ -96,6 +96,11 @@ class ControlConfig(Section):
     # refused, the loop says so and they run at normal priority). 0: never ask.
     realtime_priority: Annotated[int, Field(ge=0, le=99)] = 10
 
+    @property
+    def fifo_priority(self) -> int | None:
+        """The SCHED_FIFO priority those threads ask for; None: they never ask."""
+        return self.realtime_priority or None
+
 
 class WatchdogConfig(Section):
     """Hold the arm when a source is older than its limit. Each limit has a ceiling beyond

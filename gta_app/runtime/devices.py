@@ -49,7 +49,7 @@ def build_sim(config: AppConfig, layout: Layout, models: dict[str, CameraModel],
         config.arm.fk_variant,
         tuple(CameraSpec(name, models[name], float(config.cameras[name].fps) if fps is None else fps) for name in cameras),
         ExpertSpec(config.arm.speed_percent, config.arm.gripper_effort_nm) if expert else None,
-        realtime_priority=config.control.realtime_priority or None,
+        realtime_priority=config.control.fifo_priority,
     )
     return SimHardware(spec, on_event=on_event)
 
@@ -92,7 +92,7 @@ def build_arm(config: AppConfig, *, sim: SimulatedHardware | None = None, tap: F
         tap=tap,
         feedback_timeout_s=config.watchdog.feedback_s,
         polled=polled,
-        realtime_priority=None if polled else config.control.realtime_priority or None,
+        realtime_priority=config.control.fifo_priority,
     )
 
 

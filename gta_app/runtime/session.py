@@ -330,7 +330,7 @@ class Session:
         return ControlLoop(
             self.cell.arm, safety_filter(self.config),
             rate_hz=control.rate_hz, blend_s=control.blend_s, ease_in_s=control.ease_in_s, execute_s=control.execute_s,
-            realtime_priority=control.realtime_priority or None,
+            realtime_priority=control.fifo_priority,
             gil_switch_interval_s=control.gil_switch_interval_s,
             cameras=list(self.cell.cameras.values()), reasoning=self.cache,
             epoch=lambda: self.directives.epoch, on_command=self._subscribers.on_command,
